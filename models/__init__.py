@@ -1,0 +1,1 @@
+"""Training package (torch): data, MotionCutMix, denoiser, coordinator, training, evaluation."""
