@@ -1,0 +1,256 @@
+"""The two networks: the conditional denoiser and the body-part coordinator (discriminator).
+
+Both are small pre-norm transformers over one 16-frame window of 84 keypoint features (28 keypoints x 3,
+normalised to [-1, 1], see ``motionrefit_addon/core/normalize.py``). Attention is written out as
+matmul + softmax (no fused scaled-dot-product attention) so that ``torch.onnx.export`` and ``make_fx``
+(for the coordinator's gradient graph) can trace it.
+
+Denoiser
+    tokens = [condition ; 16 frame tokens] + learned positions (17 tokens)
+    frame token  = (Linear(x_t) + Linear(original)) / 2  (+ a learned flag on the 2 clean context frames)
+    condition    = MLP(sinusoid(t)) + Linear(text 384 -> d) + MLP(sinusoid(100 * progress))
+    output       = Linear(d -> 84) of the 16 frame tokens (an x0 or eps prediction, see the diffusion config)
+Coordinator
+    tokens = [MLP(sinusoid(t)) ; Linear(x) per frame] + learned positions
+    output = MLP(mean of the frame tokens) -> one logit per window, positive = "natural" motion
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+WINDOW = 16          # frames per window (motionrefit_addon.core.windows.WINDOW)
+CONTEXT = 2          # clean context frames at the start of a window
+FEATURES = 84        # 28 keypoints x 3
+TEXT_DIM = 384       # MiniLM sentence embedding
+
+
+def _from_dict(cls, d: dict | None):
+    d = dict(d or {})
+    known = {f.name for f in fields(cls)}
+    unknown = set(d) - known
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} keys {sorted(unknown)}; known keys: {sorted(known)}")
+    return cls(**d)
+
+
+@dataclass
+class DenoiserConfig:
+    d_model: int = 256
+    n_layers: int = 4
+    n_heads: int = 4
+    ff_mult: int = 4
+    dropout: float = 0.0
+
+    to_dict = asdict
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "DenoiserConfig":
+        return _from_dict(cls, d)
+
+
+@dataclass
+class CoordinatorConfig:
+    d_model: int = 128
+    n_layers: int = 2
+    n_heads: int = 4
+    ff_mult: int = 4
+    dropout: float = 0.0
+
+    to_dict = asdict
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "CoordinatorConfig":
+        return _from_dict(cls, d)
+
+
+class SinusoidalEmbedding(nn.Module):
+    """``(B,)`` float values -> ``(B, dim)`` [sin, cos] features (transformer positional-encoding frequencies)."""
+
+    def __init__(self, dim: int, max_period: float = 10000.0):
+        super().__init__()
+        half = dim // 2
+        self.register_buffer("freqs", torch.exp(-math.log(max_period) * torch.arange(half) / half), persistent=False)
+
+    def forward(self, v: torch.Tensor) -> torch.Tensor:
+        a = v.float()[:, None] * self.freqs[None, :]
+        return torch.cat([torch.sin(a), torch.cos(a)], dim=-1)
+
+
+class ScalarEmbedding(nn.Module):
+    """A scalar per sample (diffusion step, progress) -> ``(B, d)``: sinusoid then Linear-SiLU-Linear."""
+
+    def __init__(self, d: int, scale: float = 1.0):
+        super().__init__()
+        self.scale = scale
+        self.sin = SinusoidalEmbedding(d)
+        self.mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+
+    def forward(self, v: torch.Tensor) -> torch.Tensor:
+        return self.mlp(self.sin(v * self.scale))
+
+
+class SelfAttention(nn.Module):
+    """Multi-head self-attention as explicit matmul + softmax. ``(B, T, d) -> (B, T, d)``."""
+
+    def __init__(self, d: int, n_heads: int, dropout: float):
+        super().__init__()
+        if d % n_heads:
+            raise ValueError(f"d_model {d} is not divisible by n_heads {n_heads}")
+        self.n_heads = n_heads
+        self.qkv = nn.Linear(d, 3 * d)
+        self.proj = nn.Linear(d, d)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, n, d = x.shape
+        h = self.n_heads
+        q, k, v = self.qkv(x).split(d, dim=2)
+        q = q.reshape(b, n, h, d // h).transpose(1, 2)          # (B, H, T, hd)
+        k = k.reshape(b, n, h, d // h).transpose(1, 2)
+        v = v.reshape(b, n, h, d // h).transpose(1, 2)
+        att = torch.matmul(q, k.transpose(-2, -1)) * (1.0 / math.sqrt(d // h))
+        att = self.drop(torch.softmax(att, dim=-1))
+        y = torch.matmul(att, v).transpose(1, 2).reshape(b, n, d)
+        return self.drop(self.proj(y))
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block: x + Attn(LN(x)); x + MLP(LN(x))."""
+
+    def __init__(self, d: int, n_heads: int, ff_mult: int, dropout: float):
+        super().__init__()
+        self.ln1 = nn.LayerNorm(d)
+        self.attn = SelfAttention(d, n_heads, dropout)
+        self.ln2 = nn.LayerNorm(d)
+        self.mlp = nn.Sequential(nn.Linear(d, ff_mult * d), nn.GELU(), nn.Linear(ff_mult * d, d), nn.Dropout(dropout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.ln1(x))
+        return x + self.mlp(self.ln2(x))
+
+
+def _init_weights(module: nn.Module) -> None:
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.normal_(m.weight, std=0.02)
+            nn.init.zeros_(m.bias)
+
+
+class Denoiser(nn.Module):
+    """Text- and original-conditioned denoiser over one window (see the module docstring)."""
+
+    def __init__(self, cfg: DenoiserConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or DenoiserConfig()
+        d = cfg.d_model
+        self.in_noisy = nn.Linear(FEATURES, d)
+        self.in_original = nn.Linear(FEATURES, d)
+        self.context_flag = nn.Parameter(torch.zeros(d))
+        self.register_buffer("context_mask", (torch.arange(WINDOW) < CONTEXT).float()[:, None], persistent=False)
+        self.t_embed = ScalarEmbedding(d)
+        self.progress_embed = ScalarEmbedding(d, scale=100.0)
+        self.text_proj = nn.Linear(TEXT_DIM, d)
+        self.pos = nn.Parameter(torch.zeros(WINDOW + 1, d))
+        self.drop = nn.Dropout(cfg.dropout)
+        self.blocks = nn.ModuleList(Block(d, cfg.n_heads, cfg.ff_mult, cfg.dropout) for _ in range(cfg.n_layers))
+        self.ln_f = nn.LayerNorm(d)
+        self.head = nn.Linear(d, FEATURES)
+        _init_weights(self)
+        nn.init.normal_(self.pos, std=0.02)
+
+    def forward(self, x_t: torch.Tensor, original: torch.Tensor, t: torch.Tensor, text: torch.Tensor,
+                progress: torch.Tensor) -> torch.Tensor:
+        """``x_t (B,16,84)`` noisy window (clean context in frames 0-1), ``original (B,16,84)`` clean original
+        window, ``t (B,)`` float32 diffusion step, ``text (B,384)`` instruction embedding (zeros =
+        unconditional), ``progress (B,)`` in [0, 1] -> ``(B,16,84)`` prediction."""
+        frames = (self.in_noisy(x_t) + self.in_original(original)) * 0.5 + self.context_mask * self.context_flag
+        cond = self.t_embed(t) + self.text_proj(text) + self.progress_embed(progress)
+        h = self.drop(torch.cat([cond[:, None, :], frames], dim=1) + self.pos)
+        for block in self.blocks:
+            h = block(h)
+        return self.head(self.ln_f(h[:, 1:]))
+
+
+class Coordinator(nn.Module):
+    """Window discriminator: ``(x (B,16,84), t (B,)) -> (B,)`` logit, positive = natural motion."""
+
+    def __init__(self, cfg: CoordinatorConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or CoordinatorConfig()
+        d = cfg.d_model
+        self.in_motion = nn.Linear(FEATURES, d)
+        self.t_embed = ScalarEmbedding(d)
+        self.pos = nn.Parameter(torch.zeros(WINDOW + 1, d))
+        self.drop = nn.Dropout(cfg.dropout)
+        self.blocks = nn.ModuleList(Block(d, cfg.n_heads, cfg.ff_mult, cfg.dropout) for _ in range(cfg.n_layers))
+        self.ln_f = nn.LayerNorm(d)
+        self.head = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, 1))
+        _init_weights(self)
+        nn.init.normal_(self.pos, std=0.02)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        h = torch.cat([self.t_embed(t)[:, None, :], self.in_motion(x)], dim=1) + self.pos
+        h = self.drop(h)
+        for block in self.blocks:
+            h = block(h)
+        return self.head(self.ln_f(h[:, 1:]).mean(dim=1))[:, 0]
+
+
+def coordinator_score_and_grad(coordinator: Coordinator, x: torch.Tensor, t: torch.Tensor):
+    """Natural probability ``sigmoid(logit) (B,)`` and its gradient with respect to ``x (B,16,84)``.
+
+    Written with ``torch.func.grad`` so that ``make_fx`` can trace it into a plain graph for ONNX
+    (the sampler's ``coordinator_grad_fn``). Windows are independent, so the gradient of the summed
+    probability is each window's own gradient."""
+    def total_probability(xx):
+        return torch.sigmoid(coordinator(xx, t)).sum()
+
+    grad = torch.func.grad(total_probability)(x)
+    return torch.sigmoid(coordinator(x, t)), grad
+
+
+class CoordinatorGuidance(nn.Module):
+    """``forward(x, t) -> (probability (B,), grad (B,16,84))``: the module the exporter traces."""
+
+    def __init__(self, coordinator: Coordinator):
+        super().__init__()
+        self.coordinator = coordinator
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor):
+        return coordinator_score_and_grad(self.coordinator, x, t)
+
+
+# -- numpy adapters: torch modules as the sampler's injected functions ------------------------------------
+def numpy_denoise_fn(denoiser: Denoiser, device: str | torch.device = "cpu"):
+    """Wrap a denoiser as ``denoise_fn(x_t, original, t, text, progress) -> np.ndarray`` (eval mode, no grad)."""
+    denoiser.eval()
+
+    @torch.no_grad()
+    def fn(x_t, original, t, text, progress):
+        args = [torch.as_tensor(np.asarray(a, dtype=np.float32), device=device) for a in (x_t, original, t, text, progress)]
+        return denoiser(*args).cpu().numpy()
+
+    return fn
+
+
+def numpy_coordinator_grad_fn(coordinator: Coordinator, device: str | torch.device = "cpu"):
+    """Wrap a coordinator as ``coordinator_grad_fn(x, t) -> (score, grad)`` numpy arrays."""
+    coordinator.eval()
+
+    def fn(x, t):
+        xx = torch.as_tensor(np.asarray(x, dtype=np.float32), device=device)
+        tt = torch.as_tensor(np.asarray(t, dtype=np.float32), device=device)
+        score, grad = coordinator_score_and_grad(coordinator, xx, tt)
+        return score.detach().cpu().numpy(), grad.detach().cpu().numpy()
+
+    return fn
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())

@@ -1,0 +1,237 @@
+"""The one editing sampler (numpy; the networks are injected as plain functions).
+
+Used by the add-on (onnxruntime sessions wrapped as functions) and by torch evaluation
+(torch modules wrapped the same way), so both run exactly the same loop.
+
+Network functions (all arrays float32)
+--------------------------------------
+``denoise_fn(x_t (2,16,84), original (2,16,84), t (2,), text (2,384), progress (2,)) -> (2,16,84)``
+    Row 0 is the conditional pass, row 1 the unconditional one (text embedding zeroed).
+    The output is the network's raw prediction, of kind ``prediction`` (``"x0"`` or ``"eps"``).
+``coordinator_grad_fn(x (1,16,84), t (1,)) -> (score (1,), grad (1,16,84))``
+    ``score`` is the coordinator's "natural" probability ``sigmoid(logit)`` of a clean window
+    (called with ``t = 0``), ``grad`` its gradient with respect to ``x``.
+
+Per window (16 frames at :data:`~.axes.MODEL_FPS`, 2 clean context frames, see :mod:`.windows`)
+-------------------------------------------------------------------------------------------
+1. the original window is canonicalised by its own first frame, the 2 context frames (the previous
+   window's last two generated frames; the original's first two for window 0) by the first context frame;
+   both are normalised to features;
+2. DDIM from ``N(0, I)`` over ``steps`` steps; each step: write the clean context into ``x_t``, one batch-2
+   call (cond + uncond), classifier-free guidance ``pred = cond + guidance * (cond - uncond)`` (so guidance 0
+   is the plain conditional model; the reference's ``eps_u + 3 (eps_c - eps_u)`` is guidance 2), x0 estimate
+   clamped to ``[-1, 1]``; in the final ``coordinator_steps`` steps ``x0 += coordinator_strength * grad`` of the
+   natural probability (clamped again); context written back; DDIM update;
+3. decode, map back to world with the context's frame, keep the 14 new frames.
+
+Temporal edits: with ``edit_frames`` only the windows whose new frames touch the mask are sampled
+(progress indicators spread over those windows); every frame outside the mask is the original, exactly;
+inside the mask the edit is cross-faded in and out with a cosine ramp whose length is chosen so that the
+blend is no faster than the faster of the original and the edit (see :func:`blend_edit`).
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from .canonical import window_frame
+from .diffusion import DEFAULT_PREDICTION, DEFAULT_SAMPLING_STEPS, NoiseSchedule
+from .normalize import FEATURES, Normalizer
+from .skeleton import NUM_KEYPOINTS
+from .windows import CONTEXT, STRIDE, WINDOW, pad_to_windows, progress_indicators, window_starts
+
+TEXT_DIM = 384
+DEFAULT_GUIDANCE = 2.0
+DEFAULT_COORDINATOR_STRENGTH = 0.0
+DEFAULT_COORDINATOR_STEPS = 5
+MIN_RAMP, MAX_RAMP = 2, 8   #: cross-fade lengths (model frames) tried at the ends of a temporal edit
+
+DenoiseFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+CoordinatorGradFn = Callable[[np.ndarray, np.ndarray], tuple]
+
+
+class Cancelled(Exception):
+    """Raised by :func:`edit_keypoints` when its ``cancel`` flag is set (checked before every step)."""
+
+
+def _is_cancelled(cancel) -> bool:
+    if cancel is None:
+        return False
+    if hasattr(cancel, "is_set"):
+        return bool(cancel.is_set())
+    return bool(cancel())
+
+
+def edited_windows(num_frames: int, edit_frames: np.ndarray | None) -> list[int]:
+    """Indices of the windows to sample: those whose new frames (all 16 for window 0, else the last 14)
+    contain a frame of the ``edit_frames`` mask ``(num_frames,)``; all windows when the mask is ``None``."""
+    starts = window_starts(num_frames)
+    if edit_frames is None:
+        return list(range(len(starts)))
+    mask = np.asarray(edit_frames, dtype=bool)
+    if mask.shape != (num_frames,):
+        raise ValueError(f"edit_frames must be a bool mask of shape ({num_frames},), got {mask.shape}")
+    picked = []
+    for k, s in enumerate(starts):
+        lo = 0 if k == 0 else s + CONTEXT
+        if mask[lo:s + WINDOW].any():
+            picked.append(k)
+    return picked
+
+
+def _max_speed(kp: np.ndarray) -> np.ndarray:
+    """Per-frame-pair speed ``(F-1,)``: the largest keypoint displacement (metres per model frame)."""
+    if kp.shape[0] < 2:
+        return np.zeros(0)
+    return np.linalg.norm(np.diff(kp, axis=0), axis=-1).max(axis=-1)
+
+
+def _ramp(length: int) -> np.ndarray:
+    """Cosine weights rising strictly between 0 and 1 over ``length`` frames."""
+    i = np.arange(1, length + 1)
+    return 0.5 - 0.5 * np.cos(np.pi * i / (length + 1))
+
+
+def blend_edit(original: np.ndarray, generated: np.ndarray, edit_frames: np.ndarray,
+               min_ramp: int = MIN_RAMP, max_ramp: int = MAX_RAMP) -> np.ndarray:
+    """Merge a temporal edit: ``original`` and ``generated`` are ``(F, 28, 3)`` world keypoints.
+
+    Frames outside the ``edit_frames`` mask are ``original`` exactly. Each run of masked frames is
+    ``generated``, cross-faded from/to the original with a cosine ramp *inside* the run at each end that
+    touches unedited frames. The ramp length is the shortest in ``min_ramp..max_ramp`` (capped at half the
+    run) for which the blended speed near that end does not exceed ``max(original's largest speed,
+    generated run's largest speed)``; the longest allowed ramp is used when none does."""
+    original = np.asarray(original, dtype=np.float64)
+    generated = np.asarray(generated, dtype=np.float64)
+    mask = np.asarray(edit_frames, dtype=bool)
+    n = original.shape[0]
+    weight = mask.astype(np.float64)
+    limit_orig = _max_speed(original).max(initial=0.0)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    for a, b in zip(edges[::2], edges[1::2]):          # run of masked frames [a, b)
+        run = b - a
+        limit = max(limit_orig, _max_speed(generated[a:b]).max(initial=0.0))
+        longest = max(1, min(max_ramp, run // 2 if (a > 0 and b < n) else run))
+        for side in ("start", "end"):
+            if (side == "start" and a == 0) or (side == "end" and b == n):
+                continue
+            chosen = longest
+            for length in range(min(min_ramp, longest), longest + 1):
+                w = _ramp(length) if side == "start" else _ramp(length)[::-1]
+                lo, hi = (a, a + length) if side == "start" else (b - length, b)
+                trial = weight.copy()
+                trial[lo:hi] = np.minimum(trial[lo:hi], w)
+                zone = slice(max(lo - 1, 0), min(hi + 1, n))
+                blended = original[zone] + trial[zone, None, None] * (generated[zone] - original[zone])
+                if _max_speed(blended).max(initial=0.0) <= limit + 1e-9:
+                    chosen = length
+                    break
+            w = _ramp(chosen) if side == "start" else _ramp(chosen)[::-1]
+            lo, hi = (a, a + chosen) if side == "start" else (b - chosen, b)
+            weight[lo:hi] = np.minimum(weight[lo:hi], w)
+    out = original + weight[:, None, None] * (generated - original)
+    out[~mask] = original[~mask]
+    return out
+
+
+def sample_window(original_window: np.ndarray, context: np.ndarray, text_embedding: np.ndarray,
+                  progress_value: float, denoise_fn: DenoiseFn, coordinator_grad_fn: CoordinatorGradFn | None,
+                  normalizer: Normalizer, schedule: NoiseSchedule, rng: np.random.Generator, *,
+                  steps: int, guidance: float, coordinator_strength: float, coordinator_steps: int,
+                  prediction: str, before_step: Callable[[], None] | None = None,
+                  after_step: Callable[[], None] | None = None) -> np.ndarray:
+    """Generate one window. ``original_window (16,28,3)`` and ``context (2,28,3)`` are world keypoints
+    (metres, Y-up); returns the generated window ``(16,28,3)`` in world space (frames 0-1 = context)."""
+    orig_canon = window_frame(original_window).to_canonical(original_window)
+    frame = window_frame(context)
+    orig_feat = normalizer.encode(orig_canon).astype(np.float64)                 # (16, 84)
+    ctx_feat = normalizer.encode(frame.to_canonical(context)).astype(np.float64)  # (2, 84)
+
+    text = np.stack([np.asarray(text_embedding, np.float32).reshape(TEXT_DIM),
+                     np.zeros(TEXT_DIM, np.float32)])
+    orig_in = np.stack([orig_feat, orig_feat]).astype(np.float32)
+    prog_in = np.full(2, progress_value, np.float32)
+
+    timesteps = schedule.ddim_timesteps(steps)
+    x = rng.standard_normal((WINDOW, FEATURES))
+    x0 = x
+    for i, t in enumerate(timesteps):
+        if before_step is not None:
+            before_step()
+        x[:CONTEXT] = ctx_feat
+        x_in = np.stack([x, x]).astype(np.float32)
+        out = np.asarray(denoise_fn(x_in, orig_in, np.full(2, float(t), np.float32), text, prog_in),
+                         dtype=np.float64)
+        pred = out[0] + guidance * (out[0] - out[1])
+        x0 = np.clip(schedule.x0_from_prediction(x, t, pred, prediction), -1.0, 1.0)
+        if coordinator_grad_fn is not None and coordinator_strength != 0.0 and i >= len(timesteps) - coordinator_steps:
+            x0[:CONTEXT] = ctx_feat
+            _, grad = coordinator_grad_fn(x0[None].astype(np.float32), np.zeros(1, np.float32))
+            grad = np.asarray(grad, dtype=np.float64).reshape(WINDOW, FEATURES)
+            grad[:CONTEXT] = 0.0
+            x0 = np.clip(x0 + coordinator_strength * grad, -1.0, 1.0)
+        x0[:CONTEXT] = ctx_feat
+        eps = schedule.eps_from_x0(x, t, x0)
+        t_prev = int(timesteps[i + 1]) if i + 1 < len(timesteps) else -1
+        x = schedule.ddim_step(x0, eps, t_prev)
+        if after_step is not None:
+            after_step()
+    x0[:CONTEXT] = ctx_feat
+    return frame.to_world(normalizer.decode(x0.astype(np.float32)))
+
+
+def edit_keypoints(original: np.ndarray, text_embedding: np.ndarray, denoise_fn: DenoiseFn,
+                   coordinator_grad_fn: CoordinatorGradFn | None, normalizer: Normalizer, *,
+                   edit_frames: np.ndarray | None = None, seed: int = 0,
+                   steps: int = DEFAULT_SAMPLING_STEPS, guidance: float = DEFAULT_GUIDANCE,
+                   coordinator_strength: float = DEFAULT_COORDINATOR_STRENGTH,
+                   coordinator_steps: int = DEFAULT_COORDINATOR_STEPS,
+                   progress: Callable[[int, int], None] | None = None, cancel=None,
+                   prediction: str = DEFAULT_PREDICTION, schedule: NoiseSchedule | None = None) -> np.ndarray:
+    """Edit a keypoint sequence with the text instruction embedded as ``text_embedding (384,)``.
+
+    ``original``: ``(F, 28, 3)`` world keypoints (metres, Y-up) at the model rate, ``F >= 16``.
+    ``edit_frames``: optional bool mask ``(F,)`` of the frames to edit (``None``: all).
+    ``progress(done_steps, total_steps)`` is called after every denoising step; ``cancel`` (a callable
+    returning bool, or an object with ``is_set()``) is checked before every step and raises
+    :class:`Cancelled`. Deterministic for ``seed``. Returns the edited ``(F, 28, 3)`` world keypoints.
+    """
+    original = np.asarray(original, dtype=np.float64)
+    if original.ndim != 3 or original.shape[1:] != (NUM_KEYPOINTS, 3):
+        raise ValueError(f"original must be (frames, {NUM_KEYPOINTS}, 3) keypoints, got {original.shape}")
+    num_frames = original.shape[0]
+    if coordinator_strength != 0.0 and coordinator_grad_fn is None:
+        raise ValueError("coordinator_strength is non-zero but no coordinator_grad_fn was given")
+    schedule = schedule or NoiseSchedule()
+    todo = edited_windows(num_frames, edit_frames)
+    padded = pad_to_windows(original)
+    generated = padded.copy()
+    pis = progress_indicators(len(todo))
+    rng = np.random.default_rng(seed)
+    total = len(todo) * steps
+    done = 0
+
+    def before_step():
+        if _is_cancelled(cancel):
+            raise Cancelled("motion edit cancelled")
+
+    def after_step():
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(done, total)
+
+    for pi, k in zip(pis, todo):
+        s = k * STRIDE
+        window = sample_window(padded[s:s + WINDOW], generated[s:s + CONTEXT], text_embedding, float(pi),
+                               denoise_fn, coordinator_grad_fn, normalizer, schedule, rng, steps=steps,
+                               guidance=guidance, coordinator_strength=coordinator_strength,
+                               coordinator_steps=coordinator_steps, prediction=prediction,
+                               before_step=before_step, after_step=after_step)
+        generated[s + CONTEXT:s + WINDOW] = window[CONTEXT:]
+
+    generated = generated[:num_frames]
+    if edit_frames is None:
+        return generated
+    return blend_edit(original, generated, np.asarray(edit_frames, dtype=bool))
