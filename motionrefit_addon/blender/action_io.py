@@ -1,0 +1,429 @@
+"""Read an SMPL-X armature's action into a :class:`~motionrefit_addon.core.clip.Clip`, and write
+a clip back as a new action.
+
+Both directions work on F-curve arrays (``foreach_get``/``foreach_set``), never by stepping
+frames, and use the armature's own rest pose, whatever its proportions and bone axes.
+
+The maths (all rotations as ``3x3`` matrices acting on column vectors)
+----------------------------------------------------------------------
+For a pose bone with rest matrix ``B`` (``bone.matrix_local``, armature space) and pose-basis
+rotation ``P`` (from its F-curves), Blender poses ``M = M_parent (B_parent^-1 B) P``. The
+bone's rotation *relative to its rest frame, in armature axes* is ``D = M B^T``; for a bone
+whose parent is its SMPL-X parent, ``D_parent^T D = B P B^T``. With the object's world rotation
+``R`` (uniform scale ``s``), ``C = axes.MODEL_FROM_BLENDER`` and ``K = rig.armature_to_model``,
+the model-space global rotation of joint ``j`` is ``G_j = C R D_j K^T``, its model-space local
+rotation is ``G_parent^T G_j`` (SMPL-X convention: world-aligned rest frames), the skeleton
+offsets are ``u s K (head_j - head_parent)`` and the pelvis position is
+``u C (t + s R head_pelvis)`` (``u``: scene unit scale, ``t``: object location). A ``root``
+bone (e.g. the AMASS -90 degree X key), the object transform and the unit scale thus all end up
+in the clip's global orientation and translation. Writing inverts the same relations, keying
+pelvis ancestors (``root``) at rest so the new action alone determines the pose.
+
+Limits: bone locations other than pelvis (and its ancestors), pose scale, constraints,
+drivers, NLA strips and object-level animation are not read; the object's current world
+transform is used.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+import bpy
+
+from ..core import quaternion as Q
+from ..core.axes import MODEL_FROM_BLENDER
+from ..core.clip import Clip
+from ..core.fk import forward_kinematics_arrays
+from ..core.resample import resample_clip
+from ..core.skeleton import JOINT_INDEX, JOINT_NAMES, NEUTRAL_OFFSETS, NUM_JOINTS, PARENTS, Skeleton
+from . import compat
+from .rig import RigError, RigInfo, detect_rig, object_scale_rotation, scene_fps, scene_of
+
+EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
+_ROTATION_PROPS = {"QUATERNION": ("rotation_quaternion", 4), "AXIS_ANGLE": ("rotation_axis_angle", 4)}
+
+
+# --------------------------------------------------------------------------------------
+# Rest geometry of the bones that matter (pelvis ancestors + SMPL-X joints)
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Chain:
+    """Bones in evaluation order (parents first): pelvis ancestors, then SMPL-X joints.
+
+    ``parent[i]``: index into this chain (-1: no parent); ``joint[i]``: SMPL-X index or -1;
+    ``rest_rot (n,3,3)``/``rest_head (n,3)``: ``bone.matrix_local`` in armature space;
+    ``local_rot``/``local_t``: rest relative to the parent (``B_parent^-1 B``)."""
+
+    names: tuple
+    parent: tuple
+    joint: tuple
+    rest_rot: np.ndarray
+    rest_head: np.ndarray
+    local_rot: np.ndarray
+    local_t: np.ndarray
+
+    @property
+    def index(self) -> dict:
+        return {n: i for i, n in enumerate(self.names)}
+
+
+def _chain(obj, rig: RigInfo) -> _Chain:
+    bones = obj.data.bones
+    names = list(rig.pelvis_ancestors)
+    joints = [-1] * len(names)
+    for j, joint in enumerate(JOINT_NAMES):  # SMPL-X order has parents first
+        if joint in rig.bone_names:
+            names.append(rig.bone_names[joint])
+            joints.append(j)
+    pos = {n: i for i, n in enumerate(names)}
+    n = len(names)
+    parent = []
+    rest = np.empty((n, 4, 4))
+    for i, name in enumerate(names):
+        b = bones[name]
+        parent.append(pos[b.parent.name] if b.parent is not None else -1)
+        rest[i] = np.array(b.matrix_local, dtype=np.float64)
+    rest_rot = rest[:, :3, :3].copy()
+    rest_head = rest[:, :3, 3].copy()
+    local_rot = np.empty_like(rest_rot)
+    local_t = np.empty_like(rest_head)
+    for i, p in enumerate(parent):
+        if p < 0:
+            local_rot[i], local_t[i] = rest_rot[i], rest_head[i]
+        else:
+            local_rot[i] = rest_rot[p].T @ rest_rot[i]
+            local_t[i] = rest_rot[p].T @ (rest_head[i] - rest_head[p])
+    return _Chain(tuple(names), tuple(parent), tuple(joints), rest_rot, rest_head, local_rot, local_t)
+
+
+def rig_skeleton(obj, rig: RigInfo | None = None) -> Skeleton:
+    """The armature's rest pose as a :class:`Skeleton` (metres, model space).
+
+    Joints the rig lacks (optional fingers/jaw) take the neutral skeleton's offsets."""
+    rig = rig or detect_rig(obj)
+    chain = _chain(obj, rig)
+    idx = chain.index
+    k = rig.armature_to_model * rig.unit_scale
+    offsets = np.array(NEUTRAL_OFFSETS, dtype=np.float64)
+    for joint, bone in rig.bone_names.items():
+        j = JOINT_INDEX[joint]
+        head = chain.rest_head[idx[bone]]
+        if PARENTS[j] < 0:
+            offsets[j] = k @ head
+        else:
+            offsets[j] = k @ (head - chain.rest_head[idx[rig.bone_names[JOINT_NAMES[PARENTS[j]]]]])
+    return Skeleton(offsets, name=obj.name)
+
+
+def _object_frame(obj, rig: RigInfo):
+    """``(A = C R (3,3), s, t (3,), u)`` of the armature object (see module docstring)."""
+    s, rot, t = object_scale_rotation(obj)
+    return MODEL_FROM_BLENDER @ rot, s, t, rig.scene_unit_scale
+
+
+# --------------------------------------------------------------------------------------
+# Rotation conversions (Blender rotation modes <-> quaternions)
+# --------------------------------------------------------------------------------------
+def euler_to_quaternion(euler: np.ndarray, order: str) -> np.ndarray:
+    """Blender Euler angles ``(..., 3)`` (radians, X/Y/Z angles) in ``order`` -> ``(..., 4)`` wxyz.
+
+    Blender's order ``"XYZ"`` rotates about X first, then Y, then Z: ``R = Rz Ry Rx``."""
+    euler = np.asarray(euler, dtype=np.float64)
+    q = None
+    for axis_name in order:  # first axis applied first -> innermost factor
+        a = "XYZ".index(axis_name)
+        half = 0.5 * euler[..., a]
+        qa = np.zeros(euler.shape[:-1] + (4,))
+        qa[..., 0] = np.cos(half)
+        qa[..., 1 + a] = np.sin(half)
+        q = qa if q is None else Q.multiply(qa, q)
+    return q
+
+
+def axis_angle_to_quaternion(axis_angle: np.ndarray) -> np.ndarray:
+    """Blender ``rotation_axis_angle`` values ``(..., 4)`` = (angle, x, y, z) -> ``(..., 4)`` wxyz.
+
+    The axis need not be unit length; a zero axis means no rotation (as in Blender)."""
+    v = np.asarray(axis_angle, dtype=np.float64)
+    axis = v[..., 1:]
+    n = np.linalg.norm(axis, axis=-1, keepdims=True)
+    unit = np.where(n > 1e-12, axis / np.maximum(n, 1e-12), 0.0)
+    q = Q.from_axis_angle(unit * v[..., :1])
+    q[n[..., 0] <= 1e-12] = (1.0, 0.0, 0.0, 0.0)
+    return q
+
+
+def _normalized_quaternions(q: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    out = q / np.maximum(n, 1e-30)
+    out[n[..., 0] <= 1e-12] = (1.0, 0.0, 0.0, 0.0)
+    return out
+
+
+def _quaternions_to_mode(q: np.ndarray, mats: np.ndarray, mode: str) -> np.ndarray:
+    """Per-frame rotations ``q (F,4)`` / ``mats (F,3,3)`` as values of Blender ``mode``
+    (``(F,4)`` quaternion, ``(F,4)`` axis-angle or ``(F,3)`` Euler), continuous over time."""
+    q = Q.make_continuous(q)
+    if q[0, 0] < 0:
+        q = -q
+    if mode == "QUATERNION":
+        return q
+    if mode == "AXIS_ANGLE":
+        s = np.linalg.norm(q[:, 1:], axis=1)
+        angle = 2.0 * np.arctan2(s, q[:, 0])
+        axis = np.empty((len(q), 3))
+        prev = np.array([0.0, 1.0, 0.0])
+        for f in range(len(q)):  # keep the previous axis where the rotation vanishes
+            if s[f] > 1e-9:
+                prev = q[f, 1:] / s[f]
+            axis[f] = prev
+        return np.concatenate([angle[:, None], axis], axis=1)
+    if mode in EULER_ORDERS:
+        from mathutils import Euler, Matrix
+        out = np.empty((len(mats), 3))
+        prev = Euler((0.0, 0.0, 0.0), mode)
+        for f in range(len(mats)):
+            prev = Matrix(mats[f].tolist()).to_euler(mode, prev)
+            out[f] = prev
+        return out
+    raise RigError(f"Unsupported bone rotation mode {mode!r}")
+
+
+# --------------------------------------------------------------------------------------
+# F-curve sampling
+# --------------------------------------------------------------------------------------
+def _curve_map(action, obj) -> dict:
+    """``{(data_path, index): fcurve}`` of the action's live (unmuted, non-empty) F-curves."""
+    out = {}
+    for fc in compat.action_fcurves(action, obj):
+        if fc.mute or (len(fc.keyframe_points) == 0 and len(fc.modifiers) == 0):
+            continue
+        out[(fc.data_path, fc.array_index)] = fc
+    return out
+
+
+def _sample(fc, frames: np.ndarray) -> np.ndarray:
+    """F-curve values at integer ``frames`` (float64): key values read in bulk where a key
+    sits exactly on the frame, ``fcurve.evaluate`` elsewhere (and whenever modifiers exist)."""
+    out = np.empty(len(frames))
+    n = len(fc.keyframe_points)
+    todo = np.arange(len(frames))
+    if n and len(fc.modifiers) == 0:
+        co = np.empty(2 * n, dtype=np.float32)
+        fc.keyframe_points.foreach_get("co", co)
+        x = co[0::2].astype(np.float64)
+        y = co[1::2].astype(np.float64)
+        if np.all(np.diff(x) > 0):
+            idx = np.clip(np.searchsorted(x, frames), 0, n - 1)
+            hit = x[idx] == frames
+            out[hit] = y[idx[hit]]
+            todo = np.nonzero(~hit)[0]
+    evaluate = fc.evaluate
+    for k in todo:
+        out[k] = evaluate(float(frames[k]))
+    return out
+
+
+def _channels(curves: dict, data_path: str, count: int, current, frames: np.ndarray) -> np.ndarray:
+    """``(F, count)`` values of a vector property: sampled F-curves, or the pose bone's current
+    value for channels without a curve (what Blender shows for unanimated channels)."""
+    out = np.empty((len(frames), count))
+    for i in range(count):
+        fc = curves.get((data_path, i))
+        out[:, i] = _sample(fc, frames) if fc is not None else float(current[i])
+    return out
+
+
+def _read_rotation(pose_bone, curves: dict, frames: np.ndarray) -> np.ndarray:
+    """``(F, 4)`` pose-basis rotation of ``pose_bone`` (wxyz), whatever its rotation mode."""
+    mode = pose_bone.rotation_mode
+    name = pose_bone.name
+    if mode == "QUATERNION":
+        v = _channels(curves, compat.bone_data_path(name, "rotation_quaternion"), 4,
+                      pose_bone.rotation_quaternion, frames)
+        return _normalized_quaternions(v)
+    if mode == "AXIS_ANGLE":
+        v = _channels(curves, compat.bone_data_path(name, "rotation_axis_angle"), 4,
+                      pose_bone.rotation_axis_angle, frames)
+        return axis_angle_to_quaternion(v)
+    if mode in EULER_ORDERS:
+        v = _channels(curves, compat.bone_data_path(name, "rotation_euler"), 3,
+                      pose_bone.rotation_euler, frames)
+        return euler_to_quaternion(v, mode)
+    raise RigError(f"Bone '{name}' has unsupported rotation mode {mode!r}")
+
+
+def _keyed_frame_range(action, curves: dict, chain: _Chain) -> tuple[int, int]:
+    if getattr(action, "use_frame_range", False):
+        return int(round(action.frame_start)), int(round(action.frame_end))
+    wanted = {compat.bone_data_path(n, p) for n in chain.names
+              for p in ("rotation_quaternion", "rotation_axis_angle", "rotation_euler", "location")}
+    lo, hi = np.inf, -np.inf
+    for (path, _), fc in curves.items():
+        if path in wanted and len(fc.keyframe_points):
+            co = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
+            fc.keyframe_points.foreach_get("co", co)
+            lo, hi = min(lo, float(co[0::2].min())), max(hi, float(co[0::2].max()))
+    if not np.isfinite(lo):
+        raise RigError(f"Action '{action.name}' has no keyframes on the SMPL-X bones; key the "
+                       "bones' rotations (and pelvis location) or pick another action")
+    return int(np.floor(lo + 1e-4)), int(np.ceil(hi - 1e-4))
+
+
+# --------------------------------------------------------------------------------------
+# Public API
+# --------------------------------------------------------------------------------------
+def read_action(obj, action=None, frame_range: tuple[int, int] | None = None, *,
+                rig: RigInfo | None = None) -> Clip:
+    """The motion of SMPL-X armature ``obj`` under ``action`` as a :class:`Clip`.
+
+    * ``action``: default the action assigned to ``obj``.
+    * ``frame_range``: ``(first, last)`` frame numbers, inclusive; default the action's manual
+      frame range if set, else its first to last key on the SMPL-X bones.
+    Returns a clip at the scene's fps (``render.fps / fps_base``) with ``start_frame`` = the
+    first frame, ``skeleton`` = the rig's own rest pose (:func:`rig_skeleton`), rotations in the
+    SMPL-X convention and the pelvis world position in model space (metres, Y-up).
+    Missing optional joints (fingers, jaw) get identity rotations."""
+    rig = rig or detect_rig(obj)
+    if action is None:
+        action = compat.assigned_action(obj)
+        if action is None:
+            raise RigError(f"Armature '{obj.name}' has no action: assign one (Dope Sheet > Action "
+                           "Editor) or pass action=")
+    chain = _chain(obj, rig)
+    curves = _curve_map(action, obj)
+    first, last = frame_range if frame_range is not None else _keyed_frame_range(action, curves, chain)
+    if last < first:
+        raise ValueError(f"frame_range {first}..{last} is empty")
+    frames = np.arange(int(first), int(last) + 1, dtype=np.float64)
+    F, n = len(frames), len(chain.names)
+
+    pose_bones = obj.pose.bones
+    M = np.empty((F, n, 3, 3))
+    T = np.empty((F, n, 3))
+    for i, name in enumerate(chain.names):
+        pb = pose_bones[name]
+        basis = Q.to_matrix(_read_rotation(pb, curves, frames))
+        p = chain.parent[i]
+        moves = chain.joint[i] <= 0  # pelvis and its ancestors: their location matters
+        loc = (_channels(curves, compat.bone_data_path(name, "location"), 3, pb.location, frames)
+               if moves else None)
+        if p < 0:
+            M[:, i] = chain.rest_rot[i] @ basis
+            if moves:
+                T[:, i] = chain.rest_head[i] + loc @ chain.rest_rot[i].T
+        else:
+            frame = M[:, p] @ chain.local_rot[i]
+            M[:, i] = frame @ basis
+            if moves:
+                T[:, i] = T[:, p] + np.einsum("fab,fb->fa", M[:, p],
+                                              chain.local_t[i] + loc @ chain.local_rot[i].T)
+
+    A, s, t, u = _object_frame(obj, rig)
+    K = rig.armature_to_model
+    glob = np.tile(np.eye(3), (F, NUM_JOINTS, 1, 1))
+    for i, j in enumerate(chain.joint):
+        if j >= 0:
+            glob[:, j] = A @ M[:, i] @ chain.rest_rot[i].T @ K.T
+    # Missing optional joints inherit their parent's global rotation (identity local).
+    for j in range(NUM_JOINTS):
+        if JOINT_NAMES[j] not in rig.bone_names and PARENTS[j] >= 0:
+            glob[:, j] = glob[:, PARENTS[j]]
+    local = np.empty_like(glob)
+    local[:, 0] = glob[:, 0]
+    parents = np.array(PARENTS[1:])
+    local[:, 1:] = np.swapaxes(glob[:, parents], -1, -2) @ glob[:, 1:]
+    rotations = Q.make_continuous(Q.from_matrix(local))
+
+    pelvis = chain.index[rig.bone_names["pelvis"]]
+    root = u * (t @ MODEL_FROM_BLENDER.T + s * T[:, pelvis] @ A.T)
+    scene = scene_of(obj)
+    return Clip(fps=scene_fps(scene), skeleton=rig_skeleton(obj, rig), rotations=rotations,
+                root_positions=root, start_frame=int(first),
+                meta={"source": "blender", "object": obj.name, "action": action.name,
+                      "rig_variant": rig.variant})
+
+
+def write_action(obj, clip: Clip, name: str, *, assign: bool = True, interpolation: str = "LINEAR",
+                 rig: RigInfo | None = None):
+    """Key ``clip`` on armature ``obj`` as a NEW action called ``name`` (Blender may add a
+    ``.001`` suffix) and return it; the source action is never modified.
+
+    Every frame ``clip.start_frame ..`` is keyed (the clip is first resampled to the scene fps
+    if its rate differs): each SMPL-X bone's rotation in the bone's own rotation mode
+    (quaternion, Euler or axis-angle), the pelvis location (bone-local, in the rig's units),
+    and pelvis ancestors such as ``root`` at rest. The source action gets ``use_fake_user`` so
+    it survives being unassigned; with ``assign`` the new action (and its slot on 4.4+) becomes
+    the armature's action. ``interpolation``: ``"LINEAR"`` (default), ``"CONSTANT"`` or
+    ``"BEZIER"``."""
+    rig = rig or detect_rig(obj)
+    ipo = compat.interpolation_value(interpolation)
+    scene = scene_of(obj)
+    fps = scene_fps(scene)
+    if abs(clip.fps - fps) > 1e-6 * fps:
+        clip = resample_clip(clip, fps)
+    chain = _chain(obj, rig)
+    F, n = clip.num_frames, len(chain.names)
+    _, glob = forward_kinematics_arrays(clip.skeleton, clip.rotations, clip.root_positions)
+    A, s, t, u = _object_frame(obj, rig)
+    K = rig.armature_to_model
+    # Pelvis head in armature space: invert root = u (C t + s A head).
+    pelvis_target = ((clip.root_positions / u) - MODEL_FROM_BLENDER @ t) @ A / s
+
+    M = np.empty((F, n, 3, 3))
+    T = np.empty((F, n, 3))
+    basis = np.empty((F, n, 3, 3))
+    loc = np.zeros((F, n, 3))
+    for i in range(n):
+        p, j = chain.parent[i], chain.joint[i]
+        parent_frame = chain.rest_rot[i] if p < 0 else M[:, p] @ chain.local_rot[i]
+        if j < 0:  # pelvis ancestor (root): keyed at rest
+            basis[:, i] = np.eye(3)
+            M[:, i] = parent_frame
+            T[:, i] = chain.rest_head[i] if p < 0 else \
+                T[:, p] + np.einsum("fab,b->fa", M[:, p], chain.local_t[i])
+            continue
+        M[:, i] = A.T @ glob[:, j] @ K @ chain.rest_rot[i]
+        basis[:, i] = np.swapaxes(parent_frame, -1, -2) @ M[:, i]
+        if j == 0:
+            if p < 0:
+                loc[:, i] = (pelvis_target - chain.rest_head[i]) @ chain.rest_rot[i]
+            else:
+                rel = np.einsum("fba,fb->fa", M[:, p], pelvis_target - T[:, p])
+                loc[:, i] = (rel - chain.local_t[i]) @ chain.local_rot[i]
+            T[:, i] = pelvis_target
+
+    source = compat.assigned_action(obj)
+    if source is not None:
+        source.use_fake_user = True
+    writer = compat.FCurveWriter(name)
+    frames = clip.frame_numbers.astype(np.float32)
+    co = np.empty(2 * F, dtype=np.float32)
+    co[0::2] = frames
+    ipos = np.full(F, ipo, dtype=np.int32)
+
+    def key(bone: str, prop: str, values: np.ndarray) -> None:
+        path = compat.bone_data_path(bone, prop)
+        for c in range(values.shape[1]):
+            fc = writer.new(path, c, bone)
+            co[1::2] = values[:, c]
+            points = fc.keyframe_points
+            points.add(F)
+            points.foreach_set("co", co)
+            points.foreach_set("interpolation", ipos)
+            fc.update()
+
+    pose_bones = obj.pose.bones
+    quats = Q.from_matrix(basis)
+    for i, bone in enumerate(chain.names):
+        mode = pose_bones[bone].rotation_mode
+        prop = _ROTATION_PROPS.get(mode, ("rotation_euler", 3))[0]
+        key(bone, prop, _quaternions_to_mode(quats[:, i], basis[:, i], mode))
+        if chain.joint[i] <= 0:
+            key(bone, "location", loc[:, i])
+    action = writer.action
+    action.use_fake_user = True
+    if assign:
+        writer.assign(obj)
+    return action
