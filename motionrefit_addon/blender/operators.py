@@ -1,0 +1,553 @@
+"""MotionReFit operators: edit the active armature's action, cancel a running edit, go back to the
+source action, export actions as UsdSkel.
+
+Threading (``motionrefit.edit``): ``invoke`` reads every bpy input on the main thread (the action as a
+:class:`~motionrefit_addon.core.clip.Clip`), runs ``core.engine.edit`` in a worker thread that touches
+only numpy/onnxruntime, and polls it from a modal timer (progress into
+``WindowManager.motionrefit_runtime``; ESC or the Cancel button sets the cancel event). The result is
+applied on the main thread: a **new** action assigned to the armature, named
+``"<source> | <instruction>"``, carrying the settings in its ``"motionrefit"`` custom property group.
+The source action is never modified and keeps a fake user. In background mode (``bpy.app.background``)
+``invoke`` runs ``execute`` synchronously. A cancelled or failed edit changes nothing; if applying the
+result fails half way, everything it did is rolled back (:func:`apply_result`).
+
+Undo: the operators are ``{'REGISTER', 'UNDO'}``, so Blender's undo restores the previous assignment.
+``motionrefit.restore_source`` does the same explicitly (it reassigns the action that was active before
+the edit, recorded on the edited action), which also works where Blender has no undo stack (headless).
+"""
+from __future__ import annotations
+
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import bpy
+from bpy.props import EnumProperty, StringProperty
+from bpy_extras.io_utils import ExportHelper
+
+from ..core.clip import Clip
+from .props import addon_preferences
+
+#: Name of the custom property group stored on every action MotionReFit creates.
+EDIT_PROPERTY = "motionrefit"
+#: Blender ID names hold at most 63 bytes (UTF-8) on 4.2 .. 5.0.
+MAX_ID_NAME_BYTES = 63
+USD_EXTENSIONS = (".usd", ".usda", ".usdc")
+
+
+class UserError(Exception):
+    """A problem the user can fix (no armature selected, empty instruction, ...)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Helpers (main thread unless stated)
+# --------------------------------------------------------------------------------------------
+
+def edit_action_name(source_name: str, instruction: str) -> str:
+    """``"<source> | <instruction>"`` with whitespace collapsed, cut to Blender's 63-byte ID limit."""
+    name = f"{source_name} | {' '.join(instruction.split())}"
+    if len(name.encode("utf-8")) <= MAX_ID_NAME_BYTES:
+        return name
+    budget = MAX_ID_NAME_BYTES - len("\u2026".encode("utf-8"))
+    cut = name.encode("utf-8")[:budget].decode("utf-8", errors="ignore").rstrip()
+    return cut + "\u2026"
+
+
+def edit_metadata(action) -> dict | None:
+    """The ``"motionrefit"`` settings stored on an edited action, as a plain dict (``None`` if absent)."""
+    group = action.get(EDIT_PROPERTY) if action is not None else None
+    if group is None:
+        return None
+    return group.to_dict() if hasattr(group, "to_dict") else dict(group)
+
+
+def active_armature(context):
+    """The active armature, or the armature parenting the active object (e.g. the SMPL-X mesh)."""
+    obj = getattr(context, "active_object", None)
+    if obj is not None and obj.type != "ARMATURE":
+        obj = obj.parent
+    if obj is None or obj.type != "ARMATURE":
+        return None
+    return obj
+
+
+def _active_action(obj):
+    ad = obj.animation_data
+    return ad.action if ad is not None else None
+
+
+#: Errors whose message is written for the user (no traceback needed).
+KNOWN_ERRORS = ("EditError", "WeightsError", "RigError", "UserError", "UsdUnavailableError")
+
+
+def is_known_error(exc: BaseException) -> bool:
+    return bool({cls.__name__ for cls in type(exc).__mro__} & set(KNOWN_ERRORS))
+
+
+def describe_error(exc: BaseException) -> str:
+    """A one-line message for the user: the error's own message for known errors, the type otherwise."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    if is_known_error(exc):
+        return text
+    return f"Unexpected {type(exc).__name__}: {text} (see the system console for details)"
+
+
+def _is_cancellation(exc: BaseException) -> bool:
+    return any(cls.__name__ == "Cancelled" for cls in type(exc).__mro__)
+
+
+def _weights_folder(context) -> str | None:
+    prefs = addon_preferences(context)
+    folder = bpy.path.abspath(prefs.weights_folder) if prefs is not None and prefs.weights_folder else ""
+    return folder or None
+
+
+#: Settings copied from the engine's result ``meta`` onto the new action.
+RESULT_META_KEYS = ("seed", "steps", "guidance", "coordinator_strength", "model_version")
+
+
+# --------------------------------------------------------------------------------------------
+# The edit job: inputs read on the main thread, engine run anywhere, result applied on the main thread
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class EditJob:
+    """One edit request. ``run`` may execute in a worker thread: it touches no bpy data."""
+
+    object_name: str
+    action_name: str
+    clip: Clip
+    instruction: str
+    frames: tuple[int, int] | None
+    sampler: dict
+    quality: str = "STANDARD"
+    weights_folder: str | None = None
+    progress: float = 0.0
+    status: str = "Starting"
+    cancel_event: threading.Event = field(default_factory=threading.Event)
+    result: Clip | None = None
+    error: BaseException | None = None
+    seconds: float = 0.0
+    thread: threading.Thread | None = None
+
+    def _on_progress(self, fraction, stage: str = "", *_args) -> None:
+        """``core.engine`` progress callback ``(fraction 0..1, stage name)``; runs in the worker."""
+        self.progress = min(max(float(fraction), 0.0), 1.0)
+        self.status = f"{str(stage).capitalize() or 'Editing'} {self.progress * 100:.0f} %"
+
+    def run(self) -> None:
+        """Run the engine; stores ``result`` or ``error`` (never raises)."""
+        start = time.perf_counter()
+        try:
+            from ..core import engine
+            kwargs = dict(self.sampler)
+            if self.weights_folder:
+                kwargs["weights"] = self.weights_folder
+            self.result = engine.edit(self.clip, self.instruction, self.frames, progress=self._on_progress,
+                                      cancel=self.cancel_event, **kwargs)
+            self.progress, self.status = 1.0, "Done"
+        except BaseException as exc:  # reported on the main thread
+            self.error = exc
+            if not (_is_cancellation(exc) or is_known_error(exc)):
+                traceback.print_exc()
+        finally:
+            self.seconds = time.perf_counter() - start
+
+    def start(self) -> None:
+        self.thread = threading.Thread(target=self.run, name="motionrefit-edit", daemon=True)
+        _RUNNING_JOBS.add(self)
+        self.thread.start()
+
+    def __hash__(self) -> int:
+        return id(self)
+
+
+_RUNNING_JOBS: set[EditJob] = set()
+
+
+def cancel_running_jobs(timeout: float = 10.0) -> None:
+    """Ask every running edit to stop and wait for the worker threads (used by ``unregister``)."""
+    for job in list(_RUNNING_JOBS):
+        job.cancel_event.set()
+    for job in list(_RUNNING_JOBS):
+        if job.thread is not None:
+            job.thread.join(timeout)
+        _RUNNING_JOBS.discard(job)
+
+
+def prepare_job(context, weights_folder: str | None = None) -> EditJob:
+    """Read everything the edit needs from bpy (main thread). Raises :class:`UserError` or the
+    Blender layer's errors with a message that says what to do."""
+    obj = active_armature(context)
+    if obj is None:
+        raise UserError("Select an SMPL-X armature first (the active object is not an armature)")
+    from .rig import detect_rig
+    detect_rig(obj)  # raises NotSmplxRigError naming the missing bones
+    action = _active_action(obj)
+    if action is None:
+        raise UserError(f"'{obj.name}' has no action to edit: assign or import an animation first")
+    settings = context.scene.motionrefit
+    instruction = " ".join(settings.instruction.split())
+    if not instruction:
+        raise UserError("Type an instruction first, e.g. \"raise the left arm higher\"")
+    frames = settings.frames_argument()
+    from .action_io import read_action
+    clip = read_action(obj, action)
+    return EditJob(object_name=obj.name, action_name=action.name, clip=clip, instruction=instruction,
+                   frames=frames, sampler=settings.sampler_arguments(), quality=settings.quality,
+                   weights_folder=weights_folder or _weights_folder(context))
+
+
+def _snapshot(obj) -> dict:
+    ad = obj.animation_data
+    state = {"actions": {a.as_pointer() for a in bpy.data.actions},
+             "had_animation_data": ad is not None,
+             "action": ad.action if ad is not None else None,
+             "fake_users": {a.as_pointer(): a.use_fake_user for a in bpy.data.actions}}
+    if ad is not None and hasattr(ad, "action_slot"):
+        state["slot_handle"] = ad.action_slot_handle if ad.action is not None else None
+    return state
+
+
+def _restore(obj, state: dict) -> None:
+    """Undo whatever :func:`apply_result` did to ``obj`` and ``bpy.data.actions``."""
+    ad = obj.animation_data
+    if ad is not None:
+        ad.action = state["action"]
+        handle = state.get("slot_handle")
+        if handle is not None and state["action"] is not None:
+            for slot in state["action"].slots:
+                if slot.handle == handle:
+                    ad.action_slot = slot
+                    break
+    for action in list(bpy.data.actions):
+        if action.as_pointer() not in state["actions"]:
+            bpy.data.actions.remove(action)
+    for action in bpy.data.actions:
+        flag = state["fake_users"].get(action.as_pointer())
+        if flag is not None and action.use_fake_user != flag:
+            action.use_fake_user = flag
+    if not state["had_animation_data"] and obj.animation_data is not None:
+        obj.animation_data_clear()
+
+
+def apply_result(job: EditJob, result: Clip):
+    """Write ``result`` as a new action on the job's armature (main thread) and return it.
+
+    All or nothing: on any error the previous assignment, the action list and the fake-user flags are
+    restored before the error propagates."""
+    obj = bpy.data.objects.get(job.object_name)
+    if obj is None:
+        raise UserError(f"the armature '{job.object_name}' was removed or renamed during the edit; "
+                        "nothing was changed")
+    source = bpy.data.actions.get(job.action_name)
+    if source is None:
+        raise UserError(f"the action '{job.action_name}' was removed or renamed during the edit; "
+                        "nothing was changed")
+    from .action_io import write_action
+    state = _snapshot(obj)
+    previous = state["action"]
+    try:
+        new_action = write_action(obj, result, edit_action_name(source.name, job.instruction))
+        meta = {"instruction": job.instruction, "source_action": source.name, "object": obj.name,
+                "previous_action": previous.name if previous is not None else "",
+                "quality": job.quality, "frames": list(job.frames) if job.frames else "all",
+                "frame_start": int(result.start_frame), "frame_count": int(result.num_frames),
+                "fps": float(result.fps), "seconds": round(float(job.seconds), 3)}
+        for key in RESULT_META_KEYS:
+            value = result.meta.get(key, job.sampler.get(key))
+            if isinstance(value, (str, bool, int, float)):
+                meta[key] = value
+        new_action[EDIT_PROPERTY] = meta
+        new_action.use_fake_user = True
+        source.use_fake_user = True
+    except BaseException:
+        _restore(obj, state)
+        raise
+    return new_action
+
+
+# --------------------------------------------------------------------------------------------
+# Operators
+# --------------------------------------------------------------------------------------------
+
+def _runtime(context):
+    return context.window_manager.motionrefit_runtime
+
+
+def _redraw(context) -> None:
+    screen = getattr(context, "screen", None)
+    for area in (screen.areas if screen is not None else ()):
+        if area.type == "VIEW_3D":
+            area.tag_redraw()
+
+
+class MOTIONREFIT_OT_edit(bpy.types.Operator):
+    """Edit the active SMPL-X armature's action from the text instruction (creates a new action)"""
+
+    bl_idname = "motionrefit.edit"
+    bl_label = "Edit Motion"
+    bl_options = {"REGISTER", "UNDO"}
+
+    weights_folder: StringProperty(
+        name="Model Folder", default="", subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"},
+        description="Weights folder to use instead of the add-on preference / the bundled model (scripts)")
+
+    _job: EditJob | None = None
+    _timer = None
+
+    @classmethod
+    def poll(cls, context):
+        if _runtime(context).running:
+            cls.poll_message_set("An edit is already running")
+            return False
+        if active_armature(context) is None:
+            cls.poll_message_set("Select an SMPL-X armature")
+            return False
+        return True
+
+    # -- shared ------------------------------------------------------------------------------
+    def _prepare(self, context) -> EditJob | None:
+        rt = _runtime(context)
+        try:
+            return prepare_job(context, bpy.path.abspath(self.weights_folder) if self.weights_folder else None)
+        except Exception as exc:
+            message = describe_error(exc)
+            rt.last_message, rt.last_message_is_error = message, True
+            self.report({"ERROR"}, message)
+            return None
+
+    def _finish(self, context, job: EditJob) -> set[str]:
+        rt = _runtime(context)
+        rt.running, rt.cancel_requested = False, False
+        _RUNNING_JOBS.discard(job)
+        if job.error is not None:
+            if _is_cancellation(job.error):
+                rt.last_message, rt.last_message_is_error = "Edit cancelled: nothing was changed", False
+                self.report({"INFO"}, rt.last_message)
+                return {"CANCELLED"}
+            message = describe_error(job.error)
+            rt.last_message, rt.last_message_is_error = message, True
+            self.report({"ERROR"}, message)
+            return {"CANCELLED"}
+        try:
+            action = apply_result(job, job.result)
+        except Exception as exc:
+            if not is_known_error(exc):
+                traceback.print_exc()
+            message = f"Could not store the edit: {describe_error(exc)}"
+            rt.last_message, rt.last_message_is_error = message, True
+            self.report({"ERROR"}, message)
+            return {"CANCELLED"}
+        rt.progress = 1.0
+        rt.last_message = f"Created '{action.name}' in {job.seconds:.1f} s"
+        rt.last_message_is_error = False
+        self.report({"INFO"}, rt.last_message)
+        return {"FINISHED"}
+
+    # -- synchronous (scripts, background mode, tests) ---------------------------------------
+    def execute(self, context):
+        job = self._prepare(context)
+        if job is None:
+            return {"CANCELLED"}
+        rt = _runtime(context)
+        rt.running, rt.progress, rt.status, rt.cancel_requested = True, 0.0, "Editing", False
+        job.run()
+        return self._finish(context, job)
+
+    # -- interactive: worker thread + modal timer --------------------------------------------
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        job = self._prepare(context)
+        if job is None:
+            return {"CANCELLED"}
+        rt = _runtime(context)
+        rt.running, rt.progress, rt.status, rt.cancel_requested = True, 0.0, "Starting", False
+        rt.last_message, rt.last_message_is_error = "", False
+        self._job = job
+        job.start()
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.modal_handler_add(self)
+        _redraw(context)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        job, rt = self._job, _runtime(context)
+        if (event.type == "ESC" and event.value == "PRESS") or rt.cancel_requested:
+            if not job.cancel_event.is_set():
+                job.cancel_event.set()
+                rt.status = "Cancelling"
+            if event.type == "ESC":
+                return {"RUNNING_MODAL"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        rt.progress = job.progress
+        if not job.cancel_event.is_set():
+            rt.status = job.status
+        _redraw(context)
+        if job.thread is not None and job.thread.is_alive():
+            return {"PASS_THROUGH"}
+        context.window_manager.event_timer_remove(self._timer)
+        self._timer = None
+        result = self._finish(context, job)
+        _redraw(context)
+        return result
+
+    def cancel(self, context):
+        # Called when Blender aborts the modal operator (e.g. the file is closed).
+        if self._job is not None:
+            self._job.cancel_event.set()
+        if self._timer is not None:
+            context.window_manager.event_timer_remove(self._timer)
+            self._timer = None
+        rt = _runtime(context)
+        rt.running, rt.cancel_requested = False, False
+
+
+class MOTIONREFIT_OT_cancel_edit(bpy.types.Operator):
+    """Stop the running MotionReFit edit (nothing is changed)"""
+
+    bl_idname = "motionrefit.cancel_edit"
+    bl_label = "Cancel Edit"
+    bl_options = {"INTERNAL"}
+
+    @classmethod
+    def poll(cls, context):
+        return _runtime(context).running
+
+    def execute(self, context):
+        _runtime(context).cancel_requested = True
+        for job in list(_RUNNING_JOBS):
+            job.cancel_event.set()
+        return {"FINISHED"}
+
+
+class MOTIONREFIT_OT_restore_source(bpy.types.Operator):
+    """Assign again the action that was active before this MotionReFit edit (the edit is kept)"""
+
+    bl_idname = "motionrefit.restore_source"
+    bl_label = "Back to Source Action"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        obj = active_armature(context)
+        if obj is None or edit_metadata(_active_action(obj)) is None:
+            cls.poll_message_set("The active action is not a MotionReFit edit")
+            return False
+        return True
+
+    def execute(self, context):
+        obj = active_armature(context)
+        meta = edit_metadata(_active_action(obj))
+        name = meta.get("previous_action") or meta.get("source_action")
+        target = bpy.data.actions.get(name) if name else None
+        if target is None:
+            self.report({"ERROR"}, f"The source action '{name}' no longer exists")
+            return {"CANCELLED"}
+        ad = obj.animation_data
+        ad.action = target
+        if hasattr(ad, "action_slot") and ad.action_slot is None and len(target.slots):
+            suitable = [s for s in target.slots if s.target_id_type in ("OBJECT", "UNSPECIFIED")]
+            if suitable:
+                ad.action_slot = suitable[0]
+        self.report({"INFO"}, f"Assigned '{target.name}' again")
+        return {"FINISHED"}
+
+
+def ensure_pxr() -> None:
+    """Make ``pxr`` importable: Blender's own bundled USD when it is not on ``sys.path`` already
+    (the PyPI bpy module keeps it in a separate folder). Raises ``UsdUnavailableError`` otherwise."""
+    import importlib.util
+    import os
+    import sys
+    if importlib.util.find_spec("pxr") is None:
+        bundled = os.path.join(bpy.utils.resource_path("LOCAL"), "python", "lib",
+                               f"python{sys.version_info[0]}.{sys.version_info[1]}", "site-packages")
+        if os.path.isdir(os.path.join(bundled, "pxr")) and bundled not in sys.path:
+            sys.path.append(bundled)
+    from ..core.usd import import_pxr
+    import_pxr()
+
+
+def actions_to_export(obj, scope: str) -> list:
+    """The actions ``motionrefit.export_usd`` writes for ``obj``: its active action (``'ACTIVE'``) or
+    every MotionReFit edit made on it (``'EDITED'``), sorted by name."""
+    if scope == "ACTIVE":
+        action = _active_action(obj)
+        return [action] if action is not None else []
+    edited = [a for a in bpy.data.actions
+              if (meta := edit_metadata(a)) is not None and meta.get("object") == obj.name]
+    return sorted(edited, key=lambda a: a.name)
+
+
+class MOTIONREFIT_OT_export_usd(bpy.types.Operator, ExportHelper):
+    """Export the armature's active action, or all its MotionReFit edits, as UsdSkel animation"""
+
+    bl_idname = "motionrefit.export_usd"
+    bl_label = "Export USD"
+    bl_options = {"REGISTER"}
+
+    filename_ext = ".usda"
+    filter_glob: StringProperty(default="*.usd;*.usda;*.usdc", options={"HIDDEN"})
+    scope: EnumProperty(
+        name="Actions", default="ACTIVE",
+        items=[("ACTIVE", "Active Action", "The armature's current action"),
+               ("EDITED", "All MotionReFit Edits", "Every action MotionReFit created on this armature")])
+    up_axis: EnumProperty(
+        name="Up Axis", default="Z",
+        items=[("Z", "Z Up", "Blender's convention"), ("Y", "Y Up", "SMPL-X / most other tools")])
+
+    @classmethod
+    def poll(cls, context):
+        if active_armature(context) is None:
+            cls.poll_message_set("Select an SMPL-X armature")
+            return False
+        return True
+
+    def check(self, _context):
+        path = Path(self.filepath)
+        if path.suffix.lower() in USD_EXTENSIONS or not self.filepath:
+            return False
+        self.filepath = bpy.path.ensure_ext(self.filepath, self.filename_ext)
+        return True
+
+    def execute(self, context):
+        obj = active_armature(context)
+        if not self.filepath:
+            self.report({"ERROR"}, "Choose a file name ending in .usd, .usda or .usdc")
+            return {"CANCELLED"}
+        path = Path(bpy.path.abspath(self.filepath))
+        if path.suffix.lower() not in USD_EXTENSIONS:
+            path = path.with_name(path.name + self.filename_ext)
+        actions = actions_to_export(obj, self.scope)
+        if not actions:
+            what = "an action" if self.scope == "ACTIVE" else "MotionReFit edits"
+            self.report({"ERROR"}, f"'{obj.name}' has no {what} to export")
+            return {"CANCELLED"}
+        try:
+            ensure_pxr()
+            from ..core.usd import write_usd_skel
+            from .action_io import read_action
+            clips = []
+            for action in actions:
+                clip = read_action(obj, action)
+                meta = {**clip.meta, **(edit_metadata(action) or {}), "name": action.name}
+                meta = {k: v for k, v in meta.items() if isinstance(v, (str, int, float, bool))}
+                clips.append(clip.with_(meta=meta))
+            write_usd_skel(clips, path, up_axis=self.up_axis)
+        except Exception as exc:
+            if not is_known_error(exc):
+                traceback.print_exc()
+            self.report({"ERROR"}, f"USD export failed: {describe_error(exc)}")
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Wrote {len(clips)} action(s) to {path}")
+        return {"FINISHED"}
+
+
+CLASSES = (MOTIONREFIT_OT_edit, MOTIONREFIT_OT_cancel_edit, MOTIONREFIT_OT_restore_source,
+           MOTIONREFIT_OT_export_usd)

@@ -1,0 +1,113 @@
+"""Blender properties of the MotionReFit panel.
+
+* :class:`MOTIONREFIT_PG_settings` on ``Scene.motionrefit``: what the user asks for (saved with the
+  .blend): instruction, frame range, seed, quality preset, guidance, coordinator strength.
+* :class:`MOTIONREFIT_PG_runtime` on ``WindowManager.motionrefit_runtime``: the state of a running
+  edit (never saved): running flag, progress ``0..1``, status text, cancel request, last message.
+* :class:`MOTIONREFIT_AP_preferences`: an optional folder with other model weights.
+
+Always use attribute access (``scene.motionrefit.seed``): Blender 5.0 removed dict access to
+``bpy.props`` values.
+"""
+from __future__ import annotations
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+
+#: Quality preset -> DDIM sampling steps (None: the shipped model's default, normally 25).
+QUALITY_STEPS: dict[str, int | None] = {"DRAFT": 10, "STANDARD": None, "HIGH": 50}
+
+#: The add-on's top-level package name ("motionrefit_addon", or "bl_ext.<repo>.motionrefit" when
+#: installed as an extension); never hard-coded.
+ADDON_PACKAGE = __package__.rpartition(".")[0]
+
+
+def _clamp_end(self, _context) -> None:
+    if self.frame_end < self.frame_start:
+        self.frame_end = self.frame_start
+
+
+class MOTIONREFIT_PG_settings(bpy.types.PropertyGroup):
+    """Edit settings stored on the scene."""
+
+    instruction: StringProperty(
+        name="Instruction", default="",
+        description="What to change, e.g. \"raise the left arm higher\" or \"walk like an old man\"")
+    frame_mode: EnumProperty(
+        name="Frames", default="ACTION",
+        items=[("ACTION", "Whole Action", "Edit every frame of the active action"),
+               ("RANGE", "Range", "Edit only frames A..B (inclusive); frames outside keep their keys exactly")])
+    frame_start: IntProperty(name="Start", default=1, description="First frame to edit (inclusive)",
+                             update=_clamp_end)
+    frame_end: IntProperty(name="End", default=60, description="Last frame to edit (inclusive)",
+                           update=_clamp_end)
+    seed: IntProperty(name="Seed", default=0, min=0, description="Random seed: the same seed gives the same edit")
+    quality: EnumProperty(
+        name="Quality", default="STANDARD",
+        items=[("DRAFT", "Draft", f"{QUALITY_STEPS['DRAFT']} sampling steps: fastest"),
+               ("STANDARD", "Standard", "The model's default number of sampling steps"),
+               ("HIGH", "High", f"{QUALITY_STEPS['HIGH']} sampling steps: slowest, smoothest")])
+    use_custom_sampler: BoolProperty(
+        name="Custom Guidance", default=False,
+        description="Override the model's default guidance and coordinator strength")
+    guidance: FloatProperty(
+        name="Guidance", default=2.5, min=0.0, soft_max=10.0,
+        description="Classifier-free guidance weight: higher follows the instruction more strongly")
+    coordinator_strength: FloatProperty(
+        name="Coordinator", default=1.0, min=0.0, soft_max=10.0,
+        description="Strength of the body-coordinator guidance that keeps the motion natural (0 turns it off)")
+
+    def sampler_arguments(self) -> dict:
+        """Keyword arguments for ``core.engine.edit``: ``seed``, ``steps``, ``guidance``,
+        ``coordinator_strength`` (``None`` = the model's default)."""
+        custom = bool(self.use_custom_sampler)
+        return {"seed": int(self.seed), "steps": QUALITY_STEPS[self.quality],
+                "guidance": float(self.guidance) if custom else None,
+                "coordinator_strength": float(self.coordinator_strength) if custom else None}
+
+    def frames_argument(self) -> tuple[int, int] | None:
+        """``(a, b)`` inclusive frame numbers, or ``None`` for the whole action."""
+        if self.frame_mode == "RANGE":
+            return int(self.frame_start), int(self.frame_end)
+        return None
+
+
+class MOTIONREFIT_PG_runtime(bpy.types.PropertyGroup):
+    """State of the running edit, on the window manager (not saved)."""
+
+    running: BoolProperty(name="Running", default=False)
+    progress: FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0, subtype="FACTOR")
+    status: StringProperty(name="Status", default="")
+    cancel_requested: BoolProperty(name="Cancel Requested", default=False)
+    last_message: StringProperty(name="Last Result", default="")
+    last_message_is_error: BoolProperty(name="Last Result Is Error", default=False)
+
+
+class MOTIONREFIT_AP_preferences(bpy.types.AddonPreferences):
+    bl_idname = ADDON_PACKAGE
+
+    weights_folder: StringProperty(
+        name="Model Folder", subtype="DIR_PATH", default="",
+        description="A folder with another manifest.json and model files (empty: the bundled model)")
+
+    def draw(self, _context) -> None:
+        self.layout.prop(self, "weights_folder")
+
+
+def addon_preferences(context) -> MOTIONREFIT_AP_preferences | None:
+    """The add-on's preferences, or ``None`` when it was registered without the add-on system."""
+    addon = context.preferences.addons.get(ADDON_PACKAGE)
+    return addon.preferences if addon is not None else None
+
+
+CLASSES = (MOTIONREFIT_PG_settings, MOTIONREFIT_PG_runtime, MOTIONREFIT_AP_preferences)
+
+
+def register_properties() -> None:
+    bpy.types.Scene.motionrefit = bpy.props.PointerProperty(type=MOTIONREFIT_PG_settings)
+    bpy.types.WindowManager.motionrefit_runtime = bpy.props.PointerProperty(type=MOTIONREFIT_PG_runtime)
+
+
+def unregister_properties() -> None:
+    del bpy.types.WindowManager.motionrefit_runtime
+    del bpy.types.Scene.motionrefit

@@ -1,0 +1,23 @@
+"""``register()`` / ``unregister()`` for the whole add-on (called from the package's ``__init__``)."""
+from __future__ import annotations
+
+import bpy
+
+from . import cli_command, operators, props, ui
+
+CLASSES = (*props.CLASSES, *operators.CLASSES, *ui.CLASSES)
+
+
+def register() -> None:
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    props.register_properties()
+    cli_command.register()
+
+
+def unregister() -> None:
+    operators.cancel_running_jobs()
+    cli_command.unregister()
+    props.unregister_properties()
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)
