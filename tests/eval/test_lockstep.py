@@ -26,6 +26,7 @@ def _clips(n, frames=16):
 
 
 def test_lockstep_matches_sequential_sampling():
+    torch.set_num_threads(1)
     torch.manual_seed(0)
     den = Denoiser(DenoiserConfig(d_model=32, n_layers=1, n_heads=2))
     coord = Coordinator(CoordinatorConfig(d_model=32, n_layers=1, n_heads=2))

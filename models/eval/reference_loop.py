@@ -1,0 +1,109 @@
+"""The reference implementation's sampling loop, re-created in torch eager for the speed benchmark.
+
+What the public MotionReFit code does per 16-frame window (method notes §3-§5), with *our* networks,
+noise schedule and windowing so that the benchmark's speed-up is a measured ratio on the same clip
+with the same weights:
+
+* ancestral **DDPM over all** ``T`` (100) steps, starting from ``N(0, I)``;
+* **unbatched** classifier-free guidance: a conditional and an unconditional forward call per step
+  (batch 1 each), ``pred = cond + guidance * (cond - uncond)``;
+* x0 estimate clamped to ``[-1, 1]``, the 2 context frames re-written clean after every step;
+* coordinator guidance on the posterior mean in the last ``coordinator_steps`` steps except ``t = 0``:
+  ``mu <- mu + sigma_t * strength * d score / d mu`` (our coordinator's score is the *natural*
+  probability, hence ``+``; the reference's discriminator scores "synthetic" and subtracts), one
+  batch-1 ``backward()`` per guided step, as the reference does.
+
+Torch is imported here; the add-on never imports this module (the benchmark imports it lazily for
+its "reference loop" row only).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from motionrefit_addon.core.canonical import window_frame
+from motionrefit_addon.core.diffusion import NoiseSchedule
+from motionrefit_addon.core.normalize import Normalizer
+from motionrefit_addon.core.windows import CONTEXT, STRIDE, WINDOW, pad_to_windows, progress_indicators, window_starts
+
+REFERENCE_STEPS = 100
+REFERENCE_GUIDANCE = 2.0           # the reference's eps_u + 3 (eps_c - eps_u)
+REFERENCE_COORDINATOR_STEPS = 5    # cg_diffusion_steps (t = 4..1 guided)
+REFERENCE_COORDINATOR_STRENGTH = 1.0  # cg_alpha
+
+
+def reference_edit(original: np.ndarray, text_embedding: np.ndarray, denoiser, coordinator, normalizer: Normalizer,
+                   schedule: NoiseSchedule | None = None, *, prediction: str = "x0", seed: int = 0,
+                   guidance: float = REFERENCE_GUIDANCE, coordinator_strength: float = REFERENCE_COORDINATOR_STRENGTH,
+                   coordinator_steps: int = REFERENCE_COORDINATOR_STEPS) -> tuple[np.ndarray, dict]:
+    """Edit ``original (F, 28, 3)`` world keypoints (metres, Y-up, model rate) the reference way.
+
+    ``denoiser`` / ``coordinator``: the torch modules (:class:`models.networks.Denoiser` /
+    ``Coordinator``; ``coordinator=None`` or strength 0 skips guidance). Returns ``(edited (F,28,3),
+    stats)`` with ``stats`` = ``{"denoiser_calls", "coordinator_calls", "windows", "seconds"}``."""
+    import torch
+
+    schedule = schedule or NoiseSchedule()
+    ab = torch.tensor(np.array(schedule.alpha_bar), dtype=torch.float64)
+    T = len(ab)
+    ab_prev = torch.cat([torch.ones(1, dtype=torch.float64), ab[:-1]])
+    beta = 1.0 - ab / ab_prev
+    post_var = beta * (1.0 - ab_prev) / (1.0 - ab)
+    coef_x0 = beta * ab_prev.sqrt() / (1.0 - ab)
+    coef_xt = (1.0 - ab_prev) * (1.0 - beta).sqrt() / (1.0 - ab)
+
+    denoiser.eval()
+    if coordinator is not None:
+        coordinator.eval()
+    gen = torch.Generator().manual_seed(seed)
+    original = np.asarray(original, dtype=np.float64)
+    n = original.shape[0]
+    padded = pad_to_windows(original)
+    out = padded.copy()
+    starts = window_starts(n)
+    pis = progress_indicators(len(starts))
+    text_c = torch.as_tensor(np.asarray(text_embedding, np.float32).reshape(1, -1))
+    text_u = torch.zeros_like(text_c)
+    calls = {"denoiser_calls": 0, "coordinator_calls": 0}
+    t0 = time.perf_counter()
+    for pi, s in zip(pis, starts):
+        win = padded[s:s + WINDOW]
+        orig = torch.as_tensor(normalizer.encode(window_frame(win).to_canonical(win)))[None]      # (1,16,84)
+        frame = window_frame(out[s:s + CONTEXT])
+        ctx = torch.as_tensor(normalizer.encode(frame.to_canonical(out[s:s + CONTEXT])))           # (2,84)
+        prog = torch.full((1,), float(pi))
+        x = torch.randn((1, WINDOW, ctx.shape[-1]), generator=gen)
+        x0 = x
+        for t in range(T - 1, -1, -1):
+            x[:, :CONTEXT] = ctx
+            tt = torch.full((1,), float(t))
+            with torch.no_grad():
+                cond = denoiser(x, orig, tt, text_c, prog)          # two separate, unbatched calls
+                uncond = denoiser(x, orig, tt, text_u, prog)
+            calls["denoiser_calls"] += 2
+            pred = (cond + guidance * (cond - uncond)).double()
+            xd = x.double()
+            x0 = pred if prediction == "x0" else (xd - (1 - ab[t]).sqrt() * pred) / ab[t].sqrt()
+            x0 = x0.clamp(-1.0, 1.0)
+            x0[:, :CONTEXT] = ctx
+            mu = coef_x0[t] * x0 + coef_xt[t] * xd
+            if t == 0:
+                x = x0.float()
+                break
+            sigma = post_var[t].sqrt()
+            if coordinator is not None and coordinator_strength != 0.0 and t < coordinator_steps:
+                m = mu.float().detach().requires_grad_(True)
+                score = torch.sigmoid(coordinator(m, torch.zeros(1)))
+                score.sum().backward()                               # batch 1, as the reference
+                calls["coordinator_calls"] += 1
+                g = m.grad.double()
+                g[:, :CONTEXT] = 0.0
+                mu = mu + sigma * coordinator_strength * g
+            x = (mu + sigma * torch.randn(mu.shape, generator=gen, dtype=torch.float64)).float()
+        x0 = x.double().clone()
+        x0[:, :CONTEXT] = ctx
+        world = frame.to_world(normalizer.decode(x0[0].float().numpy()))
+        out[s + CONTEXT:s + WINDOW] = world[CONTEXT:]
+    stats = dict(calls, windows=len(starts), seconds=time.perf_counter() - t0)
+    return out[:n], stats
