@@ -47,7 +47,12 @@ class Clip:
             raise ValueError("Clip contains non-finite rotations or positions")
         if not self.fps > 0:
             raise ValueError(f"fps must be positive, got {self.fps}")
-        rot = Q.normalize(rot)
+        # Normalise only quaternions that are not unit already, so rebuilding a clip
+        # (``with_``/``slice``) keeps its rotations bit-identical.
+        norms = np.linalg.norm(rot, axis=-1)
+        off = np.abs(norms - 1.0) > 1e-12
+        if off.any():
+            rot[off] = Q.normalize(rot[off])
         rot.setflags(write=False)
         root.setflags(write=False)
         object.__setattr__(self, "rotations", rot)

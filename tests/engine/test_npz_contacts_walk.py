@@ -133,3 +133,14 @@ def test_detect_contacts_static_and_moving():
     high[:15, 1] = 0.0
     c = detect_contacts(high, fps, ContactSettings())
     assert c[:12].all() and not c[16:].any()
+
+
+def test_clip_rebuild_keeps_rotations_bit_identical(walk):
+    """Clip.with_ must not renormalise unit quaternions (temporal edits copy keys exactly)."""
+    rng = np.random.default_rng(1)
+    q = Q.normalize(rng.standard_normal((50, 55, 4)))
+    clip = walk.slice(0, 50).with_(rotations=q)
+    again = clip.with_(meta={"x": 1}).with_(start_frame=3)
+    np.testing.assert_array_equal(again.rotations, clip.rotations)
+    scaled = clip.with_(rotations=q * 2.0)          # non-unit input is still normalised
+    np.testing.assert_allclose(np.linalg.norm(scaled.rotations, axis=-1), 1.0, atol=1e-12)

@@ -1,0 +1,501 @@
+"""The bpy-free editing engine: ``edit(clip, instruction) -> Clip``.
+
+Pipeline (all numpy + onnxruntime; the add-on never imports torch)::
+
+    clip (any fps, the user's skeleton)
+      -> keypoints (F, 28, 3) full rate                       core/fk.py
+      -> resample to MODEL_FPS (10)                           core/resample.py
+      -> edit_keypoints (windows, DDIM, CFG, coordinator)     core/sampler.py + onnxruntime
+      -> back to the clip's rate + the original's full-rate detail where nothing changed
+      -> foot-contact cleanup (planted feet pinned)           core/contacts.py
+      -> fit_rotations onto the clip's own skeleton           core/fit.py (fingers/jaw from the original)
+      -> temporal splice: frames outside ``frames`` are the original's keys exactly
+      -> Clip (same fps, skeleton, start_frame as the input)
+
+:class:`Editor` owns the onnxruntime sessions and the text encoder (created once from the weights
+manifest, :func:`core.weights.load_manifest`) and caches text embeddings; :func:`edit` uses a
+module-level default editor per weights folder. Every failure is an :class:`EditError` subclass
+with a message that says what is wrong and how to fix it; the input clip is never modified
+(clips are immutable). Cancelling raises :class:`Cancelled`.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from . import quaternion as Q
+from .axes import MODEL_FPS
+from .clip import Clip
+from .contacts import ContactSettings, clean_foot_contacts
+from .fk import keypoints as clip_keypoints
+from .resample import resample_keypoints, resampled_length
+from .windows import WINDOW
+
+try:  # the sampler's own exception, so one ``except Cancelled`` catches both
+    from .sampler import Cancelled
+except ImportError:  # pragma: no cover - the sampler ships with the add-on
+    class Cancelled(Exception):
+        """The edit was cancelled; nothing was modified."""
+
+#: Seconds of model-rate motion one window needs: 16 frames at 10 fps span 1.5 s.
+MIN_SECONDS = (WINDOW - 1) / MODEL_FPS
+#: Soft weight of the original's full-rate detail: exp(-0.5 (change / DETAIL_SIGMA_M)^2).
+DETAIL_SIGMA_M = 0.05
+#: Seam cross-fade (seconds) at the inner ends of a temporal edit, after the fit.
+SEAM_SECONDS = 0.2
+DEFAULT_THREADS = 2
+
+ProgressFn = Callable[[float, str], None]
+
+
+# ----------------------------------------------------------------------------------------------
+# Errors
+# ----------------------------------------------------------------------------------------------
+class EditError(Exception):
+    """Base of every error :func:`edit` raises on purpose (the input is left untouched)."""
+
+
+class InstructionError(EditError, ValueError):
+    """The instruction is empty, blank or not text."""
+
+
+class ClipTooShortError(EditError, ValueError):
+    """The clip is shorter than one model window (16 frames at 10 fps = 1.5 s)."""
+
+
+class FrameRangeError(EditError, ValueError):
+    """``frames`` is malformed or lies (partly) outside the clip."""
+
+
+class WeightsUnavailableError(EditError):
+    """The network weights are missing, fail their sha256 check, or do not load."""
+
+
+class ModelOutputError(EditError):
+    """The networks produced non-finite numbers."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation helpers (no weights needed)
+# ----------------------------------------------------------------------------------------------
+def check_instruction(instruction: Any) -> str:
+    """The stripped instruction; :class:`InstructionError` if it is not a non-blank string."""
+    if not isinstance(instruction, str):
+        raise InstructionError(f"the instruction must be text, got {type(instruction).__name__}")
+    text = instruction.strip()
+    if not text:
+        raise InstructionError("the instruction is empty: type what should change, e.g. 'raise the left arm higher'")
+    return text
+
+
+def min_frames(fps: float) -> int:
+    """Frames a clip at ``fps`` needs to span one model window (1.5 s)."""
+    n = int(np.ceil(MIN_SECONDS * fps - 1e-6)) + 1
+    while resampled_length(n, fps, MODEL_FPS) < WINDOW:
+        n += 1
+    return n
+
+
+def check_length(clip: Clip) -> None:
+    if resampled_length(clip.num_frames, clip.fps, MODEL_FPS) < WINDOW:
+        need = min_frames(clip.fps)
+        raise ClipTooShortError(
+            f"the clip is too short to edit: {clip.num_frames} frames at {clip.fps:g} fps "
+            f"({clip.duration:.2f} s); the model needs at least {WINDOW} frames at {MODEL_FPS:g} fps = "
+            f"{MIN_SECONDS:g} s, i.e. {need} frames at {clip.fps:g} fps. Use a longer action or frame range.")
+
+
+def frame_indices(clip: Clip, frames) -> tuple[int, int] | None:
+    """``frames=(a, b)`` (inclusive, the clip's own frame numbers) -> ``(ia, ib)`` inclusive indices.
+
+    ``None`` means the whole clip. :class:`FrameRangeError` for anything malformed or outside."""
+    if frames is None:
+        return None
+    try:
+        a, b = frames
+        if isinstance(a, float) and not a.is_integer() or isinstance(b, float) and not b.is_integer():
+            raise TypeError
+        a, b = int(a), int(b)
+    except (TypeError, ValueError):
+        raise FrameRangeError(f"frames must be a pair of whole frame numbers (first, last), got {frames!r}") from None
+    first, last = clip.start_frame, clip.start_frame + clip.num_frames - 1
+    if a > b:
+        raise FrameRangeError(f"frame range {a}..{b} is reversed: the first frame must not come after the last")
+    if a < first or b > last:
+        raise FrameRangeError(f"frame range {a}..{b} lies outside the clip, which has frames {first}..{last}")
+    return a - first, b - first
+
+
+# ----------------------------------------------------------------------------------------------
+# Full-rate reconstruction (pure functions, testable without a model)
+# ----------------------------------------------------------------------------------------------
+def detail_weights(original_model: np.ndarray, edited_model: np.ndarray, sigma: float = DETAIL_SIGMA_M) -> np.ndarray:
+    """``(L, 28)`` weights in (0, 1]: how little each keypoint changed in the edit at the model rate.
+
+    Change is measured relative to the pelvis (so a body that drifts as a whole keeps its limbs'
+    detail); the pelvis's own change is measured after removing its slow drift (a 1 s moving
+    average). ``w = exp(-0.5 (change / sigma)^2)``."""
+    delta = np.asarray(edited_model, np.float64) - np.asarray(original_model, np.float64)   # (L, 28, 3)
+    change = np.empty(delta.shape[:2])
+    change[:, 1:] = np.linalg.norm(delta[:, 1:] - delta[:, :1], axis=-1)
+    root = delta[:, 0]
+    k = int(MODEL_FPS)
+    pad = np.pad(root, ((k // 2, k // 2), (0, 0)), mode="edge")
+    kernel = np.ones(k + (k % 2 == 0)) / (k + (k % 2 == 0))
+    slow = np.stack([np.convolve(pad[:, i], kernel, mode="valid")[:root.shape[0]] for i in range(3)], axis=1)
+    change[:, 0] = np.linalg.norm(root - slow, axis=-1)
+    return np.exp(-0.5 * (change / sigma) ** 2)
+
+
+def restore_full_rate(original_full: np.ndarray, fps: float, original_model: np.ndarray,
+                      edited_model: np.ndarray, sigma: float = DETAIL_SIGMA_M) -> tuple[np.ndarray, np.ndarray]:
+    """Edited keypoints at the clip's rate with the original's full-rate detail added back.
+
+    ``original_full (F, 28, 3)`` at ``fps``; ``original_model``/``edited_model`` ``(L, 28, 3)`` at
+    :data:`MODEL_FPS` (``original_model`` sampled from ``original_full``). The residual
+    ``original_full - upsample(original_model)`` (what 10 fps cannot represent) is added to
+    ``upsample(edited_model)`` per keypoint, weighted by :func:`detail_weights` (upsampled). Where
+    nothing changed the result is ``original_full`` exactly. Returns ``(keypoints (F, 28, 3),
+    weights (F, 28))``."""
+    original_full = np.asarray(original_full, np.float64)
+    n = original_full.shape[0]
+    up_orig = resample_keypoints(original_model, MODEL_FPS, fps, length=n)
+    up_edit = resample_keypoints(edited_model, MODEL_FPS, fps, length=n)
+    w = resample_keypoints(detail_weights(original_model, edited_model, sigma), MODEL_FPS, fps, length=n)
+    return up_edit + w[..., None] * (original_full - up_orig), w
+
+
+def model_rate_length(clip: Clip) -> int:
+    """Model-rate frames covering the whole clip (the last one is the clip's last frame)."""
+    return int(np.ceil(clip.duration * MODEL_FPS - 1e-6)) + 1
+
+
+def model_edit_mask(clip: Clip, indices: tuple[int, int] | None, length: int) -> np.ndarray | None:
+    """Model-rate frames ``(length,)`` bool that the temporal edit ``indices`` (inclusive, clip
+    frames) touches, widened by one model frame each side; ``None`` for the whole clip."""
+    if indices is None:
+        return None
+    ia, ib = indices
+    if ia == 0 and ib == clip.num_frames - 1:
+        return None
+    t = np.arange(length) / MODEL_FPS
+    lo, hi = ia / clip.fps - 1.0 / MODEL_FPS, ib / clip.fps + 1.0 / MODEL_FPS
+    return (t >= lo - 1e-9) & (t <= hi + 1e-9)
+
+
+def splice_temporal(original: Clip, edited: Clip, indices: tuple[int, int] | None,
+                    seam_seconds: float = SEAM_SECONDS) -> Clip:
+    """``edited`` inside ``indices`` (inclusive), ``original``'s exact keys outside; at each end of the
+    range that touches unedited frames, the edit is cross-faded in (slerp/lerp, cosine ramp of
+    ``seam_seconds`` capped at a third of the range) so the seams are smooth."""
+    if indices is None:
+        return edited
+    ia, ib = indices
+    n = original.num_frames
+    weight = np.zeros(n)
+    weight[ia:ib + 1] = 1.0
+    run = ib - ia + 1
+    ramp = int(min(round(seam_seconds * original.fps), max(run // 3, 1)))
+    if ramp > 0:
+        i = np.arange(1, ramp + 1)
+        w = 0.5 - 0.5 * np.cos(np.pi * i / (ramp + 1))
+        if ia > 0:
+            weight[ia:ia + ramp] = np.minimum(weight[ia:ia + ramp], w)
+        if ib < n - 1:
+            weight[ib - ramp + 1:ib + 1] = np.minimum(weight[ib - ramp + 1:ib + 1], w[::-1])
+    rot0 = np.array(original.rotations)
+    rot1 = np.array(edited.rotations)
+    rot1 = np.where((np.sum(rot0 * rot1, axis=-1) < 0)[..., None], -rot1, rot1)
+    rot = Q.slerp(rot0, rot1, weight[:, None, None])
+    root = original.root_positions + weight[:, None] * (edited.root_positions - original.root_positions)
+    outside = weight == 0.0
+    rot[outside] = original.rotations[outside]
+    root[outside] = original.root_positions[outside]
+    return edited.with_(rotations=rot, root_positions=root)
+
+
+# ----------------------------------------------------------------------------------------------
+# The editor
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class EditStats:
+    """What the last edit did: per-stage seconds, network calls, contact corrections."""
+
+    stages: dict[str, float] = field(default_factory=dict)
+    denoiser_calls: int = 0
+    coordinator_calls: int = 0
+    model_frames: int = 0
+    windows_sampled: int = 0
+    max_contact_correction_m: float = 0.0
+
+    def as_dict(self) -> dict:
+        return {"stages": dict(self.stages), "denoiser_calls": self.denoiser_calls,
+                "coordinator_calls": self.coordinator_calls, "model_frames": self.model_frames,
+                "windows_sampled": self.windows_sampled,
+                "max_contact_correction_m": self.max_contact_correction_m}
+
+
+def _cancel_check(cancel) -> Callable[[], bool]:
+    if cancel is None:
+        return lambda: False
+    if hasattr(cancel, "is_set"):
+        return cancel.is_set
+    if callable(cancel):
+        return lambda: bool(cancel())
+    raise TypeError("cancel must be a callable returning bool or a threading.Event")
+
+
+class Editor:
+    """The networks, loaded once: ``Editor(weights=None, threads=2).edit(clip, instruction, ...)``.
+
+    ``weights``: a weights folder (``manifest.json`` + files; default: the add-on's shipped
+    ``weights/``) or a loaded :class:`core.weights.Manifest`. Sessions use ``threads`` intra-op
+    threads (bounded; inter-op 1). Raises :class:`WeightsUnavailableError` if the weights are
+    missing, altered (sha256), without a trained denoiser, or fail to load.
+    """
+
+    def __init__(self, weights: str | Path | Any | None = None, *, threads: int = DEFAULT_THREADS):
+        from . import weights as W
+        from .diffusion import NoiseSchedule
+        from .normalize import Normalizer
+        from .text import TextEncoder
+
+        try:
+            manifest = weights if isinstance(weights, W.Manifest) else W.load_manifest(weights)
+            if not manifest.has("denoiser"):
+                raise WeightsUnavailableError(
+                    f"the weights in {manifest.folder} have no trained denoiser yet (model_version "
+                    f"{manifest.model_version!r}): export one with `python -m exporter all --checkpoints DIR "
+                    f"--out motionrefit_addon/weights` or install a release of the extension that ships it")
+            self.text_encoder = TextEncoder.from_manifest(manifest, threads=threads)
+            self.denoiser = W.open_session(manifest.path("denoiser"), threads=threads)
+            self.coordinator = (W.open_session(manifest.path("coordinator"), threads=threads)
+                                if manifest.has("coordinator") else None)
+        except W.WeightsError as exc:
+            raise WeightsUnavailableError(str(exc)) from exc
+        self.manifest = manifest
+        const = manifest.constants
+        self.normalizer = Normalizer.from_dict(const["normalizer"])
+        diffusion = dict(const["diffusion"])
+        self.prediction = str(diffusion.pop("prediction", "x0"))
+        self.schedule = NoiseSchedule.from_dict(diffusion)
+        self.defaults = {"steps": 25, "guidance": 2.0, "coordinator_strength": 0.0, "coordinator_steps": 5}
+        self.defaults.update({k: v for k, v in manifest.sampler_defaults.items() if v is not None})
+        self._denoiser_inputs = [i.name for i in self.denoiser.get_inputs()]
+        self._coord_batch = None
+        if self.coordinator is not None:
+            shape = self.coordinator.get_inputs()[0].shape
+            self._coord_batch = shape[0] if isinstance(shape[0], int) else None
+        self._text_cache: dict[str, np.ndarray] = {}
+        self._lock = threading.Lock()
+        self.stats = EditStats()
+
+    @property
+    def model_version(self) -> str:
+        return self.manifest.model_version
+
+    # -- network functions handed to the sampler -------------------------------------------------
+    def embed(self, instruction: str) -> np.ndarray:
+        """``(384,)`` float32 embedding of the (stripped) instruction, cached per text."""
+        text = check_instruction(instruction)
+        if text not in self._text_cache:
+            self._text_cache[text] = self.text_encoder.embed([text])[0]
+        return self._text_cache[text]
+
+    def denoise_fn(self, x_t, original, t, text, progress) -> np.ndarray:
+        """One batched onnxruntime call (cond + uncond rows); see :mod:`core.sampler`."""
+        feeds = {"x_t": x_t, "original": original, "t": t, "text": text, "progress": progress}
+        out = self.denoiser.run(["prediction"], {k: np.ascontiguousarray(feeds[k], dtype=np.float32)
+                                                 for k in self._denoiser_inputs})[0]
+        self.stats.denoiser_calls += 1
+        if not np.isfinite(out).all():
+            raise ModelOutputError("the denoiser returned non-finite values (NaN/inf); the weights may be "
+                                   "corrupt or the input out of range: reinstall the extension's weights")
+        return out
+
+    def coordinator_grad_fn(self, x, t):
+        """``(score (B,), grad (B,16,84))`` from the coordinator graph (looped if it has a fixed batch)."""
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        t = np.ascontiguousarray(t, dtype=np.float32)
+        if self._coord_batch not in (None, x.shape[0]):
+            parts = [self.coordinator_grad_fn(x[i:i + 1], t[i:i + 1]) for i in range(x.shape[0])]
+            return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        score, grad = self.coordinator.run(["score", "grad"], {"x": x, "t": t})
+        self.stats.coordinator_calls += 1
+        if not (np.isfinite(score).all() and np.isfinite(grad).all()):
+            raise ModelOutputError("the coordinator returned non-finite values (NaN/inf); set the coordinator "
+                                   "strength to 0 or reinstall the extension's weights")
+        return score, grad
+
+    # -- the edit ---------------------------------------------------------------------------------
+    def edit(self, clip: Clip, instruction: str, frames=None, *, seed: int = 0, steps: int | None = None,
+             guidance: float | None = None, coordinator_strength: float | None = None,
+             coordinator_steps: int | None = None, progress: ProgressFn | None = None, cancel=None,
+             clean_feet: bool = True) -> Clip:
+        """Edit ``clip`` by ``instruction``; see :func:`edit`."""
+        from .sampler import edit_keypoints
+
+        text = check_instruction(instruction)
+        if not isinstance(clip, Clip):
+            raise EditError(f"edit() needs a Clip, got {type(clip).__name__}")
+        check_length(clip)
+        indices = frame_indices(clip, frames)
+        is_cancelled = _cancel_check(cancel)
+        steps = int(self.defaults["steps"] if steps is None else steps)
+        guidance = float(self.defaults["guidance"] if guidance is None else guidance)
+        strength = float(self.defaults["coordinator_strength"] if coordinator_strength is None else coordinator_strength)
+        coord_steps = int(self.defaults["coordinator_steps"] if coordinator_steps is None else coordinator_steps)
+        if steps < 1:
+            raise EditError(f"steps must be at least 1, got {steps}")
+        if strength != 0.0 and self.coordinator is None:
+            strength = 0.0  # no coordinator shipped: plain classifier-free guidance
+        report = progress or (lambda fraction, stage: None)
+
+        def checkpoint():
+            if is_cancelled():
+                raise Cancelled("motion edit cancelled")
+
+        with self._lock:
+            self.stats = stats = EditStats()
+            t0 = time.perf_counter()
+            checkpoint()
+            report(0.0, "keypoints")
+            full = clip_keypoints(clip)
+            length = model_rate_length(clip)
+            model_kp = resample_keypoints(full, clip.fps, MODEL_FPS, length=length)
+            mask = model_edit_mask(clip, indices, length)
+            stats.model_frames = length
+            stats.stages["keypoints_s"] = time.perf_counter() - t0
+
+            t1 = time.perf_counter()
+            embedding = self.embed(text)
+            stats.stages["text_s"] = time.perf_counter() - t1
+
+            def on_step(done: int, total: int) -> None:
+                report(0.02 + 0.88 * done / max(total, 1), "denoising")
+
+            t2 = time.perf_counter()
+            edited_model = edit_keypoints(
+                model_kp, embedding, self.denoise_fn,
+                self.coordinator_grad_fn if (self.coordinator is not None and strength != 0.0) else None,
+                self.normalizer, edit_frames=mask, seed=int(seed), steps=steps, guidance=guidance,
+                coordinator_strength=strength, coordinator_steps=coord_steps, progress=on_step,
+                cancel=is_cancelled, prediction=self.prediction, schedule=self.schedule)
+            stats.stages["sampler_s"] = time.perf_counter() - t2
+            stats.windows_sampled = stats.denoiser_calls // max(steps, 1)
+            if not np.isfinite(edited_model).all():
+                raise ModelOutputError("the edit produced non-finite keypoints; try another seed or reinstall the weights")
+            checkpoint()
+            report(0.9, "fitting")
+            result = self.reconstruct(clip, model_kp, edited_model, indices, clean_feet=clean_feet,
+                                      full_keypoints=full, stats=stats, checkpoint=checkpoint)
+            stats.stages["total_s"] = time.perf_counter() - t0
+        meta = dict(clip.meta)
+        meta.update({"instruction": text, "seed": int(seed), "steps": steps, "guidance": guidance,
+                     "coordinator_strength": strength, "model_version": self.model_version,
+                     "frames": None if frames is None else [int(frames[0]), int(frames[1])]})
+        report(1.0, "done")
+        return result.with_(meta=meta)
+
+    @staticmethod
+    def reconstruct(clip: Clip, original_model: np.ndarray, edited_model: np.ndarray,
+                    indices: tuple[int, int] | None, *, clean_feet: bool = True,
+                    full_keypoints: np.ndarray | None = None, stats: EditStats | None = None,
+                    checkpoint: Callable[[], None] | None = None, fit_iterations: int | None = None) -> Clip:
+        """Model-rate edited keypoints -> a Clip at the clip's own rate and skeleton.
+
+        Detail restoration (:func:`restore_full_rate`), foot-contact cleanup (inside the edited
+        range), :func:`core.fit.fit_rotations` onto ``clip.skeleton`` with ``clip`` as reference
+        (fingers/jaw kept), then :func:`splice_temporal`. ``original_model``/``edited_model`` are
+        ``(L, 28, 3)`` at :data:`MODEL_FPS` with ``L = model_rate_length(clip)``."""
+        from .fit import fit_rotations
+
+        stats = stats if stats is not None else EditStats()
+        t0 = time.perf_counter()
+        full = clip_keypoints(clip) if full_keypoints is None else full_keypoints
+        target, _ = restore_full_rate(full, clip.fps, original_model, edited_model)
+        if indices is not None:
+            ia, ib = indices
+            target[:ia] = full[:ia]
+            target[ib + 1:] = full[ib + 1:]
+        stats.stages["detail_s"] = time.perf_counter() - t0
+        if clean_feet:
+            t1 = time.perf_counter()
+            frame_mask = None
+            if indices is not None:
+                frame_mask = np.zeros(clip.num_frames, bool)
+                frame_mask[indices[0]:indices[1] + 1] = True
+            target, info = clean_foot_contacts(target, clip.fps, clip.skeleton, ContactSettings(), frame_mask)
+            stats.max_contact_correction_m = info["max_correction_m"]
+            stats.stages["contacts_s"] = time.perf_counter() - t1
+        if checkpoint is not None:
+            checkpoint()
+        t2 = time.perf_counter()
+        kwargs = {"reference": clip, "fps": clip.fps}
+        if fit_iterations is not None:
+            kwargs["iterations"] = fit_iterations
+        fitted = fit_rotations(target, clip.skeleton, **kwargs)
+        stats.stages["fit_s"] = time.perf_counter() - t2
+        if not (np.isfinite(fitted.rotations).all() and np.isfinite(fitted.root_positions).all()):
+            raise ModelOutputError("the rotation fit produced non-finite values")
+        fitted = clip.with_(rotations=fitted.rotations, root_positions=fitted.root_positions)
+        return splice_temporal(clip, fitted, indices)
+
+
+_EDITORS: dict[Any, Editor] = {}
+_EDITORS_LOCK = threading.Lock()
+
+
+def get_editor(weights: str | Path | Any | None = None, *, threads: int = DEFAULT_THREADS) -> Editor:
+    """The cached :class:`Editor` for ``weights`` (a folder, a Manifest, an Editor or None)."""
+    if isinstance(weights, Editor):
+        return weights
+    key = (str(Path(weights).resolve()) if isinstance(weights, (str, Path)) else
+           (str(weights.folder) if weights is not None else None), threads)
+    with _EDITORS_LOCK:
+        editor = _EDITORS.get(key)
+        if editor is None:
+            editor = Editor(weights, threads=threads)
+            _EDITORS[key] = editor
+        return editor
+
+
+def clear_editors() -> None:
+    """Forget the cached editors (e.g. after the weights folder changed)."""
+    with _EDITORS_LOCK:
+        _EDITORS.clear()
+
+
+def edit(clip: Clip, instruction: str, frames=None, *, seed: int = 0, steps: int | None = None,
+         guidance: float | None = None, coordinator_strength: float | None = None,
+         progress: ProgressFn | None = None, cancel=None, weights=None, clean_feet: bool = True) -> Clip:
+    """Edit ``clip`` (any fps, any SMPL-X-tree skeleton) by a text ``instruction``; returns a new Clip.
+
+    * ``frames``: ``(first, last)`` inclusive, in the clip's own frame numbers (``clip.start_frame``
+      based): only those frames change, every frame outside is the original's keys exactly; ``None``
+      edits the whole clip.
+    * ``seed``: the result is deterministic for a seed. ``steps``/``guidance``/``coordinator_strength``
+      default to the weights manifest's ``sampler_defaults``.
+    * ``progress(fraction in [0, 1], stage: str)`` is called as the edit advances; ``cancel`` is a
+      callable returning True or a ``threading.Event`` (checked before every denoising step and
+      between stages) and raises :class:`Cancelled`.
+    * ``weights``: weights folder / Manifest / :class:`Editor` (default: the shipped weights).
+    * ``clean_feet``: pin planted feet of the result (default on).
+
+    The result has the input's fps, skeleton and start_frame; ``meta`` records the instruction,
+    seed and settings. Errors: :class:`InstructionError`, :class:`ClipTooShortError`,
+    :class:`FrameRangeError`, :class:`WeightsUnavailableError`, :class:`ModelOutputError` (all
+    :class:`EditError`)."""
+    check_instruction(instruction)
+    if isinstance(clip, Clip):
+        check_length(clip)
+        frame_indices(clip, frames)
+    editor = get_editor(weights)
+    return editor.edit(clip, instruction, frames, seed=seed, steps=steps, guidance=guidance,
+                       coordinator_strength=coordinator_strength, progress=progress, cancel=cancel,
+                       clean_feet=clean_feet)
