@@ -53,6 +53,13 @@ _W_HAND_ON_SHOULDER = 0.2
 # ----------------------------------------------------------------------------- vector helpers
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis (faster than ``np.cross`` for small batches)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def _unit(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     """Normalise ``(F, 3)`` vectors; rows shorter than 1e-9 become ``fallback`` (broadcast, unit)."""
     n = np.linalg.norm(v, axis=-1, keepdims=True)
@@ -63,7 +70,7 @@ def _unit(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
 def _any_perpendicular(a: np.ndarray) -> np.ndarray:
     """A unit vector perpendicular to each unit ``a (..., 3)`` (deterministic)."""
     helper = np.where(np.abs(a[..., :1]) < 0.9, _EX, _EY)
-    p = np.cross(a, helper)
+    p = _cross(a, helper)
     return p / np.maximum(np.linalg.norm(p, axis=-1, keepdims=True), _EPS)
 
 
@@ -72,7 +79,7 @@ def _frame(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     e1 = a
     b_perp = b - np.sum(b * e1, axis=-1, keepdims=True) * e1
     e2 = _unit(b_perp, _any_perpendicular(e1))
-    e3 = np.cross(e1, e2)
+    e3 = _cross(e1, e2)
     return np.stack([e1, e2, e3], axis=-1)
 
 
@@ -80,7 +87,7 @@ def _quat_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Minimal rotation quaternions taking unit ``u`` to unit ``v`` (both ``(F, 3)`` or broadcast)."""
     u, v = np.broadcast_arrays(u, v)
     w = 1.0 + np.sum(u * v, axis=-1, keepdims=True)
-    xyz = np.cross(u, v)
+    xyz = _cross(u, v)
     opposite = w[..., 0] < 1e-9
     if np.any(opposite):
         xyz = np.where(opposite[..., None], _any_perpendicular(u), xyz)
@@ -93,14 +100,20 @@ def _polar_rotation(b: np.ndarray, fallback: np.ndarray, iterations: int) -> np.
     maximises ``trace(R^T b)``). Frames where ``b`` is near-singular or reflecting keep ``fallback``."""
     if iterations <= 0:
         return fallback
-    det = np.linalg.det(b)
+    def cof_det(x):  # cofactor matrix (= det * inverse-transpose) and determinant
+        c0, c1, c2 = x[..., 0], x[..., 1], x[..., 2]
+        k0 = _cross(c1, c2)
+        return np.stack([k0, _cross(c2, c0), _cross(c0, c1)], axis=-1), np.sum(c0 * k0, axis=-1)
+
+    det = cof_det(b)[1]
     scale = np.einsum("fij,fij->f", b, b)
     ok = det > 1e-6 * np.maximum(scale, _EPS) ** 1.5
     x = np.where(ok[:, None, None], b, fallback)
     for _ in range(iterations):
-        d = np.abs(np.linalg.det(x))
-        g = np.maximum(d, _EPS) ** (-1.0 / 3.0)
-        x = 0.5 * (g[:, None, None] * x + np.swapaxes(np.linalg.inv(x), 1, 2) / g[:, None, None])
+        cof, d = cof_det(x)
+        d = np.where(np.abs(d) > _EPS, d, _EPS)
+        g = np.abs(d) ** (-1.0 / 3.0)
+        x = 0.5 * (g[:, None, None] * x + cof / (g * d)[:, None, None])
     good = ok & np.all(np.isfinite(x), axis=(1, 2))
     return np.where(good[:, None, None], x, fallback)
 
@@ -165,7 +178,7 @@ class _Fitter:
             t = np.einsum("fij,fj->fi", gpt, t_hint)
             s_perp = s - np.sum(s * a, -1, keepdims=True) * a
             t_perp = t - np.sum(t * a, -1, keepdims=True) * a
-            num += w * np.sum(a * np.cross(s_perp, t_perp), -1)
+            num += w * np.sum(a * _cross(s_perp, t_perp), -1)
             den += w * np.sum(s_perp * t_perp, -1)
         theta = np.where(np.abs(num) + np.abs(den) > 1e-12, np.arctan2(num, den), 0.0)
         q = Q.multiply(Q.from_axis_angle(a * theta[:, None]), q_swing)
