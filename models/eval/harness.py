@@ -1,0 +1,165 @@
+"""Table 1 on our data: test sets, methods, generation through the shipped sampler, scoring.
+
+Methods (rows)
+--------------
+``real``      the test targets themselves (E2T against themselves, E2S = targets vs sources);
+``mdm_bp``    MDM-BP-style inpainting baseline: the *shipped denoiser* run through the shipped sampler,
+              but every step's x0 prediction is overwritten with the source on the keypoints outside the
+              ground-truth body-part mask (MDM's inpainting rule), no coordinator. Only tasks whose test
+              cases carry a body-part mask get this row;
+``no_mcm``    ours trained on fixed (un-mixed) pairs only: needs the ``no_mcm`` checkpoint;
+``no_coord``  ours with ``coordinator_strength = 0``;
+``full``      ours with the coordinator at its shipped strength.
+
+Every generated row runs :func:`motionrefit_addon.core.sampler.edit_keypoints` (the add-on's loop) on the
+test case's original window, many cases in lock-step (:mod:`.lockstep`) so a denoising step is one
+batched network call. Run ``r`` uses seed ``1000 * r + case``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from motionrefit_addon.core.axes import MODEL_FPS
+from motionrefit_addon.core.canonical import canonicalize
+from motionrefit_addon.core.diffusion import NoiseSchedule
+from motionrefit_addon.core.normalize import Normalizer
+from motionrefit_addon.core.sampler import edit_keypoints
+from motionrefit_addon.core.skeleton import KEYPOINT_PARENTS, NUM_KEYPOINTS
+
+from . import metrics as M
+from .lockstep import run_lockstep
+
+METHODS = ("real", "mdm_bp", "no_mcm", "no_coord", "full")
+METHOD_TITLES = {
+    "real": "Real data (targets)",
+    "mdm_bp": "MDM-BP-style inpainting (shipped denoiser, GT mask)",
+    "no_mcm": "Ours w/o MotionCutMix",
+    "no_coord": "Ours w/o coordinator",
+    "full": "Ours (full)",
+}
+
+
+@dataclass
+class TestSet:
+    """Fixed test cases of one task. Keypoint windows ``(n, 16, 28, 3)`` metres, Y-up, each canonical in
+    its own first frame; ``text_emb (n, 384)``; ``regen_keypoints (n, 28)`` bool or ``None``: the keypoints
+    the edit may change (from the ground-truth body-part mask), used by the MDM-BP row."""
+
+    task: str
+    original: np.ndarray
+    target: np.ndarray
+    instruction: list[str]
+    text_emb: np.ndarray
+    regen_keypoints: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.original)
+
+
+@dataclass
+class Networks:
+    """A trained model as the sampler's batched numpy functions plus its settings."""
+
+    label: str
+    denoise_fn: Callable
+    coordinator_grad_fn: Callable | None
+    normalizer: Normalizer
+    schedule: NoiseSchedule
+    prediction: str
+    sampler_defaults: dict = field(default_factory=dict)
+
+
+def keypoints_moved_by(joints_mask: np.ndarray) -> np.ndarray:
+    """``(..., 22)`` bool mask of body joints whose rotation an edit changes -> ``(..., 28)`` keypoints that
+    the edit may move, in MDM's position-space sense: a masked joint's own keypoint and every keypoint below
+    it in the tree. (A masked pelvis counts for the pelvis keypoint only; otherwise a lower-body mask would
+    free the whole body.)"""
+    jm = np.asarray(joints_mask, dtype=bool)
+    out = np.zeros(jm.shape[:-1] + (NUM_KEYPOINTS,), dtype=bool)
+    for k in range(NUM_KEYPOINTS):
+        chain = []
+        j = k
+        while j >= 0:
+            chain.append(j)
+            j = KEYPOINT_PARENTS[j]
+        hits = np.zeros(jm.shape[:-1], dtype=bool)
+        for a in chain:
+            if a < jm.shape[-1] and (a != 0 or k == 0):
+                hits |= jm[..., a]
+        out[..., k] = hits
+    return out
+
+
+def inpainting_denoise_fn(denoise_fn: Callable, keep_keypoints: np.ndarray, schedule: NoiseSchedule,
+                          prediction: str) -> Callable:
+    """Wrap an (unbatched-signature) denoiser so that its prediction on ``keep_keypoints (28,)`` equals the
+    source: MDM's inpainting (x0 := source outside the mask at every step). ``original`` is the source
+    window's features, in the same canonical frame as ``x_t`` for the first window."""
+    keep = np.repeat(np.asarray(keep_keypoints, dtype=bool), 3)  # (84,)
+
+    def fn(x_t, original, t, text, progress):
+        out = np.array(denoise_fn(x_t, original, t, text, progress), dtype=np.float32)
+        if prediction == "x0":
+            out[..., keep] = original[..., keep]
+        else:
+            eps = schedule.eps_from_x0(np.asarray(x_t, np.float64), np.asarray(t).astype(np.int64),
+                                       np.asarray(original, np.float64))
+            out[..., keep] = eps[..., keep]
+        return out
+
+    return fn
+
+
+def generate(nets: Networks, test: TestSet, *, run: int, coordinator_strength: float, steps: int,
+             guidance: float, coordinator_steps: int, inpaint: bool = False) -> tuple[np.ndarray, int]:
+    """Edit every test case once; returns ``(edited (n, 16, 28, 3) canonical windows, batched calls)``."""
+    if inpaint and test.regen_keypoints is None:
+        raise ValueError(f"task {test.task!r} has no body-part masks: the inpainting baseline needs them")
+
+    def job(i):
+        def go(get):
+            dfn = get("denoise")
+            if inpaint:
+                dfn = inpainting_denoise_fn(dfn, ~test.regen_keypoints[i], nets.schedule, nets.prediction)
+            cfn = get("coord") if (coordinator_strength and nets.coordinator_grad_fn is not None) else None
+            out = edit_keypoints(test.original[i], test.text_emb[i], dfn, cfn, nets.normalizer,
+                                 seed=1000 * run + i, steps=steps, guidance=guidance,
+                                 coordinator_strength=coordinator_strength if cfn else 0.0,
+                                 coordinator_steps=coordinator_steps, prediction=nets.prediction,
+                                 schedule=nets.schedule)
+            return canonicalize(out)[0]
+        return go
+
+    fns = {"denoise": nets.denoise_fn}
+    if nets.coordinator_grad_fn is not None:
+        fns["coord"] = nets.coordinator_grad_fn
+    outs, calls = run_lockstep([job(i) for i in range(len(test))], fns)
+    return np.stack(outs).astype(np.float32), calls
+
+
+def score(evaluator, test: TestSet, edited: np.ndarray, rng: np.random.Generator,
+          embeddings: dict | None = None) -> dict[str, float]:
+    """Table-1 metrics of one run: E2S / E2T retrieval (galleries of 32), FID (targets vs edited), diversity
+    (300 pairs) on evaluator latents, foot score at the model rate (h = 1/10 s)."""
+    emb = embeddings if embeddings is not None else {}
+    if "source" not in emb:
+        emb["source"] = evaluator.embed_motions(test.original)
+        emb["target"] = evaluator.embed_motions(test.target)
+    z_gen = evaluator.embed_motions(edited)
+    out = {}
+    for k, v in M.batched_retrieval(emb["source"], z_gen, ks=(1, 2, 3)).items():
+        out[f"E2S {k}"] = v
+    for k, v in M.batched_retrieval(emb["target"], z_gen, ks=(1, 2, 3)).items():
+        out[f"E2T {k}"] = v
+    out["FID"] = M.frechet_distance(emb["target"], z_gen)
+    out["Diversity"] = M.diversity(z_gen, rng)
+    out["FS"] = float(np.mean([M.foot_score(w, MODEL_FPS) for w in edited]))
+    return out
+
+
+def summarise(runs: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
+    """``{metric: (mean, 95% half-width)}`` over runs."""
+    return {k: M.mean_ci95([r[k] for r in runs]) for k in runs[0]}
