@@ -71,7 +71,8 @@ def _edit_mode(obj):
 def create_neutral_rig(scene_or_collection=None, name: str = "SMPLX-neutral", naming: str = "mpi",
                        skeleton: Skeleton | None = None, *, root_bone: bool = True,
                        extra_bones: Iterable[tuple[str, str | None]] = (),
-                       bone_order: Sequence[str] | None = None, shuffle_seed: int | None = None):
+                       bone_order: Sequence[str] | None = None, shuffle_seed: int | None = None,
+                       omit_joints: Iterable[str] = ()):
     """Create and return an SMPL-X armature object built from ``skeleton`` (default the neutral one).
 
     * ``scene_or_collection``: a ``bpy.types.Scene`` (its master collection) or a
@@ -82,6 +83,8 @@ def create_neutral_rig(scene_or_collection=None, name: str = "SMPLX-neutral", na
       SMPL-X joint name, an earlier extra bone, or ``None``. Each sits 5 cm from its parent.
     * ``bone_order`` / ``shuffle_seed``: create the bones in this order of SMPL-X joint names /
       in a seeded random order (readers must not depend on bone order).
+    * ``omit_joints``: SMPL-X joints to leave out (with everything below them), e.g. the finger
+      tips, to mimic rigs that lack optional joints.
     The new object becomes the active object."""
     if naming not in NAMINGS:
         raise ValueError(f"naming must be one of {NAMINGS}, got {naming!r}")
@@ -108,6 +111,14 @@ def create_neutral_rig(scene_or_collection=None, name: str = "SMPLX-neutral", na
         raise ValueError("bone_order must be a permutation of the 55 SMPL-X joint names")
     if shuffle_seed is not None:
         np.random.default_rng(shuffle_seed).shuffle(order)
+    omitted = set(omit_joints)
+    unknown = omitted - set(JOINT_NAMES)
+    if unknown:
+        raise ValueError(f"omit_joints: unknown SMPL-X joints {sorted(unknown)}")
+    for j, joint in enumerate(JOINT_NAMES):  # parents come first: drop whole subtrees
+        if PARENTS[j] >= 0 and JOINT_NAMES[PARENTS[j]] in omitted:
+            omitted.add(joint)
+    order = [j for j in order if j not in omitted]
 
     armature = bpy.data.armatures.new(name)
     obj = bpy.data.objects.new(name, armature)
@@ -132,7 +143,7 @@ def create_neutral_rig(scene_or_collection=None, name: str = "SMPLX-neutral", na
             eb.tail = tuple(heads[j] + bone_vec)
             eb.roll = 0.0
             made[joint] = eb
-        for joint in JOINT_NAMES:
+        for joint in order:
             p = PARENTS[JOINT_NAMES.index(joint)]
             if p >= 0:
                 made[joint].parent = made[JOINT_NAMES[p]]
