@@ -23,7 +23,10 @@ Pipeline of :func:`load_bandai_clip`:
      so the SMPL-X hand frame is the Bandai frame on the left and the Bandai frame turned 180
      degrees about the bone on the right (:data:`HAND_FRAME_OFFSET`).
 3. :func:`~motionrefit_addon.core.fit.fit_rotations` onto the target skeleton (neutral by
-   default): bone directions follow the source, bone lengths are the target's.
+   default): bone directions follow the source, bone lengths are the target's. The pelvis
+   trajectory is scaled by the ratio of the target's leg length (hip-knee-ankle) to the
+   source's (1 for the neutral skeleton, whose bones are the Bandai ones), so a shorter or
+   longer target keeps its feet on the floor and its stride in proportion.
 
 Labels come from the sibling ``.json`` (``{"content": i, "style": j}``, indices into the
 dataset's ``cfg/content_label.txt`` / ``cfg/style_label.txt``), or from the file name
@@ -43,7 +46,7 @@ from ..core.skeleton import JOINT_INDEX, KEYPOINT_JOINTS, NUM_KEYPOINTS, Skeleto
 from .bvh import BvhError, BvhMotion, read_bvh
 
 __all__ = ["BANDAI_TO_SMPLX", "HAND_FRAME_OFFSET", "load_bandai_clip", "bandai_keypoints",
-           "bandai_labels", "head_frame_offset", "BANDAI_FPS"]
+           "bandai_labels", "head_frame_offset", "leg_length_ratio", "BANDAI_FPS"]
 
 BANDAI_FPS = 30.0
 CM = 0.01
@@ -107,6 +110,15 @@ def bandai_keypoints(motion: BvhMotion, skeleton: Skeleton | None = None) -> np.
     return kp
 
 
+def leg_length_ratio(motion: BvhMotion, skeleton: Skeleton) -> float:
+    """Target leg length (hip->knee->ankle, both sides averaged) over the Bandai source's."""
+    src = np.mean([np.linalg.norm(motion.offsets[motion.index(n)])
+                   for n in ("LowerLeg_L", "Foot_L", "LowerLeg_R", "Foot_R")]) * 2 * CM
+    tgt = np.mean([skeleton.bone_lengths[JOINT_INDEX[n]]
+                   for n in ("left_knee", "left_ankle", "right_knee", "right_ankle")]) * 2
+    return float(tgt / src)
+
+
 @functools.lru_cache(maxsize=8)
 def _label_lines(path: str) -> tuple[str, ...]:
     return tuple(line.strip() for line in Path(path).read_text(encoding="utf-8").splitlines() if line.strip())
@@ -141,5 +153,8 @@ def load_bandai_clip(path: str | Path, skeleton: Skeleton | None = None) -> Clip
     sk = skeleton or neutral_skeleton()
     motion = read_bvh(path)
     kp = bandai_keypoints(motion, sk)
+    ratio = leg_length_ratio(motion, sk)
+    if abs(ratio - 1.0) > 1e-6:
+        kp = kp + (ratio - 1.0) * kp[:, :1]
     clip = fit_rotations(kp, sk, fps=motion.fps if abs(motion.fps - BANDAI_FPS) > 1e-3 else BANDAI_FPS)
     return clip.with_(meta=bandai_labels(path))
