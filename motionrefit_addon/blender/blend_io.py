@@ -1,0 +1,157 @@
+""".blend files for the command line (``motionrefit_addon.cli``): open, pick the armature and
+action, add an edited action, build a file around the neutral rig, save atomically.
+
+Runs wherever ``bpy`` runs: the PyPI ``bpy`` module (``python -m motionrefit_addon``) or Blender
+itself (``blender -b --command motionrefit``). Only :mod:`motionrefit_addon.cli` uses it.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import bpy
+
+from ..core.clip import Clip
+from .action_io import read_action, write_action
+from .neutral_rig import create_neutral_rig
+from .rig import is_smplx_armature
+
+
+class BlendInputError(ValueError):
+    """The .blend file has no (unique) SMPL-X armature or action matching the request."""
+
+
+EDIT_PROPERTY = "motionrefit"   # the same custom-property group the edit operator writes
+MAX_ID_NAME_BYTES = 63
+
+
+def edited_action_name(source_name: str, instruction: str) -> str:
+    """``"<source> | <instruction>"``, cut to Blender's 63-byte ID name limit (as the UI names it)."""
+    try:
+        from .operators import edit_action_name
+        return edit_action_name(source_name, instruction)
+    except ImportError:  # pragma: no cover - the operators ship with the add-on
+        name = f"{source_name} | {' '.join(instruction.split())}"
+        return name.encode("utf-8")[:MAX_ID_NAME_BYTES].decode("utf-8", errors="ignore")
+
+
+def open_blend(path: str | os.PathLike) -> None:
+    """Load ``path`` as the current file (``FileNotFoundError`` if it is not there)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such .blend file")
+    bpy.ops.wm.open_mainfile(filepath=str(path.resolve()), load_ui=False)
+
+
+def new_empty_file(fps: float | None = None) -> None:
+    """Start an empty file; set the scene frame rate to ``fps`` (integer rate + fps_base)."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    if fps is not None:
+        scene = bpy.context.scene
+        rate = max(1, int(round(fps)))
+        scene.render.fps = rate
+        scene.render.fps_base = rate / float(fps)
+
+
+def smplx_armatures() -> list:
+    return sorted((o for o in bpy.data.objects if o.type == "ARMATURE" and is_smplx_armature(o)),
+                  key=lambda o: o.name)
+
+
+def pick_armature(object_name: str | None = None):
+    """The armature named ``object_name``, else the file's only SMPL-X armature."""
+    if object_name:
+        obj = bpy.data.objects.get(object_name)
+        if obj is None:
+            names = ", ".join(o.name for o in bpy.data.objects if o.type == "ARMATURE") or "none"
+            raise BlendInputError(f"no object named {object_name!r} in the file (armatures: {names})")
+        if obj.type != "ARMATURE":
+            obj = obj.parent if obj.parent is not None and obj.parent.type == "ARMATURE" else obj
+        if obj.type != "ARMATURE" or not is_smplx_armature(obj):
+            raise BlendInputError(f"{object_name!r} is not an SMPL-X armature (it needs the 55 SMPL-X bone names)")
+        return obj
+    found = smplx_armatures()
+    if not found:
+        raise BlendInputError("the file has no SMPL-X armature (an armature with the SMPL-X bone names: "
+                              "pelvis, left_hip, ..., right_wrist); create one with the SMPL-X add-on or "
+                              "`python -m motionrefit_addon import-bvh`")
+    if len(found) > 1:
+        raise BlendInputError("the file has several SMPL-X armatures (" + ", ".join(o.name for o in found)
+                              + "): choose one with --object NAME")
+    return found[0]
+
+
+def pick_action(obj, action_name: str | None = None):
+    """The action named ``action_name``, else the one assigned to ``obj``."""
+    if action_name:
+        action = bpy.data.actions.get(action_name)
+        if action is None:
+            names = ", ".join(a.name for a in bpy.data.actions) or "none"
+            raise BlendInputError(f"no action named {action_name!r} in the file (actions: {names})")
+        return action
+    ad = obj.animation_data
+    action = ad.action if ad is not None else None
+    if action is None:
+        names = ", ".join(a.name for a in bpy.data.actions) or "none"
+        raise BlendInputError(f"armature {obj.name!r} has no action assigned: choose one with --action NAME "
+                              f"(actions in the file: {names})")
+    return action
+
+
+def read_blend_clip(object_name: str | None = None, action_name: str | None = None):
+    """``(obj, action, Clip)`` from the current file."""
+    obj = pick_armature(object_name)
+    action = pick_action(obj, action_name)
+    return obj, action, read_action(obj, action)
+
+
+def add_edited_action(obj, source_action, clip: Clip, instruction: str):
+    """Key ``clip`` as a new action on ``obj`` (assigned; the source is kept with a fake user) and
+    store the edit settings as the ``motionrefit`` custom property group, like the UI does."""
+    source_name = source_action.name if source_action is not None else obj.name
+    action = write_action(obj, clip, edited_action_name(source_name, instruction))
+    meta = {"instruction": instruction, "source_action": source_name, "object": obj.name,
+            "frames": list(clip.meta["frames"]) if clip.meta.get("frames") else "all",
+            "frame_start": int(clip.start_frame), "frame_count": int(clip.num_frames), "fps": float(clip.fps)}
+    for key in ("seed", "steps", "guidance", "coordinator_strength", "model_version"):
+        value = clip.meta.get(key)
+        if isinstance(value, (str, bool, int, float)):
+            meta[key] = value
+    action[EDIT_PROPERTY] = meta
+    action.use_fake_user = True
+    if source_action is not None:
+        source_action.use_fake_user = True
+    return action
+
+
+def build_rig_file(source: Clip, source_name: str, rig_name: str = "SMPLX-neutral"):
+    """A new empty file holding a neutral-style rig on ``source.skeleton`` with ``source`` keyed
+    as the action ``source_name``; returns ``(obj, action)``."""
+    new_empty_file(source.fps)
+    scene = bpy.context.scene
+    obj = create_neutral_rig(scene, name=rig_name, skeleton=source.skeleton)
+    action = write_action(obj, source, source_name)
+    action.use_fake_user = True
+    scene.frame_start = int(source.start_frame)
+    scene.frame_end = int(source.start_frame + source.num_frames - 1)
+    return obj, action
+
+
+def save_blend_atomic(path: str | os.PathLike) -> Path:
+    """Save the current file as a copy at ``path``: written to a temporary file in the same folder,
+    then moved into place (``os.replace``), so a failure leaves no partial file."""
+    path = Path(path).resolve()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.blend")
+    try:
+        result = bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, check_existing=False, compress=False)
+        if "FINISHED" not in result or not tmp.is_file():
+            raise OSError(f"Blender could not save {path}")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+        backup = tmp.with_name(tmp.name + "1")
+        if backup.exists():
+            backup.unlink()
+    return path

@@ -1,0 +1,568 @@
+"""The MotionReFit command line: one entry point, :func:`run`, behind three doors.
+
+* ``python -m motionrefit_addon SUBCOMMAND ...`` (with the PyPI ``bpy`` module for .blend files);
+* ``blender -b --command motionrefit SUBCOMMAND ...`` (the extension registers :func:`run` with
+  ``bpy.utils.register_cli_command``; see ``blender/cli_command.py``);
+* Python: ``from motionrefit_addon.cli import run; run(["edit", ...])``.
+
+Subcommands (``--help`` on each)::
+
+    edit INPUT --instruction TEXT -o OUTPUT [--frames A:B] [--seed N] [--steps N] [--guidance W]
+         [--coordinator L] [--object NAME] [--action NAME] [--in-place] [--no-clean-feet] [--weights DIR]
+    batch JOBS.json [--weights DIR]
+    export-usd INPUT.blend -o OUT.usda [--object NAME] [--action NAME]
+    import-bvh IN.bvh -o OUT.blend
+    demo --out DIR [--seconds S] [--instruction TEXT] [--steps N] [--weights DIR]
+    bench [--seconds 10] [--fps 30] [--steps N] [--weights DIR]
+
+Inputs: ``.blend`` (the named or only SMPL-X armature and its assigned or named action), ``.bvh``
+(a BVH on the SMPL-X tree, e.g. written by this tool, reads back directly; a Bandai-Namco-style
+BVH is retargeted onto the neutral skeleton) or ``.npz`` (AMASS-style SMPL-X). Outputs by
+extension: ``.blend`` (the edited action added next to the source; an input .blend is never
+overwritten unless ``--in-place``), ``.usd/.usda/.usdc``, ``.bvh``, ``.npz``. Every output is
+written to a temporary file and moved into place. Exit codes: 0 success, 1 the edit or a file
+failed (message on stderr), 2 bad arguments.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+INPUT_SUFFIXES = (".blend", ".bvh", ".npz")
+OUTPUT_SUFFIXES = (".blend", ".usd", ".usda", ".usdc", ".bvh", ".npz")
+JOB_KEYS = {"input", "instruction", "output", "frames", "seed", "steps", "guidance", "coordinator",
+            "object", "action", "in_place", "clean_feet"}
+
+
+class UsageError(Exception):
+    """A problem with the arguments (exit code 2)."""
+
+
+class CliError(Exception):
+    """A problem with a file or the edit (exit code 1)."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Argument parsing
+# ----------------------------------------------------------------------------------------------
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # argparse prints usage + message and exits 2
+        self.print_usage(sys.stderr)
+        raise UsageError(f"{self.prog}: error: {message}")
+
+
+def _prog() -> str:
+    bpy = sys.modules.get("bpy")
+    if bpy is not None and getattr(getattr(bpy, "app", None), "binary_path", ""):
+        return "blender --command motionrefit"
+    return "python -m motionrefit_addon"
+
+
+def parse_frames(text: str | Sequence[int] | None) -> tuple[int, int] | None:
+    """``"A:B"`` (or ``[A, B]``) -> ``(A, B)``, inclusive frame numbers; ``None`` passes through."""
+    if text is None:
+        return None
+    if isinstance(text, (list, tuple)):
+        if len(text) != 2:
+            raise UsageError(f"frames must be [first, last], got {text!r}")
+        a, b = text
+    else:
+        parts = str(text).replace("..", ":").split(":")
+        if len(parts) != 2:
+            raise UsageError(f"--frames must look like FIRST:LAST (e.g. 20:80), got {text!r}")
+        a, b = parts
+    try:
+        a, b = int(a), int(b)
+    except (TypeError, ValueError):
+        raise UsageError(f"--frames needs whole frame numbers FIRST:LAST, got {text!r}") from None
+    if a > b:
+        raise UsageError(f"--frames {a}:{b} is reversed: FIRST must not be after LAST")
+    return a, b
+
+
+def _add_sampler_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seed", type=int, default=0, help="random seed (the result is deterministic for a seed)")
+    p.add_argument("--steps", type=int, default=None, help="denoising steps (default: the weights' setting)")
+    p.add_argument("--guidance", type=float, default=None, help="classifier-free guidance weight")
+    p.add_argument("--coordinator", type=float, default=None, metavar="L",
+                   help="body-part coordinator strength (0 turns it off)")
+    p.add_argument("--weights", default=None, metavar="DIR", help="weights folder (default: the shipped weights)")
+
+
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    parser = _Parser(prog=prog or _prog(), description="Text-instructed editing of SMPL-X motions (MotionReFit).")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    p = sub.add_parser("edit", help="edit one motion by a text instruction",
+                       description="Edit INPUT (.blend/.bvh/.npz) by a text instruction; write OUTPUT by its extension.")
+    p.add_argument("input", help="input motion: .blend, .bvh or .npz")
+    p.add_argument("--instruction", "-i", required=True, help="what should change, e.g. 'raise the left arm higher'")
+    p.add_argument("-o", "--output", default=None, help="output: .blend, .usd/.usda/.usdc, .bvh or .npz")
+    p.add_argument("--frames", default=None, metavar="A:B", help="edit only frames A..B (inclusive, the clip's numbers)")
+    p.add_argument("--object", default=None, help="armature object in the .blend (default: the only SMPL-X armature)")
+    p.add_argument("--action", default=None, help="action to edit (default: the armature's assigned action)")
+    p.add_argument("--in-place", action="store_true", help="write the new action into the input .blend itself")
+    p.add_argument("--no-clean-feet", action="store_true", help="skip the foot-contact cleanup")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress output")
+    _add_sampler_options(p)
+
+    p = sub.add_parser("batch", help="run a JSON list of edit jobs",
+                       description="Run every job of JOBS.json (a list of objects with input, instruction, output "
+                                   "and optional frames, seed, steps, guidance, coordinator, object, action, in_place, "
+                                   "clean_feet; or {\"defaults\": {...}, \"jobs\": [...]}). Paths are relative to the "
+                                   "JSON file. A failing job is reported and the others still run.")
+    p.add_argument("jobs", help="the JSON job file")
+    p.add_argument("--weights", default=None, metavar="DIR", help="weights folder (default: the shipped weights)")
+    p.add_argument("--quiet", "-q", action="store_true", help="only the summary table")
+
+    p = sub.add_parser("export-usd", help="write an existing action of a .blend as UsdSkel",
+                       description="Export an armature's action from INPUT.blend to a .usd/.usda/.usdc file.")
+    p.add_argument("input", help="input .blend")
+    p.add_argument("-o", "--output", required=True, help="output .usd, .usda or .usdc")
+    p.add_argument("--object", default=None, help="armature object (default: the only SMPL-X armature)")
+    p.add_argument("--action", default=None, action="append",
+                   help="action to export (repeatable; default: the assigned action)")
+    p.add_argument("--up-axis", default="Z", choices=("Y", "Z"), help="stage up axis (default Z, as Blender)")
+
+    p = sub.add_parser("import-bvh", help="a .blend with the neutral rig animated by a BVH",
+                       description="Retarget IN.bvh onto the neutral SMPL-X rig and save OUT.blend.")
+    p.add_argument("input", help="input .bvh (SMPL-X tree or Bandai-Namco style)")
+    p.add_argument("-o", "--output", required=True, help="output .blend")
+
+    p = sub.add_parser("demo", help="build a demo clip, edit it headless, write .blend + .usda",
+                       description="Writes DIR/demo_source.blend, DIR/demo_edited.blend and DIR/demo_edited.usda "
+                                   "from a procedural walk the project makes itself.")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--seconds", type=float, default=4.0, help="length of the demo walk (default 4 s)")
+    p.add_argument("--instruction", default="raise the left arm higher", help="the demo instruction")
+    _add_sampler_options(p)
+
+    p = sub.add_parser("bench", help="speed benchmark: end to end on a 10 s, 30 fps clip",
+                       description="Times every stage of one edit of a procedural 10 s, 30 fps walk; the last "
+                                   "line printed is one JSON object (e2e_s, fit_s, peak_mb, ...).")
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--instruction", default="raise the left arm higher")
+    p.add_argument("--repeats", type=int, default=1, help="timed edits (the fastest is reported)")
+    _add_sampler_options(p)
+    return parser
+
+
+# ----------------------------------------------------------------------------------------------
+# Files
+# ----------------------------------------------------------------------------------------------
+def _suffix(path: str | Path) -> str:
+    return Path(path).suffix.lower()
+
+
+def _need_bpy(what: str):
+    try:
+        import bpy  # noqa: F401
+    except ImportError:
+        raise CliError(f"{what} needs Blender's Python module: run inside Blender (`blender -b --command "
+                       f"motionrefit ...`) or `pip install bpy` (see requirements/dev.txt)") from None
+    from .blender import blend_io
+    return blend_io
+
+
+def load_bvh_clip(path: str | Path):
+    """A Clip from a BVH: SMPL-X-tree BVHs directly, other skeletons via the Bandai retarget."""
+    from .io.bvh import BvhError, bvh_to_clip, read_bvh
+
+    motion = read_bvh(path)
+    if "pelvis" in motion.names:
+        clip = bvh_to_clip(motion)
+    else:
+        from .io.bandai import load_bandai_clip
+        try:
+            clip = load_bandai_clip(path)
+        except (KeyError, ValueError, BvhError) as exc:
+            raise CliError(f"{path}: the BVH skeleton is neither the SMPL-X tree nor the Bandai-Namco one "
+                           f"({exc}); export it on an SMPL-X skeleton first") from exc
+    return clip.with_(meta={**clip.meta, "name": Path(path).stem})
+
+
+@dataclass
+class Loaded:
+    clip: Any
+    kind: str                     # "blend" | "bvh" | "npz"
+    name: str                     # the source action's (or file's) name
+    obj_name: str | None = None
+    action_name: str | None = None
+
+
+def load_input(path: str | Path, object_name: str | None = None, action_name: str | None = None) -> Loaded:
+    path = Path(path)
+    kind = _suffix(path)
+    if kind not in INPUT_SUFFIXES:
+        raise UsageError(f"input {path.name!r}: unsupported type; use one of {', '.join(INPUT_SUFFIXES)}")
+    if not path.is_file():
+        raise CliError(f"{path}: no such file")
+    if kind != ".blend" and (object_name or action_name):
+        raise UsageError("--object/--action only apply to .blend inputs")
+    if kind == ".bvh":
+        return Loaded(load_bvh_clip(path), "bvh", path.stem)
+    if kind == ".npz":
+        from .io.npz import read_npz
+        return Loaded(read_npz(path), "npz", path.stem)
+    blend_io = _need_bpy("reading .blend files")
+    blend_io.open_blend(path)
+    obj, action, clip = blend_io.read_blend_clip(object_name, action_name)
+    return Loaded(clip.with_(meta={**clip.meta, "name": action.name}), "blend", action.name, obj.name, action.name)
+
+
+def _atomic_path(path: Path) -> Path:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def write_output(loaded: Loaded, edited, output: str | Path, instruction: str) -> Path:
+    """Write ``edited`` to ``output`` by its extension (atomically)."""
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    kind = _suffix(output)
+    name = f"{loaded.name} | {' '.join(instruction.split())}"
+    if kind in (".usd", ".usda", ".usdc"):
+        from .core.usd import write_usd_skel
+        return write_usd_skel(edited.with_(meta={**edited.meta, "name": name}), output)
+    if kind == ".npz":
+        from .io.npz import write_npz
+        return write_npz(edited, output)
+    if kind == ".bvh":
+        from .io.bvh import write_bvh
+        tmp = _atomic_path(output)
+        try:
+            write_bvh(edited, tmp)
+            os.replace(tmp, output)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+        return output
+    if kind == ".blend":
+        import bpy  # noqa: F401  (needed below)
+        blend_io = _need_bpy("writing .blend files")
+        if loaded.kind == "blend":
+            obj = bpy.data.objects[loaded.obj_name]
+            source = bpy.data.actions.get(loaded.action_name)
+        else:
+            obj, source = blend_io.build_rig_file(loaded.clip, loaded.name)
+        blend_io.add_edited_action(obj, source, edited, instruction)
+        return blend_io.save_blend_atomic(output)
+    raise UsageError(f"output {output.name!r}: unsupported type; use one of {', '.join(OUTPUT_SUFFIXES)}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Edit jobs (shared by `edit` and `batch`)
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class Job:
+    input: Path
+    instruction: str
+    output: Path
+    frames: tuple[int, int] | None = None
+    seed: int = 0
+    steps: int | None = None
+    guidance: float | None = None
+    coordinator: float | None = None
+    object: str | None = None
+    action: str | None = None
+    in_place: bool = False
+    clean_feet: bool = True
+
+
+@dataclass
+class JobResult:
+    job: Job | None
+    ok: bool
+    seconds: float
+    message: str
+    stats: dict = field(default_factory=dict)
+
+
+def make_job(input: str | Path, instruction: str, output: str | Path | None, *, frames=None, seed=0, steps=None,
+             guidance=None, coordinator=None, object=None, action=None, in_place=False, clean_feet=True,
+             base: Path | None = None) -> Job:
+    """Validate one job's arguments (raises :class:`UsageError`)."""
+    def resolve(p):
+        p = Path(os.path.expanduser(str(p)))
+        return p if p.is_absolute() or base is None else base / p
+
+    if not isinstance(instruction, str) or not instruction.strip():
+        raise UsageError("the instruction is empty: give --instruction 'what should change'")
+    src = resolve(input)
+    if _suffix(src) not in INPUT_SUFFIXES:
+        raise UsageError(f"input {src.name!r}: unsupported type; use one of {', '.join(INPUT_SUFFIXES)}")
+    if in_place:
+        if _suffix(src) != ".blend":
+            raise UsageError("--in-place only works for .blend inputs")
+        dst = src if output is None else resolve(output)
+        if dst.resolve() != src.resolve():
+            raise UsageError("--in-place writes into the input .blend: leave out -o (or give the input path)")
+    else:
+        if output is None:
+            raise UsageError("give an output file with -o OUTPUT (or --in-place for a .blend input)")
+        dst = resolve(output)
+        if dst.resolve() == src.resolve():
+            raise UsageError(f"the output {dst} is the input: add --in-place to overwrite it, or choose another -o")
+    if _suffix(dst) not in OUTPUT_SUFFIXES:
+        raise UsageError(f"output {dst.name!r}: unsupported type; use one of {', '.join(OUTPUT_SUFFIXES)}")
+    if steps is not None and int(steps) < 1:
+        raise UsageError(f"--steps must be at least 1, got {steps}")
+    return Job(src, instruction, dst, parse_frames(frames), int(seed), None if steps is None else int(steps),
+               None if guidance is None else float(guidance), None if coordinator is None else float(coordinator),
+               object, action, bool(in_place), bool(clean_feet))
+
+
+def _progress_printer(label: str, quiet: bool):
+    if quiet:
+        return None
+    state = {"last": -1}
+
+    def show(fraction: float, stage: str) -> None:
+        pct = int(fraction * 100) // 10 * 10
+        if pct != state["last"]:
+            state["last"] = pct
+            print(f"  {label}: {pct:3d}% {stage}", file=sys.stderr, flush=True)
+    return show
+
+
+def run_job(job: Job, weights=None, quiet: bool = False) -> JobResult:
+    """Run one edit job; never raises for expected failures (returns ``ok=False`` with the message)."""
+    from .core import engine
+
+    t0 = time.perf_counter()
+    try:
+        loaded = load_input(job.input, job.object, job.action)
+        editor = engine.get_editor(weights)
+        edited = editor.edit(loaded.clip, job.instruction, job.frames, seed=job.seed, steps=job.steps,
+                             guidance=job.guidance, coordinator_strength=job.coordinator,
+                             progress=_progress_printer(job.input.name, quiet), clean_feet=job.clean_feet)
+        out = write_output(loaded, edited, job.output, job.instruction)
+        stats = editor.stats.as_dict()
+        return JobResult(job, True, time.perf_counter() - t0,
+                         f"wrote {out} ({edited.num_frames} frames at {edited.fps:g} fps)", stats)
+    except (engine.EditError, engine.Cancelled, CliError, UsageError, FileNotFoundError, ValueError, OSError) as exc:
+        return JobResult(job, False, time.perf_counter() - t0, _one_line(exc))
+    except Exception as exc:  # an unexpected bug: report it with the traceback, keep the batch going
+        traceback.print_exc(file=sys.stderr)
+        return JobResult(job, False, time.perf_counter() - t0, f"unexpected {type(exc).__name__}: {_one_line(exc)}")
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+# ----------------------------------------------------------------------------------------------
+# Subcommands
+# ----------------------------------------------------------------------------------------------
+def cmd_edit(args) -> int:
+    job = make_job(args.input, args.instruction, args.output, frames=args.frames, seed=args.seed,
+                   steps=args.steps, guidance=args.guidance, coordinator=args.coordinator, object=args.object,
+                   action=args.action, in_place=args.in_place, clean_feet=not args.no_clean_feet)
+    result = run_job(job, args.weights, args.quiet)
+    if not result.ok:
+        print(f"error: {result.message}", file=sys.stderr)
+        return 1
+    print(f"{result.message} in {result.seconds:.2f} s")
+    return 0
+
+
+def load_jobs(path: Path) -> tuple[list, dict]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CliError(f"{path}: no such job file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CliError(f"{path}: not a readable JSON job file ({exc})") from None
+    defaults: dict = {}
+    if isinstance(data, dict):
+        defaults = data.get("defaults") or {}
+        data = data.get("jobs")
+    if not isinstance(data, list) or not isinstance(defaults, dict):
+        raise CliError(f"{path}: expected a JSON list of jobs or {{\"defaults\": {{...}}, \"jobs\": [...]}}")
+    return data, defaults
+
+
+def cmd_batch(args) -> int:
+    path = Path(args.jobs)
+    entries, defaults = load_jobs(path)
+    base = path.resolve().parent
+    results: list[JobResult] = []
+    for i, entry in enumerate(entries, 1):
+        label = f"job {i}/{len(entries)}"
+        try:
+            if not isinstance(entry, dict):
+                raise UsageError(f"{label} is not a JSON object")
+            spec = {**defaults, **entry}
+            unknown = set(spec) - JOB_KEYS
+            if unknown:
+                raise UsageError(f"{label}: unknown key(s) {', '.join(sorted(unknown))} (known: {', '.join(sorted(JOB_KEYS))})")
+            for key in ("input", "instruction"):
+                if key not in spec:
+                    raise UsageError(f"{label}: missing {key!r}")
+            job = make_job(spec["input"], spec["instruction"], spec.get("output"), frames=spec.get("frames"),
+                           seed=spec.get("seed", 0), steps=spec.get("steps"), guidance=spec.get("guidance"),
+                           coordinator=spec.get("coordinator"), object=spec.get("object"),
+                           action=spec.get("action"), in_place=spec.get("in_place", False),
+                           clean_feet=spec.get("clean_feet", True), base=base)
+        except (UsageError, TypeError, ValueError) as exc:
+            results.append(JobResult(None, False, 0.0, _one_line(exc)))
+            if not args.quiet:
+                print(f"{label}: FAILED {_one_line(exc)}", file=sys.stderr)
+            continue
+        if not args.quiet:
+            print(f"{label}: {job.input.name} <- {job.instruction!r}", file=sys.stderr)
+        result = run_job(job, args.weights, args.quiet)
+        results.append(result)
+        if not args.quiet:
+            print(f"{label}: {'ok' if result.ok else 'FAILED'} {result.message}", file=sys.stderr)
+    print(summary_table(entries, results))
+    failed = sum(not r.ok for r in results)
+    print(f"{len(results) - failed} of {len(results)} job(s) succeeded")
+    return 1 if failed else 0
+
+
+def summary_table(entries: list, results: list[JobResult]) -> str:
+    rows = [("#", "input", "instruction", "status", "seconds", "result")]
+    for i, (entry, r) in enumerate(zip(entries, results), 1):
+        src = r.job.input.name if r.job else str(entry.get("input", "?") if isinstance(entry, dict) else "?")
+        text = r.job.instruction if r.job else str(entry.get("instruction", "") if isinstance(entry, dict) else "")
+        text = text if len(text) <= 32 else text[:31] + "\u2026"
+        rows.append((str(i), src, text, "ok" if r.ok else "FAILED", f"{r.seconds:.2f}", r.message))
+    widths = [max(len(row[c]) for row in rows) for c in range(5)]
+    lines = []
+    for k, row in enumerate(rows):
+        lines.append("  ".join(cell.ljust(widths[c]) for c, cell in enumerate(row[:5])) + "  " + row[5])
+        if k == 0:
+            lines.append("  ".join("-" * w for w in widths) + "  " + "-" * 6)
+    return "\n".join(lines)
+
+
+def cmd_export_usd(args) -> int:
+    if _suffix(args.input) != ".blend":
+        raise UsageError("export-usd reads a .blend file")
+    if _suffix(args.output) not in (".usd", ".usda", ".usdc"):
+        raise UsageError("export-usd writes .usd, .usda or .usdc")
+    blend_io = _need_bpy("export-usd")
+    from .blender.action_io import read_action
+    from .core.usd import write_usd_skel
+    try:
+        blend_io.open_blend(args.input)
+        obj = blend_io.pick_armature(args.object)
+        actions = [blend_io.pick_action(obj, name) for name in (args.action or [None])]
+        clips = [read_action(obj, a).with_(meta={"name": a.name}) for a in actions]
+        out = write_usd_skel(clips, args.output, up_axis=args.up_axis)
+    except (blend_io.BlendInputError, FileNotFoundError, ValueError) as exc:
+        raise CliError(_one_line(exc)) from exc
+    print(f"wrote {out} ({len(clips)} action(s): {', '.join(a.name for a in actions)})")
+    return 0
+
+
+def cmd_import_bvh(args) -> int:
+    if _suffix(args.input) != ".bvh":
+        raise UsageError("import-bvh reads a .bvh file")
+    if _suffix(args.output) != ".blend":
+        raise UsageError("import-bvh writes a .blend file")
+    blend_io = _need_bpy("import-bvh")
+    if not Path(args.input).is_file():
+        raise CliError(f"{args.input}: no such file")
+    from .io.bvh import BvhError
+    try:
+        clip = load_bvh_clip(args.input)
+    except BvhError as exc:
+        raise CliError(_one_line(exc)) from exc
+    clip = clip.with_(start_frame=1)
+    blend_io.build_rig_file(clip, Path(args.input).stem)
+    out = blend_io.save_blend_atomic(args.output)
+    print(f"wrote {out} ({clip.num_frames} frames at {clip.fps:g} fps on the neutral rig)")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .core import engine
+    from .core.usd import write_usd_skel
+    from .demo import walk_clip
+
+    blend_io = _need_bpy("demo (it writes .blend files)")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    timings = {}
+    t = time.perf_counter()
+    source = walk_clip(args.seconds, 30.0)
+    obj, action = blend_io.build_rig_file(source, "demo_walk")
+    blend_io.save_blend_atomic(out / "demo_source.blend")
+    timings["build source"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    editor = engine.get_editor(args.weights)
+    timings["load networks"] = time.perf_counter() - t
+    t = time.perf_counter()
+    edited = editor.edit(source, args.instruction, seed=args.seed, steps=args.steps, guidance=args.guidance,
+                         coordinator_strength=args.coordinator,
+                         progress=_progress_printer("demo", False))
+    timings["edit"] = time.perf_counter() - t
+    t = time.perf_counter()
+    blend_io.add_edited_action(obj, action, edited, args.instruction)
+    blend_io.save_blend_atomic(out / "demo_edited.blend")
+    write_usd_skel(edited.with_(meta={**edited.meta, "name": "demo_edited"}), out / "demo_edited.usda")
+    timings["write outputs"] = time.perf_counter() - t
+    print(f"demo: {source.num_frames} frames at {source.fps:g} fps, instruction {args.instruction!r}, "
+          f"model {editor.model_version!r}")
+    for stage, seconds in {**timings, **{f"  {k}": v for k, v in editor.stats.stages.items()}}.items():
+        print(f"  {stage:<18} {seconds:8.3f} s")
+    for name in ("demo_source.blend", "demo_edited.blend", "demo_edited.usda"):
+        print(f"wrote {out / name}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import format_report, run_bench
+    report = run_bench(seconds=args.seconds, fps=args.fps, instruction=args.instruction, seed=args.seed,
+                       steps=args.steps, guidance=args.guidance, coordinator_strength=args.coordinator,
+                       weights=args.weights, repeats=args.repeats)
+    print(format_report(report))
+    print(json.dumps(report["summary"], sort_keys=True))
+    return 0
+
+
+COMMANDS = {"edit": cmd_edit, "batch": cmd_batch, "export-usd": cmd_export_usd, "import-bvh": cmd_import_bvh,
+            "demo": cmd_demo, "bench": cmd_bench}
+
+
+def run(argv: Sequence[str] | None = None) -> int:
+    """Run the command line ``argv`` (default ``sys.argv[1:]``, or what follows ``--``); returns the
+    exit code (0 ok, 1 failure, 2 bad arguments). Never raises ``SystemExit``."""
+    if argv is None:
+        argv = sys.argv[1:]
+        if "--" in argv:
+            argv = argv[argv.index("--") + 1:]
+    argv = [str(a) for a in argv]
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except UsageError as exc:
+        print(str(exc), file=sys.stderr)
+        return 2
+    except SystemExit as exc:  # --help
+        return exc.code if isinstance(exc.code, int) else 0
+    if not args.command:
+        parser.print_help()
+        return 2
+    from .core.engine import Cancelled, EditError
+    try:
+        return int(COMMANDS[args.command](args) or 0)
+    except UsageError as exc:
+        print(f"{parser.prog} {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except (CliError, EditError, Cancelled) as exc:
+        print(f"error: {_one_line(exc)}", file=sys.stderr)
+        return 1
