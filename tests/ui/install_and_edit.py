@@ -1,0 +1,73 @@
+"""Install the built extension zip into a fresh Blender user folder and run one edit through it.
+
+``python tests/ui/install_and_edit.py EXTENSION.zip WEIGHTS_DIR`` (run by ``test_extension.py`` in a
+subprocess, so the installed copy never meets the repository's ``motionrefit_addon`` in one Blender).
+Prints one JSON line with what it found; exits non-zero on failure.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+
+
+def main(zip_path: str, weights_dir: str) -> int:
+    os.environ["BLENDER_USER_RESOURCES"] = tempfile.mkdtemp(prefix="motionrefit-install-")
+    import bpy
+    import numpy as np
+
+    result = {"blender": bpy.app.version_string}
+    bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+    module_name = "bl_ext.user_default.motionrefit"
+    addon = sys.modules.get(module_name)
+    result["module"] = getattr(addon, "__name__", None)
+    result["enabled"] = module_name in bpy.context.preferences.addons
+    result["registered"] = hasattr(bpy.types.Scene, "motionrefit")
+    # Blender proper puts the extensions' wheel folder before its own site-packages; the bpy module
+    # appends it after the venv's. Put it first, as in Blender, so the edit runs on the bundled wheels.
+    wheel_dir = os.path.join(bpy.utils.user_resource("EXTENSIONS"), ".local", "lib",
+                             f"python{sys.version_info[0]}.{sys.version_info[1]}", "site-packages")
+    result["bundled_wheels"] = sorted(n for n in os.listdir(wheel_dir) if n.endswith(".dist-info"))
+    assert "onnxruntime" not in sys.modules, "onnxruntime was imported before the wheels were installed"
+    sys.path.remove(wheel_dir)
+    sys.path.insert(0, wheel_dir)
+    result["wheel_dir"] = wheel_dir
+    import onnxruntime
+    import tokenizers
+    result["onnxruntime_from"] = onnxruntime.__file__
+    result["tokenizers_from"] = tokenizers.__file__
+    result["extensions_dir"] = bpy.utils.user_resource("EXTENSIONS")
+
+    neutral_rig = sys.modules[module_name + ".blender.neutral_rig"] if (
+        module_name + ".blender.neutral_rig") in sys.modules else __import__(
+        module_name + ".blender.neutral_rig", fromlist=["create_neutral_rig"])
+    action_io = __import__(module_name + ".blender.action_io", fromlist=["write_action"])
+    clip_mod = __import__(module_name + ".core.clip", fromlist=["Clip"])
+    quat = __import__(module_name + ".core.quaternion", fromlist=["from_axis_angle"])
+    skeleton = __import__(module_name + ".core.skeleton", fromlist=["neutral_skeleton"])
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    scene.render.fps = 30
+    obj = neutral_rig.create_neutral_rig(scene)
+    rng = np.random.default_rng(0)
+    sk = skeleton.neutral_skeleton()
+    frames = 50
+    rot = quat.from_axis_angle(rng.normal(size=(frames, 55, 3)) * 0.1)
+    root = sk.offsets[0] + np.cumsum(rng.normal(size=(frames, 3)) * 0.01, axis=0)
+    action_io.write_action(obj, clip_mod.Clip(30.0, sk, rot, root, start_frame=1), "Walk")
+    bpy.context.view_layer.objects.active = obj
+    scene.motionrefit.instruction = "wave with the right hand"
+    status = bpy.ops.motionrefit.edit(weights_folder=weights_dir)
+    result["edit"] = sorted(status)
+    result["assigned"] = obj.animation_data.action.name
+    result["instruction"] = obj.animation_data.action["motionrefit"]["instruction"]
+    result["operator_module"] = bpy.types.MOTIONREFIT_OT_edit.__module__
+    result["cli_command_registered"] = bool(sys.modules[module_name + ".blender.cli_command"]._handles)
+    print("RESULT " + json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1], sys.argv[2]))

@@ -1,0 +1,346 @@
+"""The add-on inside Blender: registration, panel drawing, the edit operator end to end, failure
+safety, going back to the source action, USD parity and the CLI command (both Blender versions)."""
+from __future__ import annotations
+
+import types
+from unittest import mock
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.blender
+bpy = pytest.importorskip("bpy")
+
+from motionrefit_addon.blender import compat  # noqa: E402
+from motionrefit_addon.blender.action_io import read_action  # noqa: E402
+from motionrefit_addon.blender.operators import EDIT_PROPERTY, edit_action_name, edit_metadata  # noqa: E402
+
+
+def fcurve_snapshot(action, obj) -> dict:
+    """``{(data_path, index): keyframe co (K, 2) float32}`` of every F-curve of ``action``."""
+    out = {}
+    for fc in compat.action_fcurves(action, obj):
+        co = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
+        fc.keyframe_points.foreach_get("co", co)
+        out[(fc.data_path, fc.array_index)] = co.reshape(-1, 2)
+    return out
+
+
+def scene_state(obj) -> dict:
+    """What a failed edit must leave exactly as it was."""
+    ad = obj.animation_data
+    return {"actions": sorted(a.name for a in bpy.data.actions),
+            "fake_users": {a.name: a.use_fake_user for a in bpy.data.actions},
+            "assigned": ad.action.name if ad and ad.action else None,
+            "users": {a.name: a.users for a in bpy.data.actions}}
+
+
+def run_edit(weights, **settings):
+    scene = bpy.context.scene
+    for key, value in settings.items():
+        setattr(scene.motionrefit, key, value)
+    return bpy.ops.motionrefit.edit(weights_folder=str(weights))
+
+
+# -- registration ----------------------------------------------------------------------------
+
+def test_register_unregister_cleanly(registered_addon):
+    from motionrefit_addon.blender import cli_command
+    assert hasattr(bpy.types, "MOTIONREFIT_OT_edit") and hasattr(bpy.types, "MOTIONREFIT_PT_edit")
+    assert hasattr(bpy.types.Scene, "motionrefit") and hasattr(bpy.types.WindowManager, "motionrefit_runtime")
+    assert len(cli_command._handles) == 1
+    registered_addon.unregister()
+    try:
+        for name in ("MOTIONREFIT_OT_edit", "MOTIONREFIT_OT_export_usd", "MOTIONREFIT_OT_cancel_edit",
+                     "MOTIONREFIT_OT_restore_source", "MOTIONREFIT_PT_edit", "MOTIONREFIT_PG_settings"):
+            assert not hasattr(bpy.types, name), name
+        assert not hasattr(bpy.types.Scene, "motionrefit")
+        assert not hasattr(bpy.types.WindowManager, "motionrefit_runtime")
+        assert cli_command._handles == []
+    finally:
+        registered_addon.register()
+    assert hasattr(bpy.types.Scene, "motionrefit") and len(cli_command._handles) == 1
+
+
+# -- panel -----------------------------------------------------------------------------------
+
+def draw_panel():
+    from motionrefit_addon.blender.ui import MOTIONREFIT_PT_edit
+    layout = mock.MagicMock()
+    MOTIONREFIT_PT_edit.draw(types.SimpleNamespace(layout=layout), bpy.context)
+    return layout
+
+
+def called(layout, method: str) -> list:
+    """``(args, kwargs)`` of every call to ``method`` anywhere under the mock layout."""
+    return [(c.args, c.kwargs) for c in layout.mock_calls if c[0].split(".")[-1] == method]
+
+
+def test_panel_draws_every_state(rig_with_action, tiny_weights):
+    obj, _ = rig_with_action
+    layout = draw_panel()
+    ops = [a[0] for a, _ in called(layout, "operator")]
+    assert "motionrefit.edit" in ops and "motionrefit.export_usd" in ops
+    assert "motionrefit.cancel_edit" not in ops and not called(layout, "progress")
+    props = {a[1] for a, _ in called(layout, "prop")}
+    assert {"instruction", "frame_mode", "seed", "quality", "guidance", "coordinator_strength"} <= props
+    assert "frame_start" not in props
+
+    bpy.context.scene.motionrefit.frame_mode = "RANGE"
+    rt = bpy.context.window_manager.motionrefit_runtime
+    rt.running, rt.progress, rt.status = True, 0.4, "Denoising 40 %"
+    rt.last_message, rt.last_message_is_error = "frame range 500..600 lies outside the clip", True
+    layout = draw_panel()
+    assert called(layout, "progress") == [((), {"factor": pytest.approx(0.4), "type": "BAR",
+                                                "text": "Denoising 40 %"})]
+    ops = [a[0] for a, _ in called(layout, "operator")]
+    assert "motionrefit.cancel_edit" in ops and "motionrefit.edit" not in ops
+    assert {"frame_start", "frame_end"} <= {a[1] for a, _ in called(layout, "prop")}
+    assert any(kw.get("icon") == "ERROR" and "500..600" in kw.get("text", "") for _, kw in called(layout, "label"))
+
+    rt.running, rt.last_message = False, ""
+    run_edit(tiny_weights, instruction="raise the left arm", frame_mode="ACTION")
+    layout = draw_panel()
+    assert "motionrefit.restore_source" in [a[0] for a, _ in called(layout, "operator")]
+
+    bpy.context.view_layer.objects.active = None
+    layout = draw_panel()
+    assert any("Select an SMPL-X armature" in kw.get("text", "") for _, kw in called(layout, "label"))
+
+
+# -- the edit operator -----------------------------------------------------------------------
+
+def test_edit_creates_new_action_and_keeps_source(rig_with_action, tiny_weights):
+    obj, source = rig_with_action
+    before = fcurve_snapshot(source, obj)
+    assert run_edit(tiny_weights, instruction="  raise the   left arm ", seed=5, quality="DRAFT") == {"FINISHED"}
+    new = obj.animation_data.action
+    assert new.name == "Walk | raise the left arm" and new != source
+    meta = edit_metadata(new)
+    assert meta["instruction"] == "raise the left arm" and meta["seed"] == 5 and meta["steps"] == 10
+    assert meta["source_action"] == "Walk" and meta["previous_action"] == "Walk" and meta["frames"] == "all"
+    assert meta["model_version"] == "tiny-random-test" and meta["quality"] == "DRAFT"
+    assert {"guidance", "coordinator_strength", "fps", "frame_start", "frame_count"} <= set(meta)
+    assert source.use_fake_user and new.use_fake_user
+    after = fcurve_snapshot(source, obj)
+    assert before.keys() == after.keys()
+    assert all(np.array_equal(before[k], after[k]) for k in before)   # bit-identical source
+    edited = read_action(obj, new)
+    original = read_action(obj, source)
+    assert edited.num_frames == original.num_frames and edited.start_frame == original.start_frame
+    assert not np.allclose(edited.rotations, original.rotations, atol=1e-4)   # it did edit
+    rt = bpy.context.window_manager.motionrefit_runtime
+    assert not rt.running and not rt.last_message_is_error and "Walk | raise the left arm" in rt.last_message
+
+
+def test_range_edit_and_custom_sampler(rig_with_action, tiny_weights):
+    obj, source = rig_with_action
+    status = run_edit(tiny_weights, instruction="wave", frame_mode="RANGE", frame_start=20, frame_end=45,
+                      use_custom_sampler=True, guidance=1.5, coordinator_strength=0.0, seed=2)
+    assert status == {"FINISHED"}
+    meta = edit_metadata(obj.animation_data.action)
+    assert meta["frames"] == [20, 45] and meta["guidance"] == 1.5 and meta["coordinator_strength"] == 0.0
+    original = read_action(obj, source)
+    edited = read_action(obj, obj.animation_data.action)
+    outside = np.r_[0:19, 45:original.num_frames]           # frames 1..19 and 46..60
+    same_rotation = np.abs(np.sum(edited.rotations[outside] * original.rotations[outside], axis=-1))
+    assert same_rotation.min() > 1 - 1e-9          # equal up to the quaternion sign
+    np.testing.assert_allclose(edited.root_positions[outside], original.root_positions[outside], atol=1e-6)
+
+
+def test_same_seed_same_result(rig_with_action, tiny_weights):
+    obj, _ = rig_with_action
+    run_edit(tiny_weights, instruction="kick", seed=9)
+    first = obj.animation_data.action
+    bpy.ops.motionrefit.restore_source()
+    run_edit(tiny_weights, instruction="kick", seed=9)
+    second = obj.animation_data.action
+    assert second.name.startswith("Walk | kick") and second != first
+    np.testing.assert_array_equal(read_action(obj, first).rotations, read_action(obj, second).rotations)
+
+
+@pytest.mark.parametrize("case", ["empty instruction", "frames outside", "too short", "bad weights",
+                                  "no action", "not smplx"])
+def test_failing_edit_leaves_scene_unchanged(rig_with_action, tiny_weights, tmp_path, case):
+    obj, source = rig_with_action
+    weights = tiny_weights
+    settings = {"instruction": "raise the left arm"}
+    expected = None
+    if case == "empty instruction":
+        settings["instruction"], expected = "   ", "Type an instruction"
+    elif case == "frames outside":
+        settings.update(frame_mode="RANGE", frame_start=500, frame_end=600)
+        expected = "outside the clip"
+    elif case == "too short":
+        from motionrefit_addon.blender.action_io import write_action
+        from tests.ui.conftest import random_clip
+        source = write_action(obj, random_clip(frames=30), "Short")   # 1 s < the model's 1.5 s
+        expected = "too short"
+    elif case == "bad weights":
+        weights, expected = tmp_path / "no-weights-here", "manifest"
+    elif case == "no action":
+        obj.animation_data.action = None
+        expected = "has no action"
+    elif case == "not smplx":
+        arm = bpy.data.armatures.new("Chain")
+        other = bpy.data.objects.new("Chain", arm)
+        bpy.context.scene.collection.objects.link(other)
+        bpy.context.view_layer.objects.active = other
+        expected = "SMPL-X"
+    state = scene_state(obj)
+    curves = fcurve_snapshot(source, obj)
+    with pytest.raises(RuntimeError, match=expected):
+        run_edit(weights, **settings)
+    assert scene_state(obj) == state
+    after = fcurve_snapshot(source, obj)
+    assert all(np.array_equal(curves[k], after[k]) for k in curves)
+    rt = bpy.context.window_manager.motionrefit_runtime
+    assert rt.last_message_is_error and not rt.running
+
+
+def test_failure_while_storing_rolls_back(rig_with_action, tiny_weights):
+    """An error after the new action exists (here: a frame number too large for an ID property)
+    removes it again and restores the assignment and fake-user flags."""
+    from motionrefit_addon.blender.operators import apply_result, prepare_job
+    obj, source = rig_with_action
+    source.use_fake_user = False
+    bpy.context.scene.motionrefit.instruction = "raise the left arm"
+    job = prepare_job(bpy.context, str(tiny_weights))
+    job.run()
+    assert job.error is None
+    state = scene_state(obj)
+    job.frames = (1, 2 ** 40)
+    with pytest.raises((OverflowError, TypeError, ValueError)):
+        apply_result(job, job.result)
+    assert scene_state(obj) == state and not source.use_fake_user
+    job.frames = None
+    assert apply_result(job, job.result).name == "Walk | raise the left arm"
+
+
+def test_undo_and_back_to_source(rig_with_action, tiny_weights):
+    obj, source = rig_with_action
+    assert MOTIONREFIT_OT_flags() == {"REGISTER", "UNDO"}
+    run_edit(tiny_weights, instruction="raise the left arm")
+    edited = obj.animation_data.action
+    # Headless Blender keeps no undo stack (ed.undo cannot run), so the explicit restore is tested.
+    assert not bpy.ops.ed.undo.poll()
+    assert bpy.ops.motionrefit.restore_source() == {"FINISHED"}
+    assert obj.animation_data.action == source
+    assert edited.name in bpy.data.actions and edited.use_fake_user     # the edit is kept
+    with pytest.raises(RuntimeError, match="not a MotionReFit edit"):
+        bpy.ops.motionrefit.restore_source()
+    # Chained edits go back one step at a time.
+    run_edit(tiny_weights, instruction="raise the left arm")
+    first = obj.animation_data.action
+    run_edit(tiny_weights, instruction="wave")
+    assert edit_metadata(obj.animation_data.action)["previous_action"] == first.name
+    bpy.ops.motionrefit.restore_source()
+    assert obj.animation_data.action == first
+
+
+def MOTIONREFIT_OT_flags():
+    return set(bpy.types.MOTIONREFIT_OT_edit.bl_options)
+
+
+def test_action_name_is_cut_to_blender_limit():
+    name = edit_action_name("A very long source action name", "walk " * 30)
+    assert len(name.encode("utf-8")) <= 63 and name.endswith("\u2026")
+    assert edit_action_name("Walk", "winke mit der rechten Hand") == "Walk | winke mit der rechten Hand"
+    long_unicode = edit_action_name("走る", "走る" * 40)
+    assert len(long_unicode.encode("utf-8")) <= 63
+
+
+def test_worker_thread_cancel(rig_with_action, tiny_weights):
+    """The threaded path (used by invoke): cancelling through the event raises the engine's
+    Cancelled in the worker and nothing is applied."""
+    from motionrefit_addon.blender.operators import prepare_job
+    obj, _ = rig_with_action
+    bpy.context.scene.motionrefit.instruction = "raise the left arm"
+    job = prepare_job(bpy.context, str(tiny_weights))
+    state = scene_state(obj)
+    job.cancel_event.set()
+    job.start()
+    job.thread.join(30)
+    assert type(job.error).__name__ == "Cancelled" and job.result is None
+    assert scene_state(obj) == state
+    job = prepare_job(bpy.context, str(tiny_weights))
+    job.start()
+    job.thread.join(60)
+    assert job.error is None and job.progress == 1.0 and job.result.num_frames == 60
+
+
+# -- USD -------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("naming", ["mpi", "meshcapade"])
+def test_usd_export_matches_blender_pose(empty_scene, tmp_path, naming):
+    from pxr import Usd, UsdSkel
+    from motionrefit_addon.blender.action_io import write_action
+    from motionrefit_addon.blender.neutral_rig import create_neutral_rig
+    from motionrefit_addon.blender.rig import detect_rig
+    from motionrefit_addon.core.skeleton import JOINT_NAMES
+    from tests.ui.conftest import random_clip
+    from mathutils import Euler, Vector
+    scene = empty_scene
+    scene.render.fps = 24
+    obj = create_neutral_rig(scene, naming=naming)
+    obj.location = obj.location + Vector((0.3, -1.2, 0.1))
+    obj.rotation_euler = Euler((obj.rotation_euler.x + 0.0, 0.2, 0.7))
+    write_action(obj, random_clip(frames=12, seed=4, start=3, fps=24.0), "Jump")
+    bpy.context.view_layer.objects.active = obj
+    path = tmp_path / "jump.usda"
+    assert bpy.ops.motionrefit.export_usd(filepath=str(path), scope="ACTIVE") == {"FINISHED"}
+    stage = Usd.Stage.Open(str(path))
+    assert stage.GetFramesPerSecond() == 24 and stage.GetTimeCodesPerSecond() == 24
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (3, 14)
+    skel = next(UsdSkel.Skeleton(p) for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton))
+    query = UsdSkel.Cache().GetSkelQuery(skel)
+    detect_rig(obj)
+    bones = [_bone_for(obj, j) for j in JOINT_NAMES]
+    worst = 0.0
+    for frame in range(3, 15):
+        scene.frame_set(frame)
+        bpy.context.view_layer.update()
+        mw = np.array(obj.matrix_world)
+        heads = np.array([mw[:3, :3] @ np.array(obj.pose.bones[b].head) + mw[:3, 3] for b in bones])
+        skel_xf = np.array([np.array(m) for m in query.ComputeJointSkelTransforms(Usd.TimeCode(frame))])
+        world = np.array(skel.ComputeLocalToWorldTransform(Usd.TimeCode(frame)))
+        usd = skel_xf[:, 3, :3] @ world[:3, :3] + world[3, :3]
+        worst = max(worst, float(np.abs(usd - heads).max()))
+    print(f"USD parity ({naming}, Blender {bpy.app.version_string}): max error {worst:.2e} m")
+    assert worst < 1e-5
+
+
+def _bone_for(obj, joint: str) -> str:
+    from motionrefit_addon.core.skeleton import NAME_ALIASES
+    for name in (joint, *NAME_ALIASES.get(joint, ())):
+        if name in obj.pose.bones:
+            return name
+    raise KeyError(joint)
+
+
+def test_usd_export_all_edits(rig_with_action, tiny_weights, tmp_path):
+    from pxr import Usd, UsdSkel
+    obj, _ = rig_with_action
+    with pytest.raises(RuntimeError, match="no MotionReFit edits"):
+        bpy.ops.motionrefit.export_usd(filepath=str(tmp_path / "none.usda"), scope="EDITED")
+    run_edit(tiny_weights, instruction="raise the left arm")
+    bpy.ops.motionrefit.restore_source()
+    run_edit(tiny_weights, instruction="wave", seed=1)
+    path = tmp_path / "edits.usdc"
+    assert bpy.ops.motionrefit.export_usd(filepath=str(path), scope="EDITED") == {"FINISHED"}
+    stage = Usd.Stage.Open(str(path))
+    anims = [p for p in stage.Traverse() if p.IsA(UsdSkel.Animation)]
+    instructions = sorted(p.GetCustomData()["motionrefit"]["instruction"] for p in anims)
+    assert instructions == ["raise the left arm", "wave"]
+    assert sorted(p.GetCustomData()["motionrefit"]["name"] for p in anims) == [
+        "Walk | raise the left arm", "Walk | wave"]
+
+
+# -- CLI command -----------------------------------------------------------------------------
+
+def test_cli_command_wraps_cli_run(registered_addon, capsys):
+    pytest.importorskip("motionrefit_addon.cli")
+    from motionrefit_addon.blender.cli_command import motionrefit_command
+    assert motionrefit_command(["--help"]) == 0
+    assert "edit" in capsys.readouterr().out
+    assert motionrefit_command(["no-such-command"]) == 2
