@@ -47,7 +47,7 @@ _ROTATION_PROPS = {"QUATERNION": ("rotation_quaternion", 4), "AXIS_ANGLE": ("rot
 # --------------------------------------------------------------------------------------
 # Rest geometry of the bones that matter (pelvis ancestors + SMPL-X joints)
 # --------------------------------------------------------------------------------------
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare fields explicitly
 class _Chain:
     """Bones in evaluation order (parents first): pelvis ancestors, then SMPL-X joints.
 
@@ -154,6 +154,17 @@ def axis_angle_to_quaternion(axis_angle: np.ndarray) -> np.ndarray:
     return q
 
 
+def continuous_quaternions(q: np.ndarray) -> np.ndarray:
+    """Flip signs of ``q (F, ..., 4)`` along frames so neighbours have non-negative dot products
+    (vectorised: the flips are a running product of the neighbour signs)."""
+    q = np.array(q, dtype=np.float64, copy=True)
+    if len(q) < 2:
+        return q
+    signs = np.where(np.sum(q[1:] * q[:-1], axis=-1) < 0, -1.0, 1.0)
+    q[1:] *= np.cumprod(signs, axis=0)[..., None]
+    return q
+
+
 def _normalized_quaternions(q: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(q, axis=-1, keepdims=True)
     out = q / np.maximum(n, 1e-30)
@@ -164,7 +175,7 @@ def _normalized_quaternions(q: np.ndarray) -> np.ndarray:
 def _quaternions_to_mode(q: np.ndarray, mats: np.ndarray, mode: str) -> np.ndarray:
     """Per-frame rotations ``q (F,4)`` / ``mats (F,3,3)`` as values of Blender ``mode``
     (``(F,4)`` quaternion, ``(F,4)`` axis-angle or ``(F,3)`` Euler), continuous over time."""
-    q = Q.make_continuous(q)
+    q = continuous_quaternions(q)
     if q[0, 0] < 0:
         q = -q
     if mode == "QUATERNION":
@@ -334,7 +345,7 @@ def read_action(obj, action=None, frame_range: tuple[int, int] | None = None, *,
     local[:, 0] = glob[:, 0]
     parents = np.array(PARENTS[1:])
     local[:, 1:] = np.swapaxes(glob[:, parents], -1, -2) @ glob[:, 1:]
-    rotations = Q.make_continuous(Q.from_matrix(local))
+    rotations = continuous_quaternions(Q.from_matrix(local))
 
     pelvis = chain.index[rig.bone_names["pelvis"]]
     root = u * (t @ MODEL_FROM_BLENDER.T + s * T[:, pelvis] @ A.T)

@@ -30,7 +30,7 @@ class NotSmplxRigError(RigError):
     """The object is not an SMPL-X armature (the message lists the missing bones)."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare fields explicitly
 class RigInfo:
     """How an SMPL-X armature maps onto the project's conventions.
 

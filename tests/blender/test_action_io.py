@@ -251,3 +251,36 @@ def test_ten_second_clip_reads_and_writes_fast(empty_blend):
     assert clip.num_frames == F
     assert np.abs(clip.root_positions - root).max() < LOSSLESS
     assert (t1 - t0) + (t2 - t1) < 1.0
+
+
+def test_any_bone_axes_rolls_and_proportions(empty_blend, key_random_motion, blender_joint_positions):
+    """A rig with its own proportions and bones pointing anywhere (FBX-style limb bones with
+    rolls) reads and writes exactly: only ``matrix_local`` matters, not the add-ons' conventions."""
+    from motionrefit_addon.blender.action_io import rig_skeleton
+    from motionrefit_addon.core.skeleton import Skeleton
+    rng = np.random.default_rng(21)
+    base = neutral_skeleton()
+    skeleton = Skeleton(base.offsets * rng.uniform(0.7, 1.3, size=(NUM_JOINTS, 1)), name="odd")
+    obj = create_neutral_rig(empty_blend, name="odd", naming="mpi", skeleton=skeleton)
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    for eb in obj.data.edit_bones:
+        direction = rng.normal(size=3)
+        eb.tail = tuple(np.array(eb.head) + 0.07 * direction / np.linalg.norm(direction))
+        eb.roll = float(rng.uniform(-math.pi, math.pi))
+    bpy.ops.object.mode_set(mode="OBJECT")
+    obj.rotation_euler = (0.3, 0.2, -1.1)
+    obj.location = (-0.5, 0.2, 0.1)
+    rig = detect_rig(obj)
+    assert rig.bone_axis == "mixed"
+    np.testing.assert_allclose(rig_skeleton(obj, rig).offsets, skeleton.offsets, atol=1e-6)
+    key_random_motion(obj, rng, frames=(1, 6, 11))
+    action = obj.animation_data.action
+    action.use_frame_range = True
+    action.frame_start, action.frame_end = 2, 9
+    clip = read_action(obj)
+    assert clip.start_frame == 2 and clip.num_frames == 8  # the action's manual frame range
+    want = blender_joint_positions(obj, rig, clip.frame_numbers)
+    assert np.abs(joint_positions(clip) - want).max() < FK_TOLERANCE
+    write_action(obj, clip, "odd-edit")
+    assert np.abs(blender_joint_positions(obj, rig, clip.frame_numbers) - want).max() < FK_TOLERANCE
