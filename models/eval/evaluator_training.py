@@ -112,8 +112,9 @@ class WindowSource:
         return clips, canonical_windows(self.keypoints, self.starts[clips] + offs, frames)
 
 
-def window_source_from_corpus(corpus, indices, text_encoder) -> WindowSource:
-    """A :class:`WindowSource` over the corpus clips ``indices`` (a :class:`models.data.corpus.Corpus`)."""
+def window_source_from_corpus(corpus, indices, embed) -> WindowSource:
+    """A :class:`WindowSource` over the corpus clips ``indices`` (a :class:`models.data.corpus.Corpus`);
+    ``embed(list[str]) -> (N, 384)`` is the shipped sentence encoder (e.g. ``InstructionEmbeddings``)."""
     indices = np.asarray(indices, dtype=np.int64)
     if len(indices) == 0:
         raise ValueError("no clips for the evaluator: the split is empty")
@@ -128,7 +129,7 @@ def window_source_from_corpus(corpus, indices, text_encoder) -> WindowSource:
         lab = corpus.labels[int(i)]
         caps.append(caption(lab.content, lab.style))
     unique = sorted(set(caps))
-    emb = text_encoder.embed(unique)
+    emb = np.asarray(embed(unique), dtype=np.float32)
     lookup = {c: emb[k] for k, c in enumerate(unique)}
     return WindowSource(np.concatenate(kps), np.array(starts), np.array(lengths), caps,
                         np.stack([lookup[c] for c in caps]).astype(np.float32))

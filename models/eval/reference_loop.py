@@ -107,3 +107,41 @@ def reference_edit(original: np.ndarray, text_embedding: np.ndarray, denoiser, c
         out[s + CONTEXT:s + WINDOW] = world[CONTEXT:]
     stats = dict(calls, windows=len(starts), seconds=time.perf_counter() - t0)
     return out[:n], stats
+
+
+def load_torch_networks(checkpoint):
+    """``(denoiser, coordinator or None, normalizer, schedule, prediction)`` from a ``models.train`` ``last.pt``
+    (the weights the ONNX export was made from: ``denoiser`` holds the exported, EMA, weights)."""
+    import torch
+
+    from models.networks import Coordinator, CoordinatorConfig, Denoiser, DenoiserConfig
+
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    cfg = ck["config"]
+    den = Denoiser(DenoiserConfig.from_dict(cfg["model"]))
+    den.load_state_dict(ck["denoiser"])
+    coord = None
+    if cfg["coordinator"].get("enabled", True) and ck.get("coordinator") is not None:
+        coord = Coordinator(CoordinatorConfig.from_dict({k: v for k, v in cfg["coordinator"].items() if k != "enabled"}))
+        coord.load_state_dict(ck["coordinator"])
+    return (den.eval(), coord.eval() if coord is not None else None, Normalizer.from_dict(ck["normalizer"]),
+            NoiseSchedule.from_dict(cfg["diffusion"]), cfg["diffusion"]["prediction"])
+
+
+def time_reference(checkpoint, original: np.ndarray, text_embedding: np.ndarray, *, threads: int = 1,
+                   seed: int = 0, repeats: int = 1, coordinator_strength: float = REFERENCE_COORDINATOR_STRENGTH) -> dict:
+    """The benchmark's "reference loop" row: edit ``original (F, 28, 3)`` (model rate, world metres) with the
+    checkpoint's torch weights the reference way, ``repeats`` times; returns ``{"seconds" (best of repeats),
+    "seconds_all", "denoiser_calls", "coordinator_calls", "windows", "threads", "torch"}``.
+
+    Imports torch; call it only from the benchmark's reference row."""
+    import torch
+
+    torch.set_num_threads(threads)
+    den, coord, norm, schedule, prediction = load_torch_networks(checkpoint)
+    times, stats = [], {}
+    for _ in range(max(1, repeats)):
+        _, stats = reference_edit(original, text_embedding, den, coord, norm, schedule, prediction=prediction,
+                                  seed=seed, coordinator_strength=coordinator_strength if coord is not None else 0.0)
+        times.append(stats["seconds"])
+    return {**stats, "seconds": min(times), "seconds_all": times, "threads": threads, "torch": torch.__version__}

@@ -1,0 +1,94 @@
+"""``python -m models.eval``: Table 1 of the paper on our test split, written to ``docs/results.md``.
+
+    python -m models.eval [--checkpoints checkpoints] [--runs 10] [--cases 64] [--threads 2]
+                          [--ablations] [--retrain-evaluator] [--evaluator-only]
+
+* the retrieval evaluator is loaded from ``models/eval/weights/evaluator.pt`` (retrained
+  deterministically when missing or with ``--retrain-evaluator``);
+* ``--checkpoints DIR``: ``DIR/*/last.pt`` from ``models.train``; the checkpoint trained with
+  ``data.fixed_pairs_only`` is the "w/o MotionCutMix" row, the other one the full model;
+* rows without a checkpoint are reported as "not trained".
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .pipeline import (EVALUATOR_PATH, REPO, TASK_TITLES, evaluate_task, find_checkpoints, load_networks,
+                       load_or_train_evaluator, load_test_sets, markdown_table, to_jsonable)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m models.eval", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoints", type=Path, default=REPO / "checkpoints")
+    ap.add_argument("--runs", type=int, default=10)
+    ap.add_argument("--cases", type=int, default=64, help="test cases per task (multiple of 32)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=None, help="sampling steps (default: the checkpoint's)")
+    ap.add_argument("--guidance", type=float, default=None)
+    ap.add_argument("--coordinator-strength", type=float, default=None,
+                    help="strength of the 'full' row (default: the checkpoint's sampler value, or 1.0 if that is 0)")
+    ap.add_argument("--tasks", nargs="*", default=list(TASK_TITLES))
+    ap.add_argument("--ablations", action="store_true", help="also sweep coordinator strength and steps (body-part task)")
+    ap.add_argument("--retrain-evaluator", action="store_true")
+    ap.add_argument("--evaluator-only", action="store_true")
+    ap.add_argument("--out", type=Path, default=REPO / "docs" / "results.md")
+    args = ap.parse_args(argv)
+    if args.cases % 32:
+        ap.error("--cases must be a multiple of 32 (retrieval galleries hold 32)")
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from models.text_cache import InstructionEmbeddings
+
+    embed = InstructionEmbeddings.shipped(threads=args.threads)
+    t0 = time.time()
+    evaluator, ev_meta = load_or_train_evaluator(embed, retrain=args.retrain_evaluator, threads=args.threads)
+    print(f"evaluator ready ({time.time() - t0:.0f}s): {json.dumps(ev_meta.get('validation', {}))}")
+    if args.evaluator_only:
+        from .report import write_report
+        write_report(args.out, ev_meta, {}, {}, vars(args), {})
+        return 0
+
+    ckpts = find_checkpoints(args.checkpoints)
+    print(f"checkpoints: {ckpts or 'none'}")
+    nets = {k: load_networks(p, k, args.threads) for k, p in ckpts.items()}
+    strength = args.coordinator_strength
+    if strength is None:
+        base = nets.get("full")
+        strength = float(base.sampler_defaults.get("coordinator_strength", 0.0)) if base else 0.0
+        strength = strength or 1.0
+    tests = load_test_sets(embed, args.cases)
+    tables, raw = {}, {}
+    for task in args.tasks:
+        print(f"task {task}: {len(tests[task])} cases")
+        rows = evaluate_task(evaluator, tests[task], nets, runs=args.runs, steps=args.steps, guidance=args.guidance,
+                             coordinator_strength=strength, coordinator_steps=None)
+        tables[task] = markdown_table(rows)
+        raw[task] = to_jsonable(rows)
+        print(tables[task])
+    ablations = {}
+    if args.ablations and "full" in nets:
+        from .report import run_ablations
+        ablations = run_ablations(evaluator, tests["bodypart"], nets["full"], REPO / "docs" / "figures")
+    settings = {**{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+                "coordinator_strength_full": strength,
+                "checkpoints_found": {k: str(v) for k, v in ckpts.items()},
+                "sampler": {k: n.sampler_defaults for k, n in nets.items()},
+                "command": "python -m models.eval " + " ".join(sys.argv[1:] if argv is None else argv)}
+    from .report import write_report
+    write_report(args.out, ev_meta, tables, raw, settings, ablations)
+    (args.out.with_suffix(".json")).write_text(json.dumps({"settings": settings, "evaluator": ev_meta,
+                                                           "tables": raw, "ablations": ablations}, indent=1))
+    print(f"wrote {args.out} and {args.out.with_suffix('.json')}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,218 @@
+"""End-to-end evaluation: evaluator (load or retrain), test sets, checkpoints, Table 1, docs.
+
+See :mod:`models.eval.__main__` for the command line. Everything here is deterministic for the seeds
+given; torch runs on ``threads`` CPU threads.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from motionrefit_addon.core.canonical import canonicalize
+from motionrefit_addon.core.diffusion import NoiseSchedule
+from motionrefit_addon.core.normalize import Normalizer
+
+from . import metrics as M
+from .harness import METHOD_TITLES, Networks, TestSet, generate, keypoints_moved_by, score, summarise
+
+REPO = Path(__file__).resolve().parents[2]
+EVALUATOR_PATH = Path(__file__).resolve().parent / "weights" / "evaluator.pt"
+EVALUATOR_STEPS = 3000
+EVALUATOR_SEED = 0
+TEST_SEED = 20251214
+
+#: Task names used by the data samplers (``kind``) -> the paper's task titles.
+TASK_TITLES = {
+    "bodypart": "Body-part replacement",
+    "style": "Style transfer",
+    "adjust": "Fine-grained adjustment",
+}
+
+
+# -- evaluator -------------------------------------------------------------------------------------------
+def evaluator_sources(embed):
+    """Train / validation :class:`WindowSource` s from the prepared corpus and the committed splits."""
+    from models.data.corpus import Corpus
+    from models.data.splits import load_splits
+
+    from .evaluator_training import window_source_from_corpus
+
+    splits = load_splits()
+    corpus = Corpus.load()
+    ids = set(corpus.ids)
+    out = []
+    for split in ("train", "val"):
+        wanted = [i for i in splits[split] if i in ids]
+        idx = np.array([corpus.index(i) for i in wanted], dtype=np.int64)
+        out.append(window_source_from_corpus(corpus, idx, embed))
+    return out
+
+
+def load_or_train_evaluator(embed, *, retrain: bool = False, path: Path = EVALUATOR_PATH, threads: int = 2,
+                            steps: int = EVALUATOR_STEPS, log=print):
+    """The frozen evaluator at ``path``; trained (deterministically) and saved there when missing or ``retrain``."""
+    from models.evaluator import RetrievalEvaluator
+
+    from .evaluator_training import train_evaluator
+
+    if path.is_file() and not retrain:
+        model, meta = RetrievalEvaluator.load(path)
+        return model, meta
+    train_src, val_src = evaluator_sources(embed)
+    log(f"training the evaluator: {len(train_src.starts)} train clips, {len(val_src.starts)} val clips, "
+        f"{steps} steps on {threads} thread(s)")
+    model, meta = train_evaluator(train_src, val_src, steps=steps, seed=EVALUATOR_SEED, threads=threads, log=log)
+    meta["command"] = "python -m models.eval --retrain-evaluator"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model.save(path, meta)
+    log(f"evaluator saved to {path}: {json.dumps(meta.get('validation', {}))}")
+    return model, meta
+
+
+# -- networks --------------------------------------------------------------------------------------------
+def load_networks(checkpoint: Path, label: str, threads: int = 2) -> Networks:
+    """A ``models.train`` checkpoint (``last.pt``) as batched numpy functions for the sampler."""
+    import torch
+
+    from models.networks import (Coordinator, CoordinatorConfig, Denoiser, DenoiserConfig,
+                                 numpy_coordinator_grad_fn, numpy_denoise_fn)
+
+    torch.set_num_threads(threads)
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    cfg = ck["config"]
+    den = Denoiser(DenoiserConfig.from_dict(cfg["model"]))
+    den.load_state_dict(ck["denoiser"])
+    coord_fn = None
+    if cfg["coordinator"].get("enabled", True) and ck.get("coordinator") is not None:
+        coord = Coordinator(CoordinatorConfig.from_dict({k: v for k, v in cfg["coordinator"].items() if k != "enabled"}))
+        coord.load_state_dict(ck["coordinator"])
+        coord_fn = numpy_coordinator_grad_fn(coord)
+    return Networks(label=label, denoise_fn=numpy_denoise_fn(den), coordinator_grad_fn=coord_fn,
+                    normalizer=Normalizer.from_dict(ck["normalizer"]),
+                    schedule=NoiseSchedule.from_dict(cfg["diffusion"]), prediction=cfg["diffusion"]["prediction"],
+                    sampler_defaults=dict(cfg.get("sampler", {})) | {"step": int(ck.get("step", 0)),
+                                                                     "checkpoint": str(checkpoint),
+                                                                     "fixed_pairs_only": bool(cfg["data"].get("fixed_pairs_only", False))})
+
+
+def find_checkpoints(folder: Path) -> dict[str, Path]:
+    """``{"full": path, "no_mcm": path}`` among ``folder/*/last.pt`` (and ``folder/last.pt``), told apart by the
+    checkpoint config's ``data.fixed_pairs_only``; the newest (highest step) of each kind wins."""
+    import torch
+
+    found: dict[str, tuple[int, Path]] = {}
+    cands = sorted(set(folder.glob("*/last.pt")) | set(folder.glob("last.pt"))) if folder.is_dir() else []
+    for p in cands:
+        try:
+            ck = torch.load(p, map_location="cpu", weights_only=False)
+        except Exception as exc:  # a half-written file is reported, not fatal
+            print(f"skipping unreadable checkpoint {p}: {exc}")
+            continue
+        kind = "no_mcm" if ck["config"]["data"].get("fixed_pairs_only") else "full"
+        step = int(ck.get("step", 0))
+        if kind not in found or step > found[kind][0]:
+            found[kind] = (step, p)
+    return {k: v[1] for k, v in found.items()}
+
+
+# -- test sets -------------------------------------------------------------------------------------------
+def load_test_sets(embed, cases: int, seed: int = TEST_SEED) -> dict[str, TestSet]:
+    """``cases`` fixed test triplets per task from ``models.data.TripletSampler(split="test")``."""
+    from models.data import TripletSampler
+
+    sampler = TripletSampler(split="test")
+    rng = np.random.default_rng(seed)
+    sets = {}
+    for task in TASK_TITLES:
+        b = sampler.sample(cases, rng, kind=task) if _accepts_kind(sampler) else None
+        if b is None:
+            raise RuntimeError("TripletSampler.sample needs a kind= argument to draw one task's test cases")
+        mask = b.get("joint_mask")
+        regen = keypoints_moved_by(np.asarray(mask, dtype=bool)[:, :22]) if mask is not None else None
+        sets[task] = TestSet(task, np.asarray(b["original"], np.float32), np.asarray(b["edited"], np.float32),
+                             list(b["instruction"]), np.asarray(embed(list(b["instruction"])), np.float32), regen)
+    return sets
+
+
+def _accepts_kind(sampler) -> bool:
+    import inspect
+
+    return "kind" in inspect.signature(sampler.sample).parameters
+
+
+# -- the table -------------------------------------------------------------------------------------------
+@dataclass
+class RowResult:
+    method: str
+    status: str                      # "ok" / "not trained" / "n/a: ..."
+    summary: dict | None = None      # metric -> (mean, ci)
+    seconds: float = 0.0
+    settings: dict | None = None
+
+
+def evaluate_task(evaluator, test: TestSet, nets: dict[str, Networks], *, runs: int, steps: int | None,
+                  guidance: float | None, coordinator_strength: float, coordinator_steps: int | None,
+                  log=print) -> list[RowResult]:
+    """All rows of one task's table."""
+    emb = {}
+    rows = []
+    t0 = time.time()
+    real = [score(evaluator, test, test.target, np.random.default_rng(r), emb) for r in range(runs)]
+    rows.append(RowResult("real", "ok", summarise(real), time.time() - t0))
+    full = nets.get("full")
+    specs = [
+        ("mdm_bp", full, dict(coordinator_strength=0.0, inpaint=True)),
+        ("no_mcm", nets.get("no_mcm"), dict(coordinator_strength=0.0)),
+        ("no_coord", full, dict(coordinator_strength=0.0)),
+        ("full", full, dict(coordinator_strength=coordinator_strength)),
+    ]
+    for method, net, extra in specs:
+        if net is None:
+            rows.append(RowResult(method, "not trained"))
+            continue
+        if extra.get("inpaint") and test.regen_keypoints is None:
+            rows.append(RowResult(method, "n/a: no body-part mask for this task"))
+            continue
+        if method == "full" and net.coordinator_grad_fn is None:
+            rows.append(RowResult(method, "not trained (checkpoint has no coordinator)"))
+            continue
+        d = net.sampler_defaults
+        kw = dict(steps=steps or int(d.get("steps", 25)), guidance=guidance if guidance is not None else float(d.get("guidance", 2.0)),
+                  coordinator_steps=coordinator_steps or int(d.get("coordinator_steps", 5)))
+        t0 = time.time()
+        per_run = []
+        for r in range(runs):
+            edited, _ = generate(net, test, run=r, **kw, **extra)
+            per_run.append(score(evaluator, test, edited, np.random.default_rng(r), emb))
+        rows.append(RowResult(method, "ok", summarise(per_run), time.time() - t0,
+                              {**kw, **extra, "checkpoint": d.get("checkpoint"), "step": d.get("step")}))
+        log(f"  {test.task:9s} {method:9s} {time.time() - t0:6.1f}s  "
+            + "  ".join(f"{k}={v[0]:.3f}" for k, v in rows[-1].summary.items() if k in ("E2T R@1", "E2S AvgR", "FID", "FS")))
+    return rows
+
+
+COLUMNS = ("FID", "Diversity", "FS", "E2T R@1", "E2T R@2", "E2T R@3", "E2T AvgR", "E2S R@1", "E2S R@2", "E2S R@3", "E2S AvgR")
+
+
+def markdown_table(rows: list[RowResult]) -> str:
+    head = "| Method | " + " | ".join(COLUMNS) + " | time |\n|---|" + "---|" * (len(COLUMNS) + 1) + "\n"
+    lines = []
+    for r in rows:
+        if r.status != "ok":
+            lines.append(f"| {METHOD_TITLES[r.method]} | " + " | ".join(["–"] * len(COLUMNS)) + f" | {r.status} |")
+            continue
+        cells = []
+        for c in COLUMNS:
+            m, ci = r.summary[c]
+            cells.append(f"{m:.2f} ± {ci:.2f}" if ("R@" in c or "Diversity" in c) else f"{m:.3f} ± {ci:.3f}")
+        lines.append(f"| {METHOD_TITLES[r.method]} | " + " | ".join(cells) + f" | {r.seconds:.0f} s |")
+    return head + "\n".join(lines) + "\n"
+
+
+def to_jsonable(rows: list[RowResult]) -> list[dict]:
+    return [{"method": r.method, "status": r.status, "seconds": round(r.seconds, 1), "settings": r.settings,
+             "metrics": {k: {"mean": v[0], "ci95": v[1]} for k, v in (r.summary or {}).items()}} for r in rows]
