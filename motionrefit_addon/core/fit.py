@@ -45,7 +45,8 @@ _SLOT = {j: k for k, j in enumerate(KEYPOINT_JOINTS)}
 _EX, _EY, _EZ = np.eye(3)
 
 # Twist-hint weights (relative): the bend plane dominates once a knee/elbow bends a few degrees.
-_W_PRIOR = 0.05     # towards zero twist relative to the parent
+_W_PRIOR = 0.05     # towards zero twist relative to the parent ...
+_PRIOR_FADE = 0.2   # ... used only while the hints' combined strength is below this
 _W_FOOT_ON_HIP = 0.25
 _W_HAND_ON_SHOULDER = 0.2
 
@@ -136,8 +137,10 @@ class _Fitter:
     def target_frame(self, joint: int, children: tuple[int, ...], primary, secondary) -> np.ndarray:
         """World rotation of a multi-child joint. ``primary``/``secondary`` are functions giving the
         frame-defining vectors from a ``{child: vector}`` dict (rest offsets or keypoint vectors)."""
-        rest = {c: self.off[c] for c in children}
-        tgt = {c: self.p(c) - self.p(joint) for c in children}
+        # Unit child directions: a skeleton with other bone lengths but the same rest directions
+        # then gives exactly the same frames.
+        rest = {c: self.off[c] / max(np.linalg.norm(self.off[c]), _EPS) for c in children}
+        tgt = {c: _unit(self.p(c) - self.p(joint), rest[c]) for c in children}
         ra, rb = primary(rest), secondary(rest)
         ra = ra / np.linalg.norm(ra)
         rest_frame = _frame(ra, rb)
@@ -149,9 +152,7 @@ class _Fitter:
         # coplanar children still define a full-rank problem).
         b = np.einsum("fi,j->fij", tgt_frame[:, :, 2], rest_frame[:, 2])
         for c in children:
-            r = rest[c] / max(np.linalg.norm(rest[c]), _EPS)
-            t = _unit(tgt[c], r0 @ r)
-            b = b + np.einsum("fi,j->fij", t, r)
+            b = b + np.einsum("fi,j->fij", tgt[c], rest[c])
         return _polar_rotation(b, r0, self.iterations)
 
     def set_global(self, joint: int, parent: int | None, world: np.ndarray) -> None:
@@ -169,17 +170,26 @@ class _Fitter:
         rest_world = gp @ d
         a = _unit(np.einsum("fij,fj->fi", gpt, t_world), np.einsum("fij,fj->fi", gpt, rest_world))
         q_swing = _quat_between(d, a)
-        prior = _any_perpendicular(d)
-        all_hints = list(hints) + [(prior, gp @ prior, _W_PRIOR)]
+        def moments(s_rest, t_local):
+            s = Q.rotate(q_swing, np.broadcast_to(s_rest, (self.F, 3)))
+            s_perp = s - np.sum(s * a, -1, keepdims=True) * a
+            t_perp = t_local - np.sum(t_local * a, -1, keepdims=True) * a
+            return np.sum(a * _cross(s_perp, t_perp), -1), np.sum(s_perp * t_perp, -1)
+
         num = np.zeros(self.F)
         den = np.zeros(self.F)
-        for s_rest, t_hint, w in all_hints:
-            s = Q.rotate(q_swing, np.broadcast_to(s_rest, (self.F, 3)))
-            t = np.einsum("fij,fj->fi", gpt, t_hint)
-            s_perp = s - np.sum(s * a, -1, keepdims=True) * a
-            t_perp = t - np.sum(t * a, -1, keepdims=True) * a
-            num += w * np.sum(a * _cross(s_perp, t_perp), -1)
-            den += w * np.sum(s_perp * t_perp, -1)
+        for s_rest, t_hint, w in hints:
+            n, c = moments(s_rest, np.einsum("fij,fj->fi", gpt, t_hint))
+            num += w * n
+            den += w * c
+        # The zero-twist prior fades in only where the hints are weak (degenerate), so it never
+        # biases a well-determined twist and keeps degenerate frames defined and continuous.
+        strength = np.hypot(num, den)
+        w_prior = _W_PRIOR * np.clip(1.0 - strength / _PRIOR_FADE, 0.0, 1.0) ** 2
+        prior = _any_perpendicular(d)
+        n, c = moments(prior, np.broadcast_to(prior, (self.F, 3)))
+        num += w_prior * n
+        den += w_prior * c
         theta = np.where(np.abs(num) + np.abs(den) > 1e-12, np.arctan2(num, den), 0.0)
         q = Q.multiply(Q.from_axis_angle(a * theta[:, None]), q_swing)
         m = Q.to_matrix(q)
@@ -204,7 +214,11 @@ class _Fitter:
             foot_rest = off[foot] / np.linalg.norm(off[foot])
             shin = self.unit_dir(knee, ankle, g0 @ (-_EY))
             foot_dir = self.unit_dir(ankle, foot, g0 @ foot_rest)
-            self.swing_twist(hip, 0, knee, [(-_EZ, shin, 1.0), (foot_rest, foot_dir, _W_FOOT_ON_HIP)])
+            thigh = self.unit_dir(hip, knee, g0 @ (-_EY))
+            # The knee and ankle hinge about the leg's +X: the thigh's X follows the knee's bend
+            # axis (thigh x shin), or the ankle's (foot x shin) when the knee is straight.
+            self.swing_twist(hip, 0, knee, [(_EX, _cross(thigh, shin), 1.0),
+                                            (_EX, _cross(foot_dir, shin), _W_FOOT_ON_HIP)])
             self.swing_twist(knee, hip, ankle, [(foot_rest, foot_dir, 1.0)])
             self.swing_twist(ankle, knee, foot, [])
         # Spine: twist shared between pelvis and chest.
@@ -221,8 +235,10 @@ class _Fitter:
             thumb_side = hand[:, :, 2]  # the hand's +Z: the index/thumb side (forward in the T-pose)
             forearm = self.unit_dir(elbow, wrist, chest @ (off[wrist] / np.linalg.norm(off[wrist])))
             self.swing_twist(collar, 9, shoulder, [])
+            # The elbow bends the forearm towards the upper arm's +Z (T-pose forward); with a
+            # straight elbow the palm normal (hand Y, parallel to the elbow hinge) decides.
             self.swing_twist(shoulder, collar, elbow, [(_EZ, forearm, 1.0),
-                                                       (_EZ, thumb_side, _W_HAND_ON_SHOULDER)])
+                                                       (_EY, hand[:, :, 1], _W_HAND_ON_SHOULDER)])
             # Forearm roll: half of the hand's twist goes into the elbow (the other half stays
             # in the wrist), balanced against the zero-twist prior.
             self.swing_twist(elbow, shoulder, wrist, [(_EZ, thumb_side, 0.5),
