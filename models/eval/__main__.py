@@ -64,7 +64,7 @@ def main(argv=None) -> int:
         base = nets.get("full")
         strength = float(base.sampler_defaults.get("coordinator_strength", 0.0)) if base else 0.0
         strength = strength or 1.0
-    tests = load_test_sets(embed, args.cases)
+    tests = load_test_sets(embed, args.cases, tasks=args.tasks)
     tables, raw = {}, {}
     for task in args.tasks:
         print(f"task {task}: {len(tests[task])} cases")
@@ -74,9 +74,9 @@ def main(argv=None) -> int:
         raw[task] = to_jsonable(rows)
         print(tables[task])
     ablations = {}
-    if args.ablations and "full" in nets:
+    if args.ablations and "full" in nets and "body_part" in tests:
         from .report import run_ablations
-        ablations = run_ablations(evaluator, tests["bodypart"], nets["full"], REPO / "docs" / "figures")
+        ablations = run_ablations(evaluator, tests["body_part"], nets["full"], REPO / "docs" / "figures")
     settings = {**{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
                 "coordinator_strength_full": strength,
                 "checkpoints_found": {k: str(v) for k, v in ckpts.items()},

@@ -25,9 +25,9 @@ EVALUATOR_STEPS = 3000
 EVALUATOR_SEED = 0
 TEST_SEED = 20251214
 
-#: Task names used by the data samplers (``kind``) -> the paper's task titles.
+#: Triplet kinds of ``models.data.triplets.TripletSampler`` -> the paper's task titles.
 TASK_TITLES = {
-    "bodypart": "Body-part replacement",
+    "body_part": "Body-part replacement",
     "style": "Style transfer",
     "adjust": "Fine-grained adjustment",
 }
@@ -120,28 +120,45 @@ def find_checkpoints(folder: Path) -> dict[str, Path]:
 
 
 # -- test sets -------------------------------------------------------------------------------------------
-def load_test_sets(embed, cases: int, seed: int = TEST_SEED) -> dict[str, TestSet]:
-    """``cases`` fixed test triplets per task from ``models.data.TripletSampler(split="test")``."""
-    from models.data import TripletSampler
+def regen_joints(detail: str, masks) -> np.ndarray | None:
+    """The ``(22,)`` body joints a test triplet's edit changes, from its sampler ``detail`` string, or
+    ``None`` when the edit has no body-part mask (fine-grained adjustments).
 
-    sampler = TripletSampler(split="test")
-    rng = np.random.default_rng(seed)
+    ``body_part:<content>:<part>`` -> the target content's mask (hard + soft joints);
+    ``style:<style>:upper|lower`` -> that half; ``style:<style>:whole`` -> every body joint."""
+    fields = detail.split(":")
+    if fields[0] == "body_part":
+        m = masks.for_content(fields[1])
+        return None if m is None else (m.hard | m.soft)
+    if fields[0] == "style":
+        if fields[2] == "whole":
+            return np.ones(22, dtype=bool)
+        m = masks.parts[f"{fields[2]}_body"]
+        return m.hard | m.soft
+    return None
+
+
+def load_test_sets(embed, cases: int, seed: int = TEST_SEED, tasks=None) -> dict[str, TestSet]:
+    """``cases`` fixed test triplets per task, drawn by ``models.data``'s ``TripletSampler`` on the **test**
+    split (test-only phrasings) with only that task's generator enabled; deterministic for ``seed``."""
+    from models.data.corpus import Corpus
+    from models.data.masks import MaskTable
+    from models.data.splits import split_ids
+    from models.data.triplets import TripletConfig, TripletSampler
+
+    corpus = Corpus.load(split_ids("test"))
+    masks = MaskTable.load()
     sets = {}
-    for task in TASK_TITLES:
-        b = sampler.sample(cases, rng, kind=task) if _accepts_kind(sampler) else None
-        if b is None:
-            raise RuntimeError("TripletSampler.sample needs a kind= argument to draw one task's test cases")
-        mask = b.get("joint_mask")
-        regen = keypoints_moved_by(np.asarray(mask, dtype=bool)[:, :22]) if mask is not None else None
+    for k, task in enumerate(tasks or TASK_TITLES):
+        sampler = TripletSampler(corpus=corpus, split="test", config=TripletConfig(ratios={task: 1.0}), masks=masks)
+        b = sampler.sample(cases, np.random.default_rng([seed, k]))
+        joints = [regen_joints(d, masks) for d in b["detail"]]
+        regen = None
+        if all(j is not None for j in joints):
+            regen = keypoints_moved_by(np.stack(joints))
         sets[task] = TestSet(task, np.asarray(b["original"], np.float32), np.asarray(b["edited"], np.float32),
                              list(b["instruction"]), np.asarray(embed(list(b["instruction"])), np.float32), regen)
     return sets
-
-
-def _accepts_kind(sampler) -> bool:
-    import inspect
-
-    return "kind" in inspect.signature(sampler.sample).parameters
 
 
 # -- the table -------------------------------------------------------------------------------------------

@@ -51,3 +51,16 @@ def test_inpainting_keeps_unmasked_keypoints_equal_to_the_source():
                              prediction=prediction)
         np.testing.assert_allclose(out[:, ~regen], src[:, ~regen], atol=1e-4)
         assert np.abs(out[2:, regen] - src[2:, regen]).max() > 1e-2
+
+
+def test_regen_joints_from_sampler_details():
+    from models.data.masks import MaskTable
+    from models.eval.pipeline import regen_joints
+
+    masks = MaskTable.load()
+    wave = regen_joints("body_part:wave-left-hand:left_arm", masks)
+    assert wave is not None and wave[20] and not wave[21] and not wave[4]
+    upper = regen_joints("style:old:upper", masks)
+    assert upper[16] and upper[17] and not upper[7]
+    assert regen_joints("style:old:whole", masks).all()
+    assert regen_joints("adjust:raise_arm:left:large", masks) is None
