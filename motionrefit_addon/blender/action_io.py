@@ -282,6 +282,28 @@ def _keyed_frame_range(action, curves: dict, chain: _Chain) -> tuple[int, int]:
     return int(np.floor(lo + 1e-4)), int(np.ceil(hi - 1e-4))
 
 
+def _source_interpolation(obj, rig: RigInfo) -> str:
+    """The interpolation most keys of ``obj``'s assigned action use on the SMPL-X bones."""
+    action = compat.assigned_action(obj)
+    if action is None:
+        return "LINEAR"
+    owners = {compat.bone_data_path(b, "x")[:-2] for b in rig.bone_names.values()}  # 'pose.bones["b"]'
+    items = bpy.types.Keyframe.bl_rna.properties["interpolation"].enum_items
+    names = {int(i.value): i.identifier for i in items}
+    counts: dict[int, int] = {}
+    for fc in compat.action_fcurves(action, obj):
+        if fc.data_path.rsplit(".", 1)[0] not in owners:
+            continue
+        n = len(fc.keyframe_points)
+        buf = np.empty(n, dtype=np.int32)
+        fc.keyframe_points.foreach_get("interpolation", buf)
+        for v, c in zip(*np.unique(buf, return_counts=True)):
+            counts[int(v)] = counts.get(int(v), 0) + int(c)
+    if not counts:
+        return "LINEAR"
+    return names[max(counts, key=counts.get)]
+
+
 # --------------------------------------------------------------------------------------
 # Public API
 # --------------------------------------------------------------------------------------
@@ -366,9 +388,12 @@ def write_action(obj, clip: Clip, name: str, *, assign: bool = True, interpolati
     (quaternion, Euler or axis-angle), the pelvis location (bone-local, in the rig's units),
     and pelvis ancestors such as ``root`` at rest. The source action gets ``use_fake_user`` so
     it survives being unassigned; with ``assign`` the new action (and its slot on 4.4+) becomes
-    the armature's action. ``interpolation``: ``"LINEAR"`` (default), ``"CONSTANT"`` or
-    ``"BEZIER"``."""
+    the armature's action. ``interpolation``: ``"LINEAR"`` (default), ``"CONSTANT"``,
+    ``"BEZIER"``, or ``"SOURCE"`` (the interpolation most keys of the assigned action use on
+    the SMPL-X bones; LINEAR if there is none)."""
     rig = rig or detect_rig(obj)
+    if interpolation == "SOURCE":
+        interpolation = _source_interpolation(obj, rig)
     ipo = compat.interpolation_value(interpolation)
     scene = scene_of(obj)
     fps = scene_fps(scene)
@@ -405,16 +430,27 @@ def write_action(obj, clip: Clip, name: str, *, assign: bool = True, interpolati
                 loc[:, i] = (rel - chain.local_t[i]) @ chain.local_rot[i]
             T[:, i] = pelvis_target
 
+    # All values first, so nothing is created if a conversion fails.
+    pose_bones = obj.pose.bones
+    quats = Q.from_matrix(basis)
+    channels = []
+    for i, bone in enumerate(chain.names):
+        mode = pose_bones[bone].rotation_mode
+        if mode not in _ROTATION_PROPS and mode not in EULER_ORDERS:
+            raise RigError(f"Bone '{bone}' has unsupported rotation mode {mode!r}")
+        prop = _ROTATION_PROPS.get(mode, ("rotation_euler", 3))[0]
+        channels.append((bone, prop, _quaternions_to_mode(quats[:, i], basis[:, i], mode)))
+        if chain.joint[i] <= 0:
+            channels.append((bone, "location", loc[:, i]))
+
     source = compat.assigned_action(obj)
     if source is not None:
         source.use_fake_user = True
     writer = compat.FCurveWriter(name)
-    frames = clip.frame_numbers.astype(np.float32)
     co = np.empty(2 * F, dtype=np.float32)
-    co[0::2] = frames
+    co[0::2] = clip.frame_numbers
     ipos = np.full(F, ipo, dtype=np.int32)
-
-    def key(bone: str, prop: str, values: np.ndarray) -> None:
+    for bone, prop, values in channels:
         path = compat.bone_data_path(bone, prop)
         for c in range(values.shape[1]):
             fc = writer.new(path, c, bone)
@@ -424,15 +460,6 @@ def write_action(obj, clip: Clip, name: str, *, assign: bool = True, interpolati
             points.foreach_set("co", co)
             points.foreach_set("interpolation", ipos)
             fc.update()
-
-    pose_bones = obj.pose.bones
-    quats = Q.from_matrix(basis)
-    for i, bone in enumerate(chain.names):
-        mode = pose_bones[bone].rotation_mode
-        prop = _ROTATION_PROPS.get(mode, ("rotation_euler", 3))[0]
-        key(bone, prop, _quaternions_to_mode(quats[:, i], basis[:, i], mode))
-        if chain.joint[i] <= 0:
-            key(bone, "location", loc[:, i])
     action = writer.action
     action.use_fake_user = True
     if assign:

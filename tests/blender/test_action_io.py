@@ -284,3 +284,16 @@ def test_any_bone_axes_rolls_and_proportions(empty_blend, key_random_motion, ble
     assert np.abs(joint_positions(clip) - want).max() < FK_TOLERANCE
     write_action(obj, clip, "odd-edit")
     assert np.abs(blender_joint_positions(obj, rig, clip.frame_numbers) - want).max() < FK_TOLERANCE
+
+
+def test_source_interpolation_is_reused_on_request(empty_blend, key_random_motion):
+    obj = create_neutral_rig(empty_blend, naming="mpi")
+    key_random_motion(obj, np.random.default_rng(4), frames=(1, 5))  # keyframe_insert: BEZIER
+    clip = read_action(obj)
+    edited = write_action(obj, clip, "same-ipo", interpolation="SOURCE")
+    ipos = {k.interpolation for fc in compat.action_fcurves(edited, obj) for k in fc.keyframe_points}
+    assert ipos == {"BEZIER"}
+    write_action(obj, clip, "linear")  # now the assigned action is LINEAR
+    again = write_action(obj, clip, "linear-again", interpolation="SOURCE")
+    ipos = {k.interpolation for fc in compat.action_fcurves(again, obj) for k in fc.keyframe_points}
+    assert ipos == {"LINEAR"}
