@@ -344,3 +344,87 @@ def test_cli_command_wraps_cli_run(registered_addon, capsys):
     assert motionrefit_command(["--help"]) == 0
     assert "edit" in capsys.readouterr().out
     assert motionrefit_command(["no-such-command"]) == 2
+
+
+# -- the interactive path ---------------------------------------------------------------------
+
+def test_invoke_falls_back_to_execute_in_background(rig_with_action, tiny_weights):
+    obj, _ = rig_with_action
+    assert bpy.app.background
+    bpy.context.scene.motionrefit.instruction = "raise the left arm"
+    status = bpy.ops.motionrefit.edit("INVOKE_DEFAULT", weights_folder=str(tiny_weights))
+    assert status == {"FINISHED"} and obj.animation_data.action.name == "Walk | raise the left arm"
+
+
+class _ModalDriver:
+    """Plays the operator instance and the event loop that headless Blender does not have: the real
+    ``modal`` and ``_finish`` code runs against a real worker thread and a real window timer."""
+
+    from motionrefit_addon.blender.operators import MOTIONREFIT_OT_edit as _op
+    modal = _op.modal
+    _finish = _op._finish
+
+    def __init__(self, job):
+        self._job, self.reports = job, []
+        self._timer = bpy.context.window_manager.event_timer_add(0.1, window=bpy.context.window)
+        rt = bpy.context.window_manager.motionrefit_runtime   # what invoke() sets
+        rt.running, rt.cancel_requested, rt.progress = True, False, 0.0
+
+    def report(self, kind, message):
+        self.reports.append((set(kind), message))
+
+    def run(self, first_event=None, timeout=60.0):
+        import time
+        rt = bpy.context.window_manager.motionrefit_runtime
+        seen = []
+        if first_event is not None:
+            seen.append(self.modal(bpy.context, first_event))
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            status = self.modal(bpy.context, types.SimpleNamespace(type="TIMER", value="NOTHING"))
+            seen.append((status, rt.progress))
+            if status & {"FINISHED", "CANCELLED"}:
+                return status, seen
+            time.sleep(0.02)
+        raise AssertionError("the modal edit did not finish")
+
+
+def test_modal_timer_applies_result(rig_with_action, tiny_weights):
+    from motionrefit_addon.blender.operators import prepare_job
+    obj, source = rig_with_action
+    bpy.context.scene.motionrefit.instruction = "raise the left arm"
+    job = prepare_job(bpy.context, str(tiny_weights))
+    job.start()
+    driver = _ModalDriver(job)
+    status, seen = driver.run()
+    assert status == {"FINISHED"} and driver._timer is None
+    assert obj.animation_data.action.name == "Walk | raise the left arm"
+    rt = bpy.context.window_manager.motionrefit_runtime
+    assert not rt.running and rt.progress == 1.0
+    assert driver.reports and driver.reports[-1][0] == {"INFO"}
+
+
+def test_modal_escape_cancels_without_changes(rig_with_action, tiny_weights):
+    from motionrefit_addon.blender.operators import prepare_job
+    obj, _ = rig_with_action
+    state = scene_state(obj)
+    bpy.context.scene.motionrefit.instruction = "raise the left arm"
+    job = prepare_job(bpy.context, str(tiny_weights))
+    job.cancel_event.clear()
+    driver = _ModalDriver(job)
+    esc = types.SimpleNamespace(type="ESC", value="PRESS")
+    assert driver.modal(bpy.context, esc) == {"RUNNING_MODAL"} and job.cancel_event.is_set()
+    job.start()
+    status, _ = driver.run()
+    assert status == {"CANCELLED"} and scene_state(obj) == state
+    rt = bpy.context.window_manager.motionrefit_runtime
+    assert not rt.running and not rt.last_message_is_error and "cancelled" in rt.last_message
+    # The panel's Cancel button takes the same path (it sets cancel_requested).
+    job = prepare_job(bpy.context, str(tiny_weights))
+    driver = _ModalDriver(job)
+    assert bpy.ops.motionrefit.cancel_edit() == {"FINISHED"} and rt.cancel_requested
+    mouse = types.SimpleNamespace(type="MOUSEMOVE", value="NOTHING")
+    assert driver.modal(bpy.context, mouse) == {"PASS_THROUGH"} and job.cancel_event.is_set()
+    job.start()
+    status, _ = driver.run()
+    assert status == {"CANCELLED"} and scene_state(obj) == state
