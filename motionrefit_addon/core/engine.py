@@ -46,7 +46,7 @@ except ImportError:  # pragma: no cover - the sampler ships with the add-on
 MIN_SECONDS = (WINDOW - 1) / MODEL_FPS
 #: Soft weight of the original's full-rate detail: exp(-0.5 (change / DETAIL_SIGMA_M)^2).
 DETAIL_SIGMA_M = 0.05
-#: Seam cross-fade (seconds) at the inner ends of a temporal edit, after the fit.
+#: Seam cross-fade (seconds, keypoint space) at the inner ends of a temporal edit.
 SEAM_SECONDS = 0.2
 DEFAULT_THREADS = 2
 
@@ -176,46 +176,61 @@ def model_rate_length(clip: Clip) -> int:
 
 
 def model_edit_mask(clip: Clip, indices: tuple[int, int] | None, length: int) -> np.ndarray | None:
-    """Model-rate frames ``(length,)`` bool that the temporal edit ``indices`` (inclusive, clip
-    frames) touches, widened by one model frame each side; ``None`` for the whole clip."""
+    """Model-rate frames ``(length,)`` bool whose times fall inside the temporal edit ``indices``
+    (inclusive clip frames); ``None`` for the whole clip. The sampler fades its edit in and out
+    *inside* this mask, so the edit has faded back to the original at the range's ends."""
     if indices is None:
         return None
     ia, ib = indices
     if ia == 0 and ib == clip.num_frames - 1:
         return None
     t = np.arange(length) / MODEL_FPS
-    lo, hi = ia / clip.fps - 1.0 / MODEL_FPS, ib / clip.fps + 1.0 / MODEL_FPS
-    return (t >= lo - 1e-9) & (t <= hi + 1e-9)
+    mask = (t >= ia / clip.fps - 1e-9) & (t <= ib / clip.fps + 1e-9)
+    if not mask.any():  # a range shorter than one model frame: take the nearest model frame
+        mask[int(np.clip(round(0.5 * (ia + ib) / clip.fps * MODEL_FPS), 0, length - 1))] = True
+    return mask
 
 
-def splice_temporal(original: Clip, edited: Clip, indices: tuple[int, int] | None,
-                    seam_seconds: float = SEAM_SECONDS) -> Clip:
-    """``edited`` inside ``indices`` (inclusive), ``original``'s exact keys outside; at each end of the
-    range that touches unedited frames, the edit is cross-faded in (slerp/lerp, cosine ramp of
-    ``seam_seconds`` capped at a third of the range) so the seams are smooth."""
+def seam_weights(num_frames: int, fps: float, indices: tuple[int, int] | None,
+                 seam_seconds: float = SEAM_SECONDS) -> np.ndarray:
+    """``(F,)`` weight of the edit per clip frame: 0 outside ``indices`` (inclusive), 1 inside, with a
+    cosine ramp of ``seam_seconds`` (capped at a third of the range) *inside* each end of the range
+    that touches unedited frames."""
+    weight = np.ones(num_frames)
     if indices is None:
-        return edited
+        return weight
     ia, ib = indices
-    n = original.num_frames
-    weight = np.zeros(n)
+    weight[:] = 0.0
     weight[ia:ib + 1] = 1.0
     run = ib - ia + 1
-    ramp = int(min(round(seam_seconds * original.fps), max(run // 3, 1)))
+    ramp = int(min(round(seam_seconds * fps), max(run // 3, 1)))
     if ramp > 0:
         i = np.arange(1, ramp + 1)
         w = 0.5 - 0.5 * np.cos(np.pi * i / (ramp + 1))
         if ia > 0:
             weight[ia:ia + ramp] = np.minimum(weight[ia:ia + ramp], w)
-        if ib < n - 1:
+        if ib < num_frames - 1:
             weight[ib - ramp + 1:ib + 1] = np.minimum(weight[ib - ramp + 1:ib + 1], w[::-1])
-    rot0 = np.array(original.rotations)
-    rot1 = np.array(edited.rotations)
-    rot1 = np.where((np.sum(rot0 * rot1, axis=-1) < 0)[..., None], -rot1, rot1)
-    rot = Q.slerp(rot0, rot1, weight[:, None, None])
-    root = original.root_positions + weight[:, None] * (edited.root_positions - original.root_positions)
-    outside = weight == 0.0
-    rot[outside] = original.rotations[outside]
-    root[outside] = original.root_positions[outside]
+    return weight
+
+
+def splice_temporal(original: Clip, edited: Clip, indices: tuple[int, int] | None) -> Clip:
+    """``edited`` inside ``indices`` (inclusive), ``original``'s exact keys (rotations and root)
+    outside. (The seams are blended before the fit, in keypoint space: see :meth:`Editor.reconstruct`;
+    blending rotations here could swing limbs through other poses when two rotations that give
+    similar positions differ in twist.)"""
+    if indices is None:
+        return edited
+    ia, ib = indices
+    rot = np.array(edited.rotations)
+    root = np.array(edited.root_positions)
+    rot[:ia] = original.rotations[:ia]
+    rot[ib + 1:] = original.rotations[ib + 1:]
+    root[:ia] = original.root_positions[:ia]
+    root[ib + 1:] = original.root_positions[ib + 1:]
+    # keep quaternion signs continuous with the copied original keys
+    rot[ia:ib + 1] = Q.make_continuous(np.concatenate([original.rotations[max(ia - 1, 0):ia], rot[ia:ib + 1]]),
+                                       axis=0)[min(ia, 1):]
     return edited.with_(rotations=rot, root_positions=root)
 
 
@@ -377,7 +392,7 @@ class Editor:
             stats.stages["text_s"] = time.perf_counter() - t1
 
             def on_step(done: int, total: int) -> None:
-                report(0.02 + 0.88 * done / max(total, 1), "denoising")
+                report(min(0.9, 0.02 + 0.88 * done / max(total, 1)), "denoising")
 
             t2 = time.perf_counter()
             edited_model = edit_keypoints(
@@ -406,30 +421,31 @@ class Editor:
     def reconstruct(clip: Clip, original_model: np.ndarray, edited_model: np.ndarray,
                     indices: tuple[int, int] | None, *, clean_feet: bool = True,
                     full_keypoints: np.ndarray | None = None, stats: EditStats | None = None,
-                    checkpoint: Callable[[], None] | None = None, fit_iterations: int | None = None) -> Clip:
+                    checkpoint: Callable[[], None] | None = None, fit_iterations: int | None = None,
+                    restore_detail: bool = True) -> Clip:
         """Model-rate edited keypoints -> a Clip at the clip's own rate and skeleton.
 
         Detail restoration (:func:`restore_full_rate`), foot-contact cleanup (inside the edited
         range), :func:`core.fit.fit_rotations` onto ``clip.skeleton`` with ``clip`` as reference
         (fingers/jaw kept), then :func:`splice_temporal`. ``original_model``/``edited_model`` are
-        ``(L, 28, 3)`` at :data:`MODEL_FPS` with ``L = model_rate_length(clip)``."""
+        ``(L, 28, 3)`` at :data:`MODEL_FPS` with ``L = model_rate_length(clip)``. ``restore_detail=False``
+        skips the detail restoration (plain upsampling; for measurements)."""
         from .fit import fit_rotations
 
         stats = stats if stats is not None else EditStats()
         t0 = time.perf_counter()
         full = clip_keypoints(clip) if full_keypoints is None else full_keypoints
-        target, _ = restore_full_rate(full, clip.fps, original_model, edited_model)
-        if indices is not None:
-            ia, ib = indices
-            target[:ia] = full[:ia]
-            target[ib + 1:] = full[ib + 1:]
+        if restore_detail:
+            target, _ = restore_full_rate(full, clip.fps, original_model, edited_model)
+        else:
+            target = resample_keypoints(edited_model, MODEL_FPS, clip.fps, length=clip.num_frames)
+        weight = seam_weights(clip.num_frames, clip.fps, indices)
+        if indices is not None:  # outside: the original exactly; seams: cross-faded in keypoint space
+            target = full + weight[:, None, None] * (target - full)
         stats.stages["detail_s"] = time.perf_counter() - t0
         if clean_feet:
             t1 = time.perf_counter()
-            frame_mask = None
-            if indices is not None:
-                frame_mask = np.zeros(clip.num_frames, bool)
-                frame_mask[indices[0]:indices[1] + 1] = True
+            frame_mask = None if indices is None else weight > 0.0
             target, info = clean_foot_contacts(target, clip.fps, clip.skeleton, ContactSettings(), frame_mask)
             stats.max_contact_correction_m = info["max_correction_m"]
             stats.stages["contacts_s"] = time.perf_counter() - t1

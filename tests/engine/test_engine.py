@@ -1,0 +1,280 @@
+"""core/engine.py: edit() end to end on tiny random-weight ONNX networks, temporal edits, errors,
+cancel/progress, and the full-rate detail restoration measured on a synthetic arm edit."""
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from motionrefit_addon.core import engine
+from motionrefit_addon.core import quaternion as Q
+from motionrefit_addon.core.axes import MODEL_FPS
+from motionrefit_addon.core.canonical import heading
+from motionrefit_addon.core.clip import Clip
+from motionrefit_addon.core.fk import joint_positions, keypoints
+from motionrefit_addon.core.resample import resample_keypoints
+from motionrefit_addon.core.skeleton import JOINT_INDEX, KEYPOINT_NAMES, Skeleton
+from motionrefit_addon.demo import walk_clip
+
+LEG_JOINTS = [JOINT_INDEX[n] for n in ("left_hip", "right_hip", "left_knee", "right_knee", "left_ankle",
+                                       "right_ankle", "left_foot", "right_foot")]
+LEFT_ARM_SLOTS = [KEYPOINT_NAMES.index(n) for n in ("left_elbow", "left_wrist", "left_index1", "left_ring1")]
+
+
+@pytest.fixture(scope="module")
+def editor(tiny_weights):
+    return engine.get_editor(tiny_weights)
+
+
+def _speeds(clip: Clip) -> np.ndarray:
+    """(F-1,) the largest joint displacement per frame (metres)."""
+    return np.linalg.norm(np.diff(joint_positions(clip), axis=0), axis=-1).max(axis=1)
+
+
+# ---------------------------------------------------------------------------------------- edit
+def test_edit_end_to_end(editor, walk6):
+    seen = []
+    out = editor.edit(walk6, "raise the left arm higher", progress=lambda f, s: seen.append((f, s)))
+    assert out.num_frames == walk6.num_frames and out.fps == walk6.fps
+    assert out.start_frame == walk6.start_frame and out.skeleton == walk6.skeleton
+    assert out.meta["instruction"] == "raise the left arm higher" and out.meta["model_version"] == "tiny-random-test"
+    assert np.isfinite(out.rotations).all() and np.isfinite(out.root_positions).all()
+    assert not np.allclose(out.rotations, walk6.rotations)             # something changed
+    # fingers and jaw come from the original (the keypoints do not determine them)
+    for name in ("jaw", "left_index2", "right_thumb3"):
+        j = JOINT_INDEX[name]
+        np.testing.assert_array_equal(out.rotations[:, j], walk6.rotations[:, j])
+    fractions = [f for f, _ in seen]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0 and seen[-1][1] == "done"
+    assert any(s == "denoising" for _, s in seen)
+    # network calls: one batched cond+uncond call per step and window
+    steps = editor.defaults["steps"]
+    assert editor.stats.denoiser_calls == editor.stats.windows_sampled * steps > 0
+
+
+def test_edit_is_deterministic_per_seed(editor, walk6):
+    a = editor.edit(walk6, "wave", seed=3)
+    b = editor.edit(walk6, "wave", seed=3)
+    c = editor.edit(walk6, "wave", seed=4)
+    np.testing.assert_array_equal(a.rotations, b.rotations)
+    np.testing.assert_array_equal(a.root_positions, b.root_positions)
+    assert not np.array_equal(a.rotations, c.rotations)
+
+
+def test_module_level_edit_reuses_editor(tiny_weights, walk6):
+    first = engine.get_editor(tiny_weights)
+    out = engine.edit(walk6, "kick", weights=tiny_weights, steps=2)
+    assert engine.get_editor(tiny_weights) is first and out.meta["steps"] == 2
+    assert "kick" in first._text_cache
+
+
+def test_other_rate_and_skeleton(editor):
+    """A 24 fps clip on a longer-legged skeleton keeps its rate, frame numbers and bone lengths."""
+    from motionrefit_addon.core.skeleton import neutral_skeleton
+    offs = np.array(neutral_skeleton().offsets)
+    for name in ("left_knee", "right_knee", "left_ankle", "right_ankle"):
+        offs[JOINT_INDEX[name]] *= 1.15
+    offs[0, 1] += 0.12
+    sk = Skeleton(offs, name="long-legs")
+    clip = walk_clip(3.0, 24.0, skeleton=sk, start_frame=101)
+    out = editor.edit(clip, "walk faster")
+    assert (out.fps, out.start_frame, out.num_frames) == (24.0, 101, clip.num_frames)
+    assert out.skeleton == sk
+
+
+def test_temporal_edit_copies_outside_exactly_and_seams_are_smooth(editor, walk6):
+    first, last = 41, 130                                            # clip frame numbers (start_frame 1)
+    out = editor.edit(walk6, "raise the left arm higher", frames=(first, last))
+    ia, ib = first - walk6.start_frame, last - walk6.start_frame
+    np.testing.assert_array_equal(out.rotations[:ia], walk6.rotations[:ia])
+    np.testing.assert_array_equal(out.rotations[ib + 1:], walk6.rotations[ib + 1:])
+    np.testing.assert_array_equal(out.root_positions[:ia], walk6.root_positions[:ia])
+    np.testing.assert_array_equal(out.root_positions[ib + 1:], walk6.root_positions[ib + 1:])
+    assert not np.allclose(out.rotations[ia + 20:ib - 20], walk6.rotations[ia + 20:ib - 20])
+    # seams: no frame-to-frame jump bigger than the faster of the original and the edit's interior
+    speeds = _speeds(out)
+    limit = max(_speeds(walk6).max(), speeds[ia + 10:ib - 10].max())
+    for seam in (ia, ib):
+        assert speeds[seam - 3:seam + 3].max() <= 1.05 * limit
+
+
+def test_temporal_edit_range_shorter_than_a_window(editor, walk6):
+    out = editor.edit(walk6, "raise the left arm", frames=(90, 95))
+    np.testing.assert_array_equal(out.rotations[:89], walk6.rotations[:89])
+    np.testing.assert_array_equal(out.rotations[95:], walk6.rotations[95:])
+
+
+# -------------------------------------------------------------------------------------- errors
+@pytest.mark.parametrize("text", ["", "   ", "\n\t", None, 3])
+def test_blank_instruction(editor, walk6, text):
+    with pytest.raises(engine.InstructionError, match="instruction"):
+        editor.edit(walk6, text)
+    with pytest.raises(engine.EditError):
+        engine.edit(walk6, text, weights=editor)
+
+
+def test_clip_too_short(editor):
+    short = walk_clip(1.4, 30.0)                                      # 43 frames < 1.5 s
+    with pytest.raises(engine.ClipTooShortError) as info:
+        editor.edit(short, "raise the left arm")
+    msg = str(info.value)
+    assert "16 frames at 10 fps" in msg and "1.5 s" in msg and "46 frames at 30 fps" in msg
+    assert engine.min_frames(30.0) == 46 and engine.min_frames(24.0) == 37
+    editor.edit(walk_clip(1.5, 30.0), "raise the left arm", steps=1)  # exactly one window is fine
+
+
+@pytest.mark.parametrize("frames,match", [((0, 50), "outside"), ((100, 400), "outside"), ((80, 40), "reversed"),
+                                          (("a", 3), "pair"), ((1.5, 9), "pair"), (5, "pair")])
+def test_bad_frame_range(editor, walk6, frames, match):
+    with pytest.raises(engine.FrameRangeError, match=match):
+        editor.edit(walk6, "raise the left arm", frames=frames)
+
+
+def test_missing_weights(tmp_path, walk6):
+    with pytest.raises(engine.WeightsUnavailableError, match="manifest.json is missing"):
+        engine.edit(walk6, "raise the left arm", weights=tmp_path)
+
+
+def test_tampered_weights_name_the_file(tiny_weights_copy, walk6):
+    path = tiny_weights_copy / "denoiser.onnx"
+    data = bytearray(path.read_bytes())
+    data[-10] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(engine.WeightsUnavailableError, match="denoiser.onnx.*hash mismatch"):
+        engine.Editor(tiny_weights_copy)
+
+
+def test_weights_without_denoiser(tiny_weights_copy, walk6):
+    import json
+    m = json.loads((tiny_weights_copy / "manifest.json").read_text())
+    del m["files"]["denoiser"]
+    (tiny_weights_copy / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(engine.WeightsUnavailableError, match="no trained denoiser"):
+        engine.Editor(tiny_weights_copy)
+
+
+def test_non_finite_model_output(tmp_path, walk6):
+    pytest.importorskip("onnx")
+    import json
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import tiny_weights as tw
+    from motionrefit_addon.core.weights import file_entry
+
+    folder = tw.build_tiny_weights(tmp_path / "w")
+    # a denoiser whose output is NaN: prediction = original + NaN * tanh(...)
+    import onnx
+    from onnx import numpy_helper
+    model = onnx.load(folder / "denoiser.onnx")
+    for init in model.graph.initializer:
+        if init.name == "scale":
+            init.CopyFrom(numpy_helper.from_array(np.array(np.nan, np.float32), "scale"))
+    (folder / "denoiser.onnx").write_bytes(model.SerializeToString())
+    m = json.loads((folder / "manifest.json").read_text())
+    m["files"]["denoiser"] = file_entry(folder, folder / "denoiser.onnx")
+    (folder / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(engine.ModelOutputError, match="non-finite"):
+        engine.Editor(folder).edit(walk6, "raise the left arm")
+
+
+def test_cancel_event_and_callable(editor, walk6):
+    before = (walk6.rotations.copy(), walk6.root_positions.copy())
+    event = threading.Event()
+    event.set()
+    with pytest.raises(engine.Cancelled):
+        editor.edit(walk6, "raise the left arm", cancel=event)
+    calls = {"n": 0}
+
+    def cancel_later():
+        calls["n"] += 1
+        return calls["n"] > 5
+    with pytest.raises(engine.Cancelled):
+        editor.edit(walk6, "raise the left arm", cancel=cancel_later)
+    assert calls["n"] == 6
+    np.testing.assert_array_equal(walk6.rotations, before[0])
+    np.testing.assert_array_equal(walk6.root_positions, before[1])
+
+
+def test_not_a_clip(editor):
+    with pytest.raises(engine.EditError, match="Clip"):
+        editor.edit(np.zeros((40, 55, 4)), "raise the left arm")
+
+
+def test_tiny_weights_regenerate_identically(tmp_path, tiny_weights):
+    pytest.importorskip("onnx")
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import tiny_weights as tw
+    fresh = tw.build_tiny_weights(tmp_path / "again")
+    for name in ("text_encoder.onnx", "tokenizer.json", "denoiser.onnx", "coordinator.onnx", "manifest.json"):
+        assert (fresh / name).read_bytes() == (tiny_weights / name).read_bytes(), name
+
+
+# ------------------------------------------------------------------ detail survives (arm edit)
+def synthetic_arm_edit(model_kp: np.ndarray, degrees: float = 60.0) -> np.ndarray:
+    """What a perfect "raise the left arm" model would return: only the left elbow, wrist and
+    knuckles move, rotated about the left shoulder around the body's forward axis."""
+    out = model_kp.copy()
+    yaw = heading(model_kp)                                               # (L,)
+    forward = np.stack([np.sin(yaw), np.zeros_like(yaw), np.cos(yaw)], axis=1)
+    q = Q.from_axis_angle(forward * np.radians(degrees))
+    shoulder = model_kp[:, KEYPOINT_NAMES.index("left_shoulder")]
+    for slot in LEFT_ARM_SLOTS:
+        out[:, slot] = shoulder + Q.rotate(q, model_kp[:, slot] - shoulder)
+    return out
+
+
+def leg_error_cm(original: Clip, edited: Clip) -> float:
+    """Median over frames and leg joints of the full-rate position difference, centimetres."""
+    d = np.linalg.norm(joint_positions(edited)[:, LEG_JOINTS] - joint_positions(original)[:, LEG_JOINTS], axis=-1)
+    return float(np.median(d) * 100.0)
+
+
+def _arm_edit(clip: Clip, restore_detail: bool = True, noise_m: float = 0.0) -> Clip:
+    """Reconstruct ``clip`` after the synthetic arm edit; ``noise_m`` adds the small, smooth
+    model-rate wobble (metres, per axis) a real model leaves on the joints it should not touch."""
+    full = keypoints(clip)
+    model = resample_keypoints(full, clip.fps, MODEL_FPS, length=engine.model_rate_length(clip))
+    edited = synthetic_arm_edit(model)
+    if noise_m:
+        rng = np.random.default_rng(0)
+        wobble = rng.standard_normal(edited.shape)
+        wobble = (wobble + np.roll(wobble, 1, axis=0) + np.roll(wobble, -1, axis=0)) / np.sqrt(3.0)
+        edited = edited + noise_m * wobble
+    return engine.Editor.reconstruct(clip, model, edited, None, full_keypoints=full,
+                                     restore_detail=restore_detail)
+
+
+@pytest.mark.parametrize("noise_m", [0.0, 0.01])
+def test_arm_edit_keeps_legs_full_rate_walk(walk6, noise_m):
+    edited = _arm_edit(walk6, noise_m=noise_m)
+    err = leg_error_cm(walk6, edited)
+    plain = leg_error_cm(walk6, _arm_edit(walk6, restore_detail=False, noise_m=noise_m))
+    print(f"\nleg median error, procedural walk, model wobble {noise_m * 100:g} cm: {err:.3f} cm with detail "
+          f"restoration, {plain:.3f} cm without")
+    # the wobble itself is ~1.7 cm per point: the legs are only as far off as the model moved them
+    assert err < (2.0 if noise_m == 0 else 2.5)
+    assert err < plain
+    wrist = JOINT_INDEX["left_wrist"]
+    assert np.median(joint_positions(edited)[:, wrist, 1] - joint_positions(walk6)[:, wrist, 1]) > 0.2   # arm raised
+
+
+def test_arm_edit_keeps_legs_full_rate_mocap(bandai_bvh):
+    """The same on real 30 fps capture (Bandai Namco, retargeted onto the neutral skeleton)."""
+    from motionrefit_addon.io.bandai import load_bandai_clip
+    picks = [p for p in bandai_bvh if any(k in p.name for k in ("walk", "run", "dance"))][:3] or bandai_bvh[:3]
+    errs, plains = [], []
+    for path in picks:
+        clip = load_bandai_clip(path)
+        clip = clip.slice(0, min(clip.num_frames, 300))
+        for noise in (0.0, 0.01):
+            errs.append(leg_error_cm(clip, _arm_edit(clip, noise_m=noise)))
+            plains.append(leg_error_cm(clip, _arm_edit(clip, restore_detail=False, noise_m=noise)))
+    print(f"\nleg median error, Bandai {[p.name for p in picks]} x wobble (0, 1 cm): {np.round(errs, 3)} cm "
+          f"with detail restoration, {np.round(plains, 3)} cm without")
+    assert max(errs[0::2]) < 2.0                      # arm edit only: legs within 2 cm
+    assert max(errs[1::2]) < 2.5                      # plus the 1 cm model wobble
+    assert np.mean(errs) < np.mean(plains)
