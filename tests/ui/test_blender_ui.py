@@ -97,15 +97,34 @@ def test_panel_draws_every_state(rig_with_action, tiny_weights):
     assert "motionrefit.cancel_edit" in ops and "motionrefit.edit" not in ops
     assert {"frame_start", "frame_end"} <= {a[1] for a, _ in called(layout, "prop")}
     assert any(kw.get("icon") == "ERROR" and "500..600" in kw.get("text", "") for _, kw in called(layout, "label"))
+    check_layout_calls(layout)
 
     rt.running, rt.last_message = False, ""
     run_edit(tiny_weights, instruction="raise the left arm", frame_mode="ACTION")
     layout = draw_panel()
     assert "motionrefit.restore_source" in [a[0] for a, _ in called(layout, "operator")]
 
+    check_layout_calls(layout)
+
     bpy.context.view_layer.objects.active = None
     layout = draw_panel()
     assert any("Select an SMPL-X armature" in kw.get("text", "") for _, kw in called(layout, "label"))
+    check_layout_calls(layout)
+
+
+def check_layout_calls(layout) -> None:
+    """What a real UILayout would reject: unknown icons, properties, operators."""
+    icons = set(bpy.types.UILayout.bl_rna.functions["label"].parameters["icon"].enum_items.keys())
+    for method in ("label", "operator", "prop"):
+        for args, kwargs in called(layout, method):
+            if "icon" in kwargs:
+                assert kwargs["icon"] in icons, kwargs["icon"]
+            if method == "prop":
+                owner, name = args[0], args[1]
+                assert name in owner.bl_rna.properties, name
+            if method == "operator":
+                category, name = args[0].split(".")
+                assert name in dir(getattr(bpy.ops, category)), args[0]
 
 
 # -- the edit operator -----------------------------------------------------------------------
