@@ -187,7 +187,9 @@ def load_bvh_clip(path: str | Path):
         except (KeyError, ValueError, BvhError) as exc:
             raise CliError(f"{path}: the BVH skeleton is neither the SMPL-X tree nor the Bandai-Namco one "
                            f"({exc}); export it on an SMPL-X skeleton first") from exc
-    return clip.with_(meta={**clip.meta, "name": Path(path).stem})
+    # BVH stores the frame time with a few decimals (0.03333333 s): snap to the whole rate it means
+    fps = round(clip.fps) if abs(clip.fps - round(clip.fps)) < 1e-3 * clip.fps else clip.fps
+    return clip.with_(fps=float(fps), meta={**clip.meta, "name": Path(path).stem})
 
 
 @dataclass
@@ -317,6 +319,8 @@ def make_job(input: str | Path, instruction: str, output: str | Path | None, *, 
         raise UsageError(f"output {dst.name!r}: unsupported type; use one of {', '.join(OUTPUT_SUFFIXES)}")
     if steps is not None and int(steps) < 1:
         raise UsageError(f"--steps must be at least 1, got {steps}")
+    if _suffix(src) != ".blend" and (object or action):
+        raise UsageError("--object/--action only apply to .blend inputs")
     return Job(src, instruction, dst, parse_frames(frames), int(seed), None if steps is None else int(steps),
                None if guidance is None else float(guidance), None if coordinator is None else float(coordinator),
                object, action, bool(in_place), bool(clean_feet))
@@ -434,7 +438,7 @@ def cmd_batch(args) -> int:
 def summary_table(entries: list, results: list[JobResult]) -> str:
     rows = [("#", "input", "instruction", "status", "seconds", "result")]
     for i, (entry, r) in enumerate(zip(entries, results), 1):
-        src = r.job.input.name if r.job else str(entry.get("input", "?") if isinstance(entry, dict) else "?")
+        src = r.job.input.name if r.job else (Path(str(entry.get("input", "?"))).name if isinstance(entry, dict) else "?")
         text = r.job.instruction if r.job else str(entry.get("instruction", "") if isinstance(entry, dict) else "")
         text = text if len(text) <= 32 else text[:31] + "\u2026"
         rows.append((str(i), src, text, "ok" if r.ok else "FAILED", f"{r.seconds:.2f}", r.message))
