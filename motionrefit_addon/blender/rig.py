@@ -181,6 +181,9 @@ def detect_rig(obj) -> RigInfo:
         raise NotSmplxRigError(
             f"'{obj.name}' is a {getattr(obj, 'type', type(obj).__name__)} object, not an armature: "
             "select the SMPL-X armature (the mesh's parent), e.g. 'SMPLX-neutral'")
+    if obj.mode == "EDIT":
+        raise RigError(f"Armature '{obj.name}' is in Edit Mode; switch to Object or Pose Mode so "
+                       "its bones are up to date")
     bones = obj.data.bones
     prefix, found = _bone_lookup(b.name for b in bones)
     missing = [j for j in REQUIRED_JOINTS if j not in found]
@@ -197,7 +200,13 @@ def detect_rig(obj) -> RigInfo:
     problems = []
     for joint, bone_name in found.items():
         j = JOINT_INDEX[joint]
-        parent = bones[bone_name].parent
+        bone = bones[bone_name]
+        if not bone.use_inherit_rotation or bone.inherit_scale != "FULL":
+            problems.append(f"'{bone_name}' does not fully inherit its parent's rotation/scale "
+                            "(enable Bone > Relations > Inherit Rotation, Inherit Scale: Full)")
+        if PARENTS[j] < 0 and not bone.use_local_location:
+            problems.append(f"'{bone_name}' needs Bone > Relations > Local Location enabled")
+        parent = bone.parent
         if PARENTS[j] < 0:
             if parent is not None and parent.name in found.values():
                 problems.append(f"'{bone_name}' is parented to SMPL-X bone '{parent.name}' "
@@ -211,9 +220,9 @@ def detect_rig(obj) -> RigInfo:
             problems.append(f"'{bone_name}' is parented to "
                             f"{repr(parent.name) if parent else 'nothing'} instead of '{want}'")
     if problems:
-        raise RigError(f"Armature '{obj.name}' has SMPL-X bone names but not the SMPL-X hierarchy: "
+        raise RigError(f"Armature '{obj.name}' has SMPL-X bone names but cannot be read as SMPL-X: "
                        + "; ".join(problems[:8]) + ("; ..." if len(problems) > 8 else "")
-                       + ". Re-parent the bones (Edit Mode > Bone properties > Relations)")
+                       + ". Fix the bones' relations (Edit Mode > Bone properties > Relations)")
 
     ancestors = []
     b = bones[found["pelvis"]].parent

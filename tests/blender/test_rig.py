@@ -182,3 +182,17 @@ def test_wrong_hierarchy_and_non_uniform_scale_are_explained(empty_blend):
     other.scale = (1.0, 2.0, 1.0)
     with pytest.raises(RigError, match="non-uniform world scale"):
         detect_rig(other)
+
+
+def test_bones_that_do_not_inherit_and_edit_mode_are_refused(empty_blend):
+    obj = create_neutral_rig(empty_blend, naming="mpi")
+    obj.data.bones["left_elbow"].use_inherit_rotation = False
+    with pytest.raises(RigError, match="'left_elbow' does not fully inherit"):
+        detect_rig(obj)
+    obj.data.bones["left_elbow"].use_inherit_rotation = True
+    detect_rig(obj)
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    with pytest.raises(RigError, match="is in Edit Mode"):
+        detect_rig(obj)
+    bpy.ops.object.mode_set(mode="OBJECT")
