@@ -1,0 +1,570 @@
+"""Train the denoiser and the body-part coordinator.
+
+    python -m models.train --config models/configs/shipped.json --out checkpoints/shipped [--device cpu|cuda] [--resume]
+    torchrun --nproc_per_node 2 -m models.train --config ... --out ...      # DistributedDataParallel
+
+Config (JSON, every section optional, merged over :data:`DEFAULTS`): ``model`` (DenoiserConfig),
+``coordinator`` (CoordinatorConfig + ``enabled``), ``diffusion`` (schedule + ``prediction``), ``data``
+(``fixed_pairs_only`` = MotionCutMix off, ``normalizer`` path), ``train`` (below), ``sampler`` (the
+defaults exported with the weights).
+
+Each step: a triplet batch (``models.data.TripletSampler``: edited/original canonical windows, the
+instruction, the progress indicator) -> features (``Normalizer``), instruction embeddings from the
+shipped text encoder (``models.text_cache``), instruction dropout ``cfg_dropout`` (zero vector, the
+sampler's unconditional branch), ``t ~ U{0..T-1}``, ``x_t = q_sample(edited)`` with the 2 context frames
+clean, loss = MSE of the prediction (x0 or eps) on frames 2-15. The coordinator gets a window batch
+(``models.data.CoordinatorSampler``: natural = 1, composited = 0), noised to a random step (half the
+batch at ``t = 0``, the step the sampler queries it at), and a BCE loss.
+
+Determinism and resume: the data and noise of step ``s`` on rank ``r`` are drawn from generators seeded
+by ``(seed, r, s)``, so a run resumed from ``OUT/last.pt`` (weights, optimiser and EMA states, step,
+history) continues exactly as the uninterrupted run would. Training stops cleanly (checkpoint saved)
+at ``train.max_steps``, at the wall-clock limit ``train.max_minutes`` or on SIGINT/SIGTERM.
+
+Outputs in ``OUT``: ``last.pt`` (format in :func:`save_checkpoint`), ``log.jsonl``, ``loss.png``.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from motionrefit_addon.core.diffusion import PREDICTIONS, NoiseSchedule
+from motionrefit_addon.core.normalize import Normalizer
+
+from .networks import CONTEXT, Coordinator, CoordinatorConfig, Denoiser, DenoiserConfig, count_parameters
+
+REPO = Path(__file__).resolve().parents[1]
+
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "model": DenoiserConfig().to_dict(),
+    "coordinator": {**CoordinatorConfig().to_dict(), "enabled": True},
+    "diffusion": {"num_steps": 100, "kind": "cosine", "prediction": "x0"},
+    "data": {"fixed_pairs_only": False, "normalizer": "models/data/normalizer.json"},
+    "train": {
+        "seed": 0,
+        "batch_size": 128,               # global (split over DDP ranks)
+        "coordinator_batch_size": 64,
+        "lr": 3e-4,
+        "coordinator_lr": 3e-4,
+        "weight_decay": 0.01,
+        "warmup_steps": 200,
+        "min_lr_fraction": 0.1,          # cosine decay to this fraction of lr at max_steps
+        "grad_clip": 1.0,
+        "cfg_dropout": 0.1,
+        "ema_decay": 0.999,              # 0 disables the EMA copy of the denoiser
+        "coordinator_clean_fraction": 0.5,
+        "max_steps": 20000,
+        "max_minutes": 0,                # 0 = no wall-clock limit
+        "val_every": 500,
+        "val_size": 256,
+        "checkpoint_every": 500,
+        "log_every": 25,
+        "threads": 2,
+        "progress_bar": True,
+    },
+    "sampler": {"steps": 25, "guidance": 2.0, "coordinator_strength": 0.0, "coordinator_steps": 5},
+}
+
+
+# ----------------------------------------------------------------------------------------------
+# configuration
+# ----------------------------------------------------------------------------------------------
+def merge_config(overrides: dict | None) -> dict:
+    """``DEFAULTS`` with ``overrides`` applied section by section; unknown sections/keys are errors."""
+    cfg = copy.deepcopy(DEFAULTS)
+    for section, values in (overrides or {}).items():
+        if section.startswith("_"):           # "_comment" etc.
+            continue
+        if section not in cfg:
+            raise ValueError(f"unknown config section {section!r}; known: {sorted(cfg)}")
+        unknown = set(values) - set(cfg[section])
+        if unknown:
+            raise ValueError(f"unknown keys {sorted(unknown)} in config section {section!r}; "
+                             f"known: {sorted(cfg[section])}")
+        cfg[section].update(values)
+    if cfg["diffusion"]["prediction"] not in PREDICTIONS:
+        raise ValueError(f"diffusion.prediction must be one of {PREDICTIONS}, got {cfg['diffusion']['prediction']!r}")
+    return cfg
+
+
+def load_config(path: Path | str) -> dict:
+    with open(path) as f:
+        return merge_config(json.load(f))
+
+
+def denoiser_config(cfg: dict) -> DenoiserConfig:
+    return DenoiserConfig.from_dict(cfg["model"])
+
+
+def coordinator_config(cfg: dict) -> CoordinatorConfig:
+    return CoordinatorConfig.from_dict({k: v for k, v in cfg["coordinator"].items() if k != "enabled"})
+
+
+# ----------------------------------------------------------------------------------------------
+# data
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class TrainingData:
+    """Samplers (``.sample(n, rng) -> dict``) for training and validation, plus the normaliser."""
+
+    triplets: Any
+    triplets_val: Any
+    coordinator: Any
+    coordinator_val: Any
+    normalizer: Normalizer
+
+
+def real_training_data(cfg: dict) -> TrainingData:
+    """The Bandai Namco samplers of ``models.data`` and the committed normaliser statistics."""
+    try:
+        from .data import CoordinatorSampler, TripletSampler
+    except ImportError as exc:
+        raise SystemExit(f"models.data has no TripletSampler/CoordinatorSampler yet ({exc}); "
+                         "the data package must be in place before training") from exc
+    norm_path = REPO / cfg["data"]["normalizer"]
+    if not norm_path.is_file():
+        raise SystemExit(f"normaliser statistics {norm_path} are missing: they are committed by models.data")
+    normalizer = Normalizer.from_dict(json.loads(norm_path.read_text()))
+    fixed = bool(cfg["data"]["fixed_pairs_only"])
+    return TrainingData(
+        triplets=TripletSampler(split="train", fixed_pairs_only=fixed),
+        triplets_val=TripletSampler(split="val", fixed_pairs_only=fixed),
+        coordinator=CoordinatorSampler(split="train"),
+        coordinator_val=CoordinatorSampler(split="val"),
+        normalizer=normalizer,
+    )
+
+
+def _features(normalizer: Normalizer, kp: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(normalizer.encode(kp))
+
+
+def _step_seed(seed: int, rank: int, step: int, stream: int) -> int:
+    return int(np.random.SeedSequence([seed, rank, step, stream]).generate_state(1, dtype=np.uint64)[0]) >> 1
+
+
+# ----------------------------------------------------------------------------------------------
+# losses
+# ----------------------------------------------------------------------------------------------
+class Trainer:
+    """Holds the networks, optimisers and schedule; one :meth:`step` = one denoiser + one coordinator update."""
+
+    def __init__(self, cfg: dict, data: TrainingData, embed: Callable[[list[str]], np.ndarray],
+                 device: torch.device, rank: int = 0, world_size: int = 1):
+        self.cfg, self.data, self.embed, self.device = cfg, data, embed, device
+        self.rank, self.world_size = rank, world_size
+        tc = cfg["train"]
+        self.schedule = NoiseSchedule.from_dict(cfg["diffusion"])
+        self.prediction = cfg["diffusion"]["prediction"]
+        self.alpha_bar = torch.tensor(self.schedule.alpha_bar, dtype=torch.float32)
+        torch.manual_seed(tc["seed"])                      # identical initial weights on every rank
+        self.denoiser = Denoiser(denoiser_config(cfg)).to(device)
+        self.coordinator_enabled = bool(cfg["coordinator"]["enabled"])
+        self.coordinator = Coordinator(coordinator_config(cfg)).to(device)
+        self.ema = copy.deepcopy(self.denoiser).eval() if tc["ema_decay"] > 0 else None
+        self.den_train, self.coord_train = self.denoiser, self.coordinator
+        if world_size > 1:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+            ids = [device.index] if device.type == "cuda" else None
+            self.den_train = DDP(self.denoiser, device_ids=ids)
+            if self.coordinator_enabled:
+                self.coord_train = DDP(self.coordinator, device_ids=ids)
+        self.opt = torch.optim.AdamW(self.denoiser.parameters(), lr=tc["lr"], weight_decay=tc["weight_decay"])
+        self.coord_opt = torch.optim.AdamW(self.coordinator.parameters(), lr=tc["coordinator_lr"],
+                                           weight_decay=tc["weight_decay"])
+        self.step_count = 0
+        self.history: list[dict] = []
+        self._val_cache: dict | None = None
+
+    # -- learning rate -------------------------------------------------------------------------
+    def lr_factor(self, step: int) -> float:
+        tc = self.cfg["train"]
+        if step < tc["warmup_steps"]:
+            return (step + 1) / tc["warmup_steps"]
+        span = max(tc["max_steps"] - tc["warmup_steps"], 1)
+        frac = min((step - tc["warmup_steps"]) / span, 1.0)
+        lo = tc["min_lr_fraction"]
+        return lo + (1 - lo) * 0.5 * (1 + math.cos(math.pi * frac))
+
+    # -- batches -------------------------------------------------------------------------------
+    def denoiser_batch(self, rng: np.random.Generator, gen: torch.Generator, n: int, dropout: float) -> dict:
+        b = self.data.triplets.sample(n, rng)
+        x0 = _features(self.data.normalizer, b["edited"])
+        orig = _features(self.data.normalizer, b["original"])
+        text = torch.from_numpy(np.asarray(self.embed(list(b["instruction"])), dtype=np.float32))
+        if dropout > 0:
+            keep = (torch.rand(n, generator=gen) >= dropout).float()[:, None]
+            text = text * keep
+        t = torch.randint(0, self.schedule.num_steps, (n,), generator=gen)
+        noise = torch.randn(x0.shape, generator=gen)
+        progress = torch.from_numpy(np.asarray(b["progress"], dtype=np.float32))
+        return {"x0": x0, "original": orig, "text": text, "t": t, "noise": noise, "progress": progress}
+
+    def coordinator_batch(self, rng: np.random.Generator, gen: torch.Generator, n: int, sampler=None) -> dict:
+        b = (sampler or self.data.coordinator).sample(n, rng)
+        x0 = _features(self.data.normalizer, b["window"])
+        t = torch.randint(0, self.schedule.num_steps, (n,), generator=gen)
+        clean = torch.rand(n, generator=gen) < self.cfg["train"]["coordinator_clean_fraction"]
+        t = torch.where(clean, torch.zeros_like(t), t)
+        noise = torch.randn(x0.shape, generator=gen)
+        return {"x0": x0, "t": t, "noise": noise, "label": torch.from_numpy(np.asarray(b["label"], np.float32))}
+
+    def _q_sample(self, x0, t, noise):
+        ab = self.alpha_bar.to(x0.device)[t][:, None, None]
+        return ab.sqrt() * x0 + (1 - ab).sqrt() * noise
+
+    # -- losses --------------------------------------------------------------------------------
+    def denoiser_outputs(self, net, batch: dict):
+        """(prediction, target, x0 estimate, x0) on ``self.device``; context frames of x_t are clean."""
+        bt = {k: v.to(self.device) for k, v in batch.items()}
+        x_t = self._q_sample(bt["x0"], bt["t"], bt["noise"])
+        x_t = torch.cat([bt["x0"][:, :CONTEXT], x_t[:, CONTEXT:]], dim=1)
+        pred = net(x_t, bt["original"], bt["t"].float(), bt["text"], bt["progress"])
+        if self.prediction == "x0":
+            target, x0_hat = bt["x0"], pred
+        else:
+            target = bt["noise"]
+            ab = self.alpha_bar.to(self.device)[bt["t"]][:, None, None]
+            x0_hat = (x_t - (1 - ab).sqrt() * pred) / ab.sqrt()
+        return pred, target, x0_hat, bt["x0"]
+
+    def denoiser_loss(self, net, batch: dict) -> torch.Tensor:
+        pred, target, _, _ = self.denoiser_outputs(net, batch)
+        return F.mse_loss(pred[:, CONTEXT:], target[:, CONTEXT:])
+
+    def coordinator_loss(self, net, batch: dict):
+        bt = {k: v.to(self.device) for k, v in batch.items()}
+        logit = net(self._q_sample(bt["x0"], bt["t"], bt["noise"]), bt["t"].float())
+        loss = F.binary_cross_entropy_with_logits(logit, bt["label"])
+        acc = ((logit > 0).float() == bt["label"]).float().mean()
+        return loss, acc
+
+    # -- one step ------------------------------------------------------------------------------
+    def step(self) -> dict:
+        tc = self.cfg["train"]
+        s = self.step_count
+        rng = np.random.default_rng(_step_seed(tc["seed"], self.rank, s, 0))
+        gen = torch.Generator().manual_seed(_step_seed(tc["seed"], self.rank, s, 1))
+        torch.manual_seed(_step_seed(tc["seed"], self.rank, s, 2))      # dropout inside the networks
+        n = max(tc["batch_size"] // self.world_size, 1)
+        factor = self.lr_factor(s)
+        for g in self.opt.param_groups:
+            g["lr"] = tc["lr"] * factor
+        self.den_train.train()
+        loss = self.denoiser_loss(self.den_train, self.denoiser_batch(rng, gen, n, tc["cfg_dropout"]))
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if tc["grad_clip"] > 0:
+            torch.nn.utils.clip_grad_norm_(self.denoiser.parameters(), tc["grad_clip"])
+        self.opt.step()
+        if self.ema is not None:
+            with torch.no_grad():
+                d = min(tc["ema_decay"], (1 + s) / (10 + s))
+                for pe, p in zip(self.ema.parameters(), self.denoiser.parameters()):
+                    pe.lerp_(p, 1 - d)
+        out = {"step": s + 1, "loss": float(loss.detach()), "lr": tc["lr"] * factor}
+        if self.coordinator_enabled:
+            for g in self.coord_opt.param_groups:
+                g["lr"] = tc["coordinator_lr"] * factor
+            nc = max(tc["coordinator_batch_size"] // self.world_size, 1)
+            self.coord_train.train()
+            closs, acc = self.coordinator_loss(self.coord_train, self.coordinator_batch(rng, gen, nc))
+            self.coord_opt.zero_grad(set_to_none=True)
+            closs.backward()
+            if tc["grad_clip"] > 0:
+                torch.nn.utils.clip_grad_norm_(self.coordinator.parameters(), tc["grad_clip"])
+            self.coord_opt.step()
+            out.update(coord_loss=float(closs.detach()), coord_acc=float(acc))
+        self.step_count += 1
+        return out
+
+    # -- validation ----------------------------------------------------------------------------
+    def _validation_batches(self) -> dict:
+        if self._val_cache is None:
+            tc = self.cfg["train"]
+            n = tc["val_size"]
+            rng = np.random.default_rng([tc["seed"], 7919])
+            gen = torch.Generator().manual_seed(tc["seed"] + 7919)
+            den = self.denoiser_batch(rng, gen, n, dropout=0.0)
+            den["t"] = torch.linspace(0, self.schedule.num_steps - 1, n).round().long()   # every noise level
+            coord = self.coordinator_batch(rng, gen, n, sampler=self.data.coordinator_val)
+            coord["t"] = torch.zeros_like(coord["t"])                       # clean windows, as the sampler asks
+            self._val_cache = {"denoiser": den, "coordinator": coord}
+        return self._val_cache
+
+    @torch.no_grad()
+    def validate(self) -> dict:
+        """Validation: x0-space MSE (clamped x0 estimate, frames 2-15) of the raw and EMA denoisers over
+        all noise levels, and the coordinator's loss and accuracy on clean held-out windows."""
+        batches = self._validation_batches()
+        out = {}
+        for name, net in [("val_x0_mse", self.denoiser), ("val_x0_mse_ema", self.ema)]:
+            if net is None:
+                continue
+            net.eval()
+            _, _, x0_hat, x0 = self.denoiser_outputs(net, batches["denoiser"])
+            out[name] = float(F.mse_loss(x0_hat.clamp(-1, 1)[:, CONTEXT:], x0[:, CONTEXT:]))
+        if self.coordinator_enabled:
+            self.coordinator.eval()
+            loss, acc = self.coordinator_loss(self.coordinator, batches["coordinator"])
+            out.update(val_coord_loss=float(loss), val_coord_acc=float(acc))
+        return out
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def state(self) -> dict:
+        return {
+            "config": self.cfg,
+            "denoiser": (self.ema or self.denoiser).state_dict(),
+            "denoiser_train": self.denoiser.state_dict(),
+            "coordinator": self.coordinator.state_dict(),
+            "normalizer": self.data.normalizer.to_dict(),
+            "step": self.step_count,
+            "optimizer": self.opt.state_dict(),
+            "coordinator_optimizer": self.coord_opt.state_dict(),
+            "rng": {"scheme": "per-step generators seeded by (seed, rank, step)", "seed": self.cfg["train"]["seed"]},
+            "history": self.history,
+        }
+
+    def load_state(self, ck: dict) -> None:
+        self.denoiser.load_state_dict(ck["denoiser_train"])
+        if self.ema is not None:
+            self.ema.load_state_dict(ck["denoiser"])
+        self.coordinator.load_state_dict(ck["coordinator"])
+        self.opt.load_state_dict(ck["optimizer"])
+        self.coord_opt.load_state_dict(ck["coordinator_optimizer"])
+        self.step_count = int(ck["step"])
+        self.history = list(ck.get("history", []))
+
+
+def save_checkpoint(state: dict, out_dir: Path) -> Path:
+    """Write ``out_dir/last.pt`` atomically.
+
+    Format: ``config`` (the full config: model, coordinator, diffusion, data, train, sampler),
+    ``denoiser`` (state_dict to export: the EMA weights when ``train.ema_decay > 0``),
+    ``denoiser_train`` (the optimised weights), ``coordinator`` (state_dict), ``normalizer``
+    (``{"lo", "hi"}``), ``step``, ``optimizer`` / ``coordinator_optimizer`` (AdamW states), ``rng``
+    (how the per-step generators are seeded), ``history`` (the logged metrics)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "last.pt"
+    tmp = out_dir / "last.pt.tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: Path | str) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def plot_history(history: list[dict], path: Path) -> None:
+    """Loss curves: training loss (smoothed), validation x0 MSE, coordinator loss/accuracy."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    train = [h for h in history if "loss" in h]
+    val = [h for h in history if "val_x0_mse" in h]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    if train:
+        steps = np.array([h["step"] for h in train])
+        loss = np.array([h["loss"] for h in train])
+        k = max(1, len(loss) // 50)
+        smooth = np.convolve(loss, np.ones(k) / k, mode="valid")
+        axes[0].plot(steps[k - 1:], smooth, label="train loss")
+    for key in ("val_x0_mse", "val_x0_mse_ema"):
+        pts = [(h["step"], h[key]) for h in val if key in h]
+        if pts:
+            axes[0].plot(*zip(*pts), marker="o", label=key)
+    axes[0].set_yscale("log")
+    axes[0].set_xlabel("step")
+    if axes[0].lines:
+        axes[0].legend()
+    axes[0].set_title("denoiser")
+    for key in ("coord_loss", "val_coord_loss", "val_coord_acc"):
+        pts = [(h["step"], h[key]) for h in history if key in h]
+        if pts:
+            axes[1].plot(*zip(*pts), label=key)
+    axes[1].set_xlabel("step")
+    if axes[1].lines:
+        axes[1].legend()
+    axes[1].set_title("coordinator")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------
+# the loop
+# ----------------------------------------------------------------------------------------------
+def _distributed() -> tuple[int, int]:
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool = False,
+          data: TrainingData | None = None, embed: Callable[[list[str]], np.ndarray] | None = None,
+          stop_after_steps: int | None = None, log: Callable[[str], None] = print) -> dict:
+    """Train per ``cfg`` (a merged config) into ``out_dir``; returns the final state dict.
+
+    ``data`` / ``embed`` default to the real samplers and the shipped text encoder.
+    ``stop_after_steps`` ends this run early (checkpoint saved), like an interruption."""
+    out_dir = Path(out_dir)
+    rank, world_size = _distributed()
+    tc = cfg["train"]
+    if world_size > 1:
+        import torch.distributed as dist
+        if not dist.is_initialized():
+            dist.init_process_group(backend="nccl" if device == "cuda" else "gloo")
+    dev = torch.device(device)
+    if device == "cuda":
+        if not torch.cuda.is_available():
+            raise SystemExit("--device cuda given but torch sees no CUDA device; use --device cpu")
+        dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        torch.cuda.set_device(dev)
+    if tc["threads"]:
+        torch.set_num_threads(int(tc["threads"]))
+    data = data or real_training_data(cfg)
+    if embed is None:
+        from .text_cache import InstructionEmbeddings
+        embed = InstructionEmbeddings.shipped()
+    trainer = Trainer(cfg, data, embed, dev, rank, world_size)
+    ck_path = out_dir / "last.pt"
+    if resume and ck_path.is_file():
+        ck = load_checkpoint(ck_path)
+        saved = {k: v for k, v in ck["config"].items() if k != "train"}
+        if saved != {k: v for k, v in cfg.items() if k != "train"}:
+            raise SystemExit(f"{ck_path} was trained with a different model/data config; use another --out "
+                             "or the checkpoint's own config")
+        trainer.load_state(ck)
+        log(f"resumed from {ck_path} at step {trainer.step_count}")
+    elif resume:
+        log(f"--resume: no {ck_path} yet, starting from scratch")
+    if rank == 0:
+        log(f"denoiser {count_parameters(trainer.denoiser) / 1e6:.2f} M params, coordinator "
+            f"{count_parameters(trainer.coordinator) / 1e6:.2f} M ({'on' if trainer.coordinator_enabled else 'off'}), "
+            f"prediction {trainer.prediction}, batch {tc['batch_size']} x {world_size} rank(s), device {dev}")
+
+    stop = {"signal": None}
+
+    def on_signal(signum, _frame):
+        stop["signal"] = signum
+
+    old_handlers = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            old_handlers[sig] = signal.signal(sig, on_signal)
+        except ValueError:            # not the main thread
+            pass
+
+    bar = None
+    if rank == 0 and tc["progress_bar"]:
+        from tqdm import tqdm
+        bar = tqdm(total=tc["max_steps"], initial=trainer.step_count, desc="train", dynamic_ncols=True, file=sys.stderr)
+    start = time.monotonic()
+    steps_this_run = 0
+    log_file = None
+    if rank == 0:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        log_file = open(out_dir / "log.jsonl", "a")
+    reason = "max_steps"
+    try:
+        while trainer.step_count < tc["max_steps"]:
+            t0 = time.monotonic()
+            metrics = trainer.step()
+            steps_this_run += 1
+            metrics["step_seconds"] = time.monotonic() - t0
+            s = trainer.step_count
+            record = None
+            if s % tc["log_every"] == 0 or s == 1:
+                record = dict(metrics)
+            if s % tc["val_every"] == 0 or s == tc["max_steps"]:
+                record = {**(record or metrics), **trainer.validate()}
+                if rank == 0:
+                    log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in record.items()))
+            if record is not None:
+                trainer.history.append(record)
+                if log_file:
+                    log_file.write(json.dumps(record) + "\n")
+                    log_file.flush()
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{metrics['loss']:.4f}", **({"c_acc": f"{metrics['coord_acc']:.2f}"}
+                                                                  if "coord_acc" in metrics else {}))
+            elapsed_min = (time.monotonic() - start) / 60
+            want_stop = 0
+            if tc["max_minutes"] and elapsed_min >= tc["max_minutes"]:
+                want_stop, reason = 1, f"wall-clock limit {tc['max_minutes']} min"
+            if stop["signal"] is not None:
+                want_stop, reason = 1, f"signal {stop['signal']}"
+            if stop_after_steps is not None and steps_this_run >= stop_after_steps:
+                want_stop, reason = 1, "stop_after_steps"
+            if world_size > 1:                   # every rank stops at the same step
+                import torch.distributed as dist
+                flag = torch.tensor([want_stop], device=dev)
+                dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+                want_stop = int(flag.item())
+            if want_stop or s % tc["checkpoint_every"] == 0:
+                if rank == 0:
+                    save_checkpoint(trainer.state(), out_dir)
+                    plot_history(trainer.history, out_dir / "loss.png")
+            if want_stop:
+                break
+        else:
+            if rank == 0:
+                save_checkpoint(trainer.state(), out_dir)
+                plot_history(trainer.history, out_dir / "loss.png")
+    finally:
+        if bar is not None:
+            bar.close()
+        if log_file:
+            log_file.close()
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+    if rank == 0:
+        rate = (time.monotonic() - start) / max(steps_this_run, 1)
+        log(f"stopped at step {trainer.step_count} ({reason}); {steps_this_run} steps this run, "
+            f"{rate:.3f} s/step; checkpoint {ck_path}")
+    if world_size > 1:
+        import torch.distributed as dist
+        dist.barrier()
+    return trainer.state()
+
+
+def main(argv: list[str] | None = None, *, data: TrainingData | None = None,
+         embed: Callable[[list[str]], np.ndarray] | None = None) -> dict:
+    """The command line; returns the final training state (see :func:`save_checkpoint`)."""
+    ap = argparse.ArgumentParser(prog="python -m models.train", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", required=True, help="JSON config (sections model, coordinator, diffusion, data, train, sampler)")
+    ap.add_argument("--out", default=None, help="output folder (default checkpoints/<config name>)")
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    ap.add_argument("--resume", action="store_true", help="continue from OUT/last.pt if it exists")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (overrides train.threads)")
+    ap.add_argument("--max-minutes", type=float, default=None, help="override train.max_minutes")
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config)
+    if args.threads is not None:
+        cfg["train"]["threads"] = args.threads
+    if args.max_minutes is not None:
+        cfg["train"]["max_minutes"] = args.max_minutes
+    out = Path(args.out) if args.out else REPO / "checkpoints" / Path(args.config).stem
+    state = train(cfg, out, device=args.device, resume=args.resume, data=data, embed=embed)
+    if int(os.environ.get("WORLD_SIZE", 1)) > 1:
+        import torch.distributed as dist
+        dist.destroy_process_group()
+    return state
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""Training: loss goes down, the coordinator learns, resume is exact, wall-clock stop, DDP (2 gloo ranks)."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytestmark = pytest.mark.torch
+
+from models import train as T  # noqa: E402
+from models.text_cache import InstructionEmbeddings  # noqa: E402
+from tests.models.synthetic import synthetic_embed, synthetic_training_data  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+TINY = REPO / "models" / "configs" / "tiny.json"
+
+
+def tiny(**train):
+    cfg = T.load_config(TINY)
+    cfg["train"].update(train)
+    return cfg
+
+
+def quiet(_msg):
+    pass
+
+
+@pytest.fixture(scope="module")
+def data():
+    return synthetic_training_data()
+
+
+def test_loss_decreases_and_coordinator_beats_chance(data, tmp_path):
+    cfg = tiny(max_steps=60, val_every=60, checkpoint_every=60)
+    before = T.Trainer(cfg, data, synthetic_embed, torch.device("cpu")).validate()
+    state = T.train(cfg, tmp_path, data=data, embed=synthetic_embed, log=quiet)
+    after = state["history"][-1]
+    assert state["step"] == 60
+    assert after["val_x0_mse"] < 0.25 * before["val_x0_mse"]
+    assert after["val_x0_mse_ema"] < 0.5 * before["val_x0_mse_ema"]
+    assert before["val_coord_acc"] <= 0.6
+    assert after["val_coord_acc"] >= 0.8                     # held-out windows, chance is 0.5
+    train_losses = [h["loss"] for h in state["history"] if "loss" in h]
+    assert np.mean(train_losses[-3:]) < 0.5 * np.mean(train_losses[:2])
+    assert (tmp_path / "loss.png").stat().st_size > 1000
+    assert len((tmp_path / "log.jsonl").read_text().splitlines()) == len(state["history"])
+    ck = T.load_checkpoint(tmp_path / "last.pt")
+    assert set(ck) >= {"config", "denoiser", "coordinator", "normalizer", "step", "optimizer", "rng"}
+    assert set(ck["config"]) == {"model", "coordinator", "diffusion", "data", "train", "sampler"}
+    assert ck["normalizer"] == data.normalizer.to_dict()
+
+
+def test_eps_prediction_trains_too(data, tmp_path):
+    cfg = tiny(max_steps=30, val_every=30, checkpoint_every=30)
+    cfg["diffusion"]["prediction"] = "eps"
+    cfg["coordinator"]["enabled"] = False
+    before = T.Trainer(cfg, data, synthetic_embed, torch.device("cpu")).validate()
+    state = T.train(cfg, tmp_path, data=data, embed=synthetic_embed, log=quiet)
+    assert state["history"][-1]["val_x0_mse"] < before["val_x0_mse"]
+    assert "coord_loss" not in state["history"][-1]                # coordinator off: not trained
+
+
+def test_resume_gives_the_uninterrupted_result(data, tmp_path):
+    cfg = tiny(max_steps=7, checkpoint_every=3, val_every=5, log_every=1)
+    full = T.train(cfg, tmp_path / "full", data=data, embed=synthetic_embed, log=quiet)
+    part = T.train(cfg, tmp_path / "cut", data=data, embed=synthetic_embed, stop_after_steps=4, log=quiet)
+    assert part["step"] == 4
+    resumed = T.train(cfg, tmp_path / "cut", data=data, embed=synthetic_embed, resume=True, log=quiet)
+    assert resumed["step"] == 7
+    for key in ("denoiser", "denoiser_train", "coordinator"):
+        for name, tensor in full[key].items():
+            assert torch.equal(tensor, resumed[key][name]), (key, name)
+    assert [h["loss"] for h in full["history"]] == [h["loss"] for h in resumed["history"]]
+    other = tiny(max_steps=7)
+    other["model"]["d_model"] = 16
+    with pytest.raises(SystemExit, match="different model"):
+        T.train(other, tmp_path / "cut", data=data, embed=synthetic_embed, resume=True, log=quiet)
+
+
+def test_wall_clock_limit_stops_cleanly(data, tmp_path):
+    cfg = tiny(max_steps=10_000, max_minutes=0.0001)
+    messages = []
+    state = T.train(cfg, tmp_path, data=data, embed=synthetic_embed, log=messages.append)
+    assert 1 <= state["step"] < 10_000
+    assert "wall-clock limit" in messages[-1]
+    assert T.load_checkpoint(tmp_path / "last.pt")["step"] == state["step"]
+
+
+def test_config_errors_are_clear():
+    with pytest.raises(ValueError, match="unknown keys"):
+        T.merge_config({"train": {"batchsize": 3}})
+    with pytest.raises(ValueError, match="unknown config section"):
+        T.merge_config({"optimiser": {}})
+    with pytest.raises(ValueError, match="prediction"):
+        T.merge_config({"diffusion": {"prediction": "v"}})
+    shipped = T.load_config(REPO / "models" / "configs" / "shipped.json")
+    assert shipped["train"]["max_minutes"] > 0
+
+
+def test_instruction_embeddings_compute_each_text_once():
+    calls = []
+
+    def embed(texts):
+        calls.append(list(texts))
+        return synthetic_embed(texts)
+
+    cache = InstructionEmbeddings(embed)
+    a = cache(["walk faster", "crouch while walking", "walk faster"])
+    b = cache(["crouch while walking", "walk faster"])
+    assert calls == [["crouch while walking", "walk faster"]]
+    np.testing.assert_array_equal(a[0], b[1])
+    assert a.shape == (3, 384) and a.dtype == np.float32
+
+
+def test_ddp_two_gloo_ranks_stay_in_sync(tmp_path):
+    cfg = json.loads(TINY.read_text())
+    cfg["train"].update(max_steps=4, checkpoint_every=2, val_every=4)
+    config = tmp_path / "ddp.json"
+    config.write_text(json.dumps(cfg))
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(torchrun + ["-m", "tests.models.train_synthetic", "--config", str(config),
+                                      "--out", str(tmp_path / "out")],
+                          cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    assert "x 2 rank(s)" in proc.stdout
+    digests = {(tmp_path / "out" / f"rank{r}.sha").read_text() for r in (0, 1)}
+    assert len(digests) == 1                                   # both ranks hold the same weights
+    assert T.load_checkpoint(tmp_path / "out" / "last.pt")["step"] == 4
