@@ -57,8 +57,14 @@ def _max_rotation_angle(a: Clip, b: Clip) -> float:
 @pytest.mark.parametrize("naming", ["mpi", "meshcapade"])
 def test_keypoints_match_blender_pose(empty_blend, naming, key_random_motion, blender_joint_positions):
     obj = _transformed_rig(empty_blend, naming, parent_empty=(naming == "mpi"))
+    if naming == "meshcapade":
+        empty_blend.unit_settings.scale_length = 0.5  # metres per Blender unit
     rng = np.random.default_rng(7)
     key_random_motion(obj, rng, frames=range(3, 30, 4), pelvis_step=_step(naming))
+    root = obj.pose.bones["root"]
+    for f in (5, 17):  # the root bone moves too
+        root.location = tuple(rng.normal(size=3) * _step(naming))
+        root.keyframe_insert("location", frame=f)
     clip = read_action(obj)
     rig = detect_rig(obj)
     assert clip.start_frame == 3 and clip.num_frames == 25
