@@ -1,0 +1,114 @@
+"""``python -m models.data <command>``: corpus preparation and inspection.
+
+Commands:
+
+* ``prepare [--bandai DIR] [--processes N]``: unpack the archives and retarget every clip into
+  ``cache/corpus`` (incremental; prints skipped clips and why).
+* ``splits``: write ``models/data/splits.json`` (by take, stratified; see ``splits.py``).
+* ``stats [--markdown]``: clips, hours and frames per content and style, per split.
+* ``check-masks``: motion-energy check of ``annotations/masks.json`` against the clips.
+* ``normalizer``: fit ``models/data/normalizer.json`` over training windows.
+* ``sheet --out docs/figures/triplets.png``: stick-figure sheet of a few triplets.
+* ``bench``: triplet-sampler throughput (windows/s) on one core.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+
+def _single_core() -> None:
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
+def cmd_prepare(args) -> int:
+    from .corpus import prepare
+    from .paths import ensure_bandai_unpacked
+    root = Path(args.bandai) if args.bandai else ensure_bandai_unpacked()
+    report = prepare(root, processes=args.processes)
+    print(report.summary())
+    return 0
+
+
+def cmd_splits(args) -> int:
+    from .corpus import bandai_files
+    from .labels import parse_stem
+    from .paths import ensure_bandai_unpacked
+    from .splits import SPLITS_PATH, make_splits, save_splits
+    root = Path(args.bandai) if args.bandai else ensure_bandai_unpacked()
+    labels = [parse_stem(p.stem) for p in bandai_files(root)]
+    splits = make_splits(labels)
+    save_splits(splits)
+    print(f"wrote {SPLITS_PATH}: " + ", ".join(f"{k} {len(v)}" for k, v in splits.items()))
+    return 0
+
+
+def cmd_stats(args) -> int:
+    from .stats import corpus_table
+    print(corpus_table(markdown=args.markdown))
+    return 0
+
+
+def cmd_check_masks(args) -> int:
+    from .stats import check_masks_report
+    text, flagged = check_masks_report(verbose=args.verbose)
+    print(text)
+    return 0
+
+
+def cmd_normalizer(args) -> int:
+    from .normalizer import NORMALIZER_PATH, fit_normalizer
+    norm = fit_normalizer()
+    print(f"wrote {NORMALIZER_PATH}: lo {norm.lo} hi {norm.hi}")
+    return 0
+
+
+def cmd_sheet(args) -> int:
+    from .sheet import draw_sheet
+    out = draw_sheet(Path(args.out), seed=args.seed)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import run_bench
+    print(run_bench(batch=args.batch, seconds=args.seconds))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m models.data", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("prepare", help="retarget the Bandai clips into cache/corpus")
+    p.add_argument("--bandai", help="an unpacked Bandai folder (default: unpack the shared archives)")
+    p.add_argument("--processes", type=int, default=2)
+    p.set_defaults(func=cmd_prepare)
+    p = sub.add_parser("splits", help="write models/data/splits.json")
+    p.add_argument("--bandai")
+    p.set_defaults(func=cmd_splits)
+    p = sub.add_parser("stats", help="corpus table per content/style/split")
+    p.add_argument("--markdown", action="store_true")
+    p.set_defaults(func=cmd_stats)
+    p = sub.add_parser("check-masks", help="motion-energy check of the content masks")
+    p.add_argument("--verbose", action="store_true")
+    p.set_defaults(func=cmd_check_masks)
+    p = sub.add_parser("normalizer", help="fit models/data/normalizer.json")
+    p.set_defaults(func=cmd_normalizer)
+    p = sub.add_parser("sheet", help="stick-figure sheet of triplets")
+    p.add_argument("--out", default="docs/figures/triplets.png")
+    p.add_argument("--seed", type=int, default=3)
+    p.set_defaults(func=cmd_sheet)
+    p = sub.add_parser("bench", help="sampler throughput on one core")
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.set_defaults(func=cmd_bench)
+    args = parser.parse_args(argv)
+    _single_core()
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
