@@ -65,6 +65,11 @@ def main(zip_path: str, weights_dir: str) -> int:
     result["instruction"] = obj.animation_data.action["motionrefit"]["instruction"]
     result["operator_module"] = bpy.types.MOTIONREFIT_OT_edit.__module__
     result["cli_command_registered"] = bool(sys.modules[module_name + ".blender.cli_command"]._handles)
+    cli_command = sys.modules[module_name + ".blender.cli_command"]
+    result["cli_help_exit"] = cli_command.motionrefit_command(["--help"])
+    import addon_utils
+    addon_utils.disable(module_name, default_set=True)
+    result["unregistered_on_disable"] = not hasattr(bpy.types.Scene, "motionrefit") and not cli_command._handles
     print("RESULT " + json.dumps(result))
     return 0
 

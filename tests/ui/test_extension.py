@@ -91,6 +91,7 @@ def test_installed_extension_runs_an_edit(built_zip, tiny_weights):
     assert result["operator_module"].startswith("bl_ext.user_default.motionrefit.")
     assert result["edit"] == ["FINISHED"] and result["assigned"] == "Walk | wave with the right hand"
     assert result["instruction"] == "wave with the right hand" and result["cli_command_registered"]
+    assert result["cli_help_exit"] == 0 and result["unregistered_on_disable"]
     # The edit ran on the bundled wheels, unpacked into the extensions' shared site-packages.
     assert result["onnxruntime_from"].startswith(result["wheel_dir"])
     assert result["tokenizers_from"].startswith(result["wheel_dir"])
