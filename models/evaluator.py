@@ -34,7 +34,7 @@ INPUT_DIM = NUM_KEYPOINTS * 3 * 2 + 3
 class EvaluatorConfig:
     max_frames: int = 32
     d_model: int = 128
-    n_layers: int = 3
+    n_layers: int = 2
     n_heads: int = 4
     ff_mult: int = 2
     dropout: float = 0.1

@@ -169,7 +169,7 @@ def _mean_dicts(ds):
     return {k: float(np.mean([d[k] for d in ds])) for k in ds[0]}
 
 
-def train_evaluator(train: WindowSource, val: WindowSource | None, *, steps: int = 3000, batch: int = 128,
+def train_evaluator(train: WindowSource, val: WindowSource | None, *, steps: int = 1500, batch: int = 128,
                     lr: float = 1e-3, seed: int = 0, threads: int = 1, log_every: int = 250, cfg=None,
                     log=print):
     """Train a :class:`models.evaluator.RetrievalEvaluator` from scratch (deterministic for ``seed`` and
@@ -196,7 +196,7 @@ def train_evaluator(train: WindowSource, val: WindowSource | None, *, steps: int
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         sched.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
         if log and (step % log_every == 0 or step == steps):
             log(f"evaluator step {step}/{steps}  loss {np.mean(losses[-log_every:]):.3f}  {time.time() - t0:.0f}s")
     model.eval()

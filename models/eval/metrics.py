@@ -106,7 +106,8 @@ def frechet_distance(a: np.ndarray, b: np.ndarray) -> float:
     root_a = _psd_sqrt(s_a)
     cross = root_a @ s_b @ root_a
     tr_cross = float(np.sum(np.sqrt(np.clip(np.linalg.eigvalsh((cross + cross.T) / 2.0), 0.0, None))))
-    return float(np.sum((mu_a - mu_b) ** 2) + np.trace(s_a) + np.trace(s_b) - 2.0 * tr_cross)
+    fid = float(np.sum((mu_a - mu_b) ** 2) + np.trace(s_a) + np.trace(s_b) - 2.0 * tr_cross)
+    return max(fid, 0.0)  # identical sets give a tiny negative rounding residue
 
 
 def foot_score(positions: np.ndarray, fps: float, *, foot_joints=FOOT_KEYPOINTS, up_axis: int = 1,

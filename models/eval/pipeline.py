@@ -21,7 +21,7 @@ from .harness import METHOD_TITLES, Networks, TestSet, generate, keypoints_moved
 
 REPO = Path(__file__).resolve().parents[2]
 EVALUATOR_PATH = Path(__file__).resolve().parent / "weights" / "evaluator.pt"
-EVALUATOR_STEPS = 3000
+EVALUATOR_STEPS = 1500
 EVALUATOR_SEED = 0
 TEST_SEED = 20251214
 
