@@ -145,3 +145,31 @@ def time_reference(checkpoint, original: np.ndarray, text_embedding: np.ndarray,
                                   seed=seed, coordinator_strength=coordinator_strength if coord is not None else 0.0)
         times.append(stats["seconds"])
     return {**stats, "seconds": min(times), "seconds_all": times, "threads": threads, "torch": torch.__version__}
+
+
+def reference_row(clip, text_embedding: np.ndarray, checkpoint=None, *, threads: int = 2, seed: int = 0,
+                  repeats: int = 1) -> dict:
+    """The benchmark's reference row for a :class:`~motionrefit_addon.core.clip.Clip` at any frame rate.
+
+    The clip is resampled to the model rate and run through :func:`reference_edit` with the torch weights of
+    ``checkpoint`` (default: the full model found under ``checkpoints/``, see
+    :func:`models.eval.pipeline.find_checkpoints`). ``text_embedding (384,)`` is the instruction's shipped
+    MiniLM embedding (the bench's own). Returns :func:`time_reference`'s dict plus ``"checkpoint"``; the
+    time covers the sampler loop only (the add-on row to compare with is the bench's ``sampler_s``)."""
+    from pathlib import Path
+
+    from motionrefit_addon.core.axes import MODEL_FPS
+    from motionrefit_addon.core.fk import keypoints
+    from motionrefit_addon.core.resample import resample_clip
+
+    if checkpoint is None:
+        from .pipeline import REPO, find_checkpoints
+
+        found = find_checkpoints(REPO / "checkpoints")
+        if "full" not in found:
+            raise FileNotFoundError("no trained checkpoint under checkpoints/*/last.pt for the reference row: "
+                                    "pass checkpoint= (the last.pt the shipped ONNX weights were exported from)")
+        checkpoint = found["full"]
+    kp = keypoints(resample_clip(clip, MODEL_FPS))
+    out = time_reference(checkpoint, kp, text_embedding, threads=threads, seed=seed, repeats=repeats)
+    return {**out, "checkpoint": str(Path(checkpoint))}

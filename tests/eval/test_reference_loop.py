@@ -47,3 +47,19 @@ def test_reference_loop_without_coordinator(nets):
     assert stats["coordinator_calls"] == 0 and stats["denoiser_calls"] == 200
     other, _ = reference_edit(kp, np.zeros(384, np.float32), den, None, norm, seed=5)
     assert np.abs(other - out).max() > 1e-4  # the seed matters
+
+
+def test_reference_row_on_a_clip_from_a_checkpoint(tmp_path, nets):
+    from models.eval.reference_loop import reference_row
+    from models.train import merge_config
+
+    den, coord = nets
+    cfg = merge_config({"model": {"d_model": 32, "n_layers": 1, "n_heads": 2},
+                        "coordinator": {"d_model": 32, "n_layers": 1, "n_heads": 2}})
+    ck = tmp_path / "last.pt"
+    torch.save({"config": cfg, "denoiser": den.state_dict(), "coordinator": coord.state_dict(),
+                "normalizer": {"lo": [-1.0, -0.1, -1.0], "hi": [1.0, 2.0, 1.0]}, "step": 1}, ck)
+    clip = Clip.rest(48, 30.0, neutral_skeleton())  # 1.6 s at 30 fps -> 16 model frames, one window
+    row = reference_row(clip, np.zeros(384, np.float32), ck, threads=1)
+    assert row["windows"] == 1 and row["denoiser_calls"] == 200 and row["coordinator_calls"] == 4
+    assert row["seconds"] > 0 and row["checkpoint"] == str(ck)
