@@ -214,55 +214,113 @@ def _curve_map(action, obj) -> dict:
     return out
 
 
-def _sample(fc, frames: np.ndarray) -> np.ndarray:
-    """F-curve values at integer ``frames`` (float64): key values read in bulk where a key
-    sits exactly on the frame, ``fcurve.evaluate`` elsewhere (and whenever modifiers exist)."""
-    out = np.empty(len(frames))
+#: Above this many F-curve evaluations a read bakes the curves in C instead (see _bake_curves).
+BAKE_THRESHOLD = 2000
+
+
+def _key_values(fc, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(values (F,), todo)``: key values read in bulk for the ``frames`` that carry a key, and
+    the indices of the frames that still need evaluating (all of them if the curve has
+    modifiers or unsorted keys)."""
+    out = np.zeros(len(frames))
     n = len(fc.keyframe_points)
-    todo = np.arange(len(frames))
-    if n and len(fc.modifiers) == 0:
-        co = np.empty(2 * n, dtype=np.float32)
-        fc.keyframe_points.foreach_get("co", co)
-        x = co[0::2].astype(np.float64)
-        y = co[1::2].astype(np.float64)
-        if np.all(np.diff(x) > 0):
-            idx = np.clip(np.searchsorted(x, frames), 0, n - 1)
-            hit = x[idx] == frames
-            out[hit] = y[idx[hit]]
-            todo = np.nonzero(~hit)[0]
-    evaluate = fc.evaluate
-    for k in todo:
-        out[k] = evaluate(float(frames[k]))
+    if n == 0 or len(fc.modifiers):
+        return out, np.arange(len(frames))
+    co = np.empty(2 * n, dtype=np.float32)
+    fc.keyframe_points.foreach_get("co", co)
+    x = co[0::2].astype(np.float64)
+    y = co[1::2].astype(np.float64)
+    if not np.all(np.diff(x) > 0):
+        return out, np.arange(len(frames))
+    idx = np.clip(np.searchsorted(x, frames), 0, n - 1)
+    hit = x[idx] == frames
+    out[hit] = y[idx[hit]]
+    return out, np.nonzero(~hit)[0]
+
+
+def _bake_curves(action, obj, keys: list, frames: np.ndarray) -> dict:
+    """Blender's own evaluation of the F-curves ``keys`` at the contiguous integer ``frames``,
+    in bulk: a temporary copy of the action has those curves converted to samples
+    (``FCurve.convert_to_samples``, the same evaluation as ``fcurve.evaluate``, modifiers
+    included), which are read with ``foreach_get``; the copy is removed again and the source
+    action is not touched. Curves whose samples don't line up are left out (callers evaluate)."""
+    first, last = int(frames[0]), int(frames[-1])
+    wanted = set(keys)
+    out = {}
+    copy = action.copy()
+    try:
+        for fc in compat.action_fcurves(copy, obj, slot_identifier=compat.slot_identifier(action, obj)):
+            key = (fc.data_path, fc.array_index)
+            if key not in wanted:
+                continue
+            fc.convert_to_samples(first, last + 1)  # end is exclusive
+            points = fc.sampled_points
+            if len(points) != len(frames):
+                continue
+            co = np.empty(2 * len(points), dtype=np.float32)
+            points.foreach_get("co", co)
+            if np.array_equal(co[0::2], frames):
+                out[key] = co[1::2].astype(np.float64)
+    finally:
+        bpy.data.actions.remove(copy)
     return out
 
 
-def _channels(curves: dict, data_path: str, count: int, current, frames: np.ndarray) -> np.ndarray:
-    """``(F, count)`` values of a vector property: sampled F-curves, or the pose bone's current
+def _sample_curves(action, obj, curves: dict, paths: set, frames: np.ndarray) -> dict:
+    """``{(data_path, index): (F,) float64}`` for the live curves on ``paths`` at ``frames``.
+
+    Frames with a key are read from the keys; the rest come from ``fcurve.evaluate`` or, when
+    there are many (sparse keys), from :func:`_bake_curves` -- identical numbers either way."""
+    values, pending = {}, []
+    for key, fc in curves.items():
+        if key[0] not in paths:
+            continue
+        vals, todo = _key_values(fc, frames)
+        values[key] = vals
+        if len(todo):
+            pending.append((key, fc, todo))
+    if sum(len(todo) for _, _, todo in pending) > BAKE_THRESHOLD:
+        baked = _bake_curves(action, obj, [key for key, _, _ in pending], frames)
+        values.update(baked)
+        pending = [p for p in pending if p[0] not in baked]
+    for key, fc, todo in pending:
+        evaluate, vals = fc.evaluate, values[key]
+        for k in todo:
+            vals[k] = evaluate(float(frames[k]))
+    return values
+
+
+def _channels(sampled: dict, data_path: str, count: int, current, num_frames: int) -> np.ndarray:
+    """``(F, count)`` values of a vector property: its sampled curves, or the pose bone's current
     value for channels without a curve (what Blender shows for unanimated channels)."""
-    out = np.empty((len(frames), count))
+    out = np.empty((num_frames, count))
     for i in range(count):
-        fc = curves.get((data_path, i))
-        out[:, i] = _sample(fc, frames) if fc is not None else float(current[i])
+        v = sampled.get((data_path, i))
+        out[:, i] = v if v is not None else float(current[i])
     return out
 
 
-def _read_rotation(pose_bone, curves: dict, frames: np.ndarray) -> np.ndarray:
-    """``(F, 4)`` pose-basis rotation of ``pose_bone`` (wxyz), whatever its rotation mode."""
+def _rotation_property(pose_bone) -> tuple[str, int]:
+    """``(property name, channel count)`` of the rotation ``pose_bone`` uses."""
     mode = pose_bone.rotation_mode
-    name = pose_bone.name
+    if mode in _ROTATION_PROPS:
+        return _ROTATION_PROPS[mode]
+    if mode in EULER_ORDERS:
+        return "rotation_euler", 3
+    raise RigError(f"Bone '{pose_bone.name}' has unsupported rotation mode {mode!r}")
+
+
+def _read_rotation(pose_bone, sampled: dict, num_frames: int) -> np.ndarray:
+    """``(F, 4)`` pose-basis rotation of ``pose_bone`` (wxyz), whatever its rotation mode."""
+    prop, count = _rotation_property(pose_bone)
+    v = _channels(sampled, compat.bone_data_path(pose_bone.name, prop), count,
+                  getattr(pose_bone, prop), num_frames)
+    mode = pose_bone.rotation_mode
     if mode == "QUATERNION":
-        v = _channels(curves, compat.bone_data_path(name, "rotation_quaternion"), 4,
-                      pose_bone.rotation_quaternion, frames)
         return _normalized_quaternions(v)
     if mode == "AXIS_ANGLE":
-        v = _channels(curves, compat.bone_data_path(name, "rotation_axis_angle"), 4,
-                      pose_bone.rotation_axis_angle, frames)
         return axis_angle_to_quaternion(v)
-    if mode in EULER_ORDERS:
-        v = _channels(curves, compat.bone_data_path(name, "rotation_euler"), 3,
-                      pose_bone.rotation_euler, frames)
-        return euler_to_quaternion(v, mode)
-    raise RigError(f"Bone '{name}' has unsupported rotation mode {mode!r}")
+    return euler_to_quaternion(v, mode)
 
 
 def _keyed_frame_range(action, curves: dict, chain: _Chain) -> tuple[int, int]:
@@ -333,14 +391,21 @@ def read_action(obj, action=None, frame_range: tuple[int, int] | None = None, *,
     F, n = len(frames), len(chain.names)
 
     pose_bones = obj.pose.bones
+    paths = set()
+    for i, name in enumerate(chain.names):
+        paths.add(compat.bone_data_path(name, _rotation_property(pose_bones[name])[0]))
+        if chain.joint[i] <= 0:  # pelvis and its ancestors: their location matters
+            paths.add(compat.bone_data_path(name, "location"))
+    sampled = _sample_curves(action, obj, curves, paths, frames)
+
     M = np.empty((F, n, 3, 3))
     T = np.empty((F, n, 3))
     for i, name in enumerate(chain.names):
         pb = pose_bones[name]
-        basis = Q.to_matrix(_read_rotation(pb, curves, frames))
+        basis = Q.to_matrix(_read_rotation(pb, sampled, F))
         p = chain.parent[i]
-        moves = chain.joint[i] <= 0  # pelvis and its ancestors: their location matters
-        loc = (_channels(curves, compat.bone_data_path(name, "location"), 3, pb.location, frames)
+        moves = chain.joint[i] <= 0
+        loc = (_channels(sampled, compat.bone_data_path(name, "location"), 3, pb.location, F)
                if moves else None)
         if p < 0:
             M[:, i] = chain.rest_rot[i] @ basis
@@ -436,9 +501,7 @@ def write_action(obj, clip: Clip, name: str, *, assign: bool = True, interpolati
     channels = []
     for i, bone in enumerate(chain.names):
         mode = pose_bones[bone].rotation_mode
-        if mode not in _ROTATION_PROPS and mode not in EULER_ORDERS:
-            raise RigError(f"Bone '{bone}' has unsupported rotation mode {mode!r}")
-        prop = _ROTATION_PROPS.get(mode, ("rotation_euler", 3))[0]
+        prop = _rotation_property(pose_bones[bone])[0]
         channels.append((bone, prop, _quaternions_to_mode(quats[:, i], basis[:, i], mode)))
         if chain.joint[i] <= 0:
             channels.append((bone, "location", loc[:, i]))

@@ -54,15 +54,28 @@ def _slot_for(action, obj):
     return slots[0]
 
 
-def action_fcurves(action, obj=None) -> list:
+def slot_identifier(action, obj=None) -> str | None:
+    """Identifier of the slot of ``action`` whose F-curves animate ``obj`` (``None`` on 4.2 or
+    when the action has no slot)."""
+    if not HAS_SLOTTED_ACTIONS:
+        return None
+    slot = _slot_for(action, obj)
+    return slot.identifier if slot is not None else None
+
+
+def action_fcurves(action, obj=None, *, slot_identifier: str | None = None) -> list:
     """The F-curves of ``action`` that would animate ``obj``, as a list (may be empty).
 
     On 4.4+ this is the channelbag of the slot ``obj`` uses (or the best matching slot when the
-    action is not assigned to ``obj``); on 4.2 it is ``action.fcurves``.
+    action is not assigned to ``obj``; or the slot called ``slot_identifier`` when given); on
+    4.2 it is ``action.fcurves``.
     """
     if not HAS_SLOTTED_ACTIONS:
         return list(action.fcurves)
-    slot = _slot_for(action, obj)
+    if slot_identifier is not None:
+        slot = next((s for s in action.slots if s.identifier == slot_identifier), None)
+    else:
+        slot = _slot_for(action, obj)
     if slot is None:
         return []
     curves: list = []

@@ -247,16 +247,17 @@ def test_ten_second_clip_reads_and_writes_fast(empty_blend):
     rot = Q.from_axis_angle(rng.uniform(-0.6, 0.6, size=(F, NUM_JOINTS, 3)))
     root = sk.offsets[0] + np.cumsum(rng.normal(scale=0.01, size=(F, 3)), axis=0)
     write_action(obj, Clip(30.0, sk, rot, root, start_frame=1), "source")
-    t0 = time.perf_counter()
+    # CPU time, not wall time: the test machine's cores are shared with other jobs.
+    t0, c0 = time.perf_counter(), time.process_time()
     clip = read_action(obj)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     write_action(obj, clip, "copy")
-    t2 = time.perf_counter()
-    print(f"\n10 s @ 30 fps on {bpy.app.version_string}: read {1e3 * (t1 - t0):.0f} ms, "
-          f"write {1e3 * (t2 - t1):.0f} ms")
+    t2, c2 = time.perf_counter(), time.process_time()
+    print(f"\n10 s @ 30 fps on {bpy.app.version_string}: read {1e3 * (t1 - t0):.0f} ms "
+          f"({1e3 * (c1 - c0):.0f} ms CPU), write {1e3 * (t2 - t1):.0f} ms ({1e3 * (c2 - c1):.0f} ms CPU)")
     assert clip.num_frames == F
     assert np.abs(clip.root_positions - root).max() < LOSSLESS
-    assert (t1 - t0) + (t2 - t1) < 1.0
+    assert (c2 - c0) < 1.0
 
 
 def test_any_bone_axes_rolls_and_proportions(empty_blend, key_random_motion, blender_joint_positions):
@@ -303,3 +304,27 @@ def test_source_interpolation_is_reused_on_request(empty_blend, key_random_motio
     again = write_action(obj, clip, "linear-again", interpolation="SOURCE")
     ipos = {k.interpolation for fc in compat.action_fcurves(again, obj) for k in fc.keyframe_points}
     assert ipos == {"LINEAR"}
+
+
+def test_sparse_keys_and_modifiers_bake_exactly_like_evaluate(empty_blend, key_random_motion,
+                                                              blender_joint_positions,
+                                                              fcurve_snapshot, monkeypatch):
+    from motionrefit_addon.blender import action_io
+    obj = _transformed_rig(empty_blend, "mpi")
+    key_random_motion(obj, np.random.default_rng(8), frames=range(1, 60, 7))
+    action = obj.animation_data.action
+    curves = compat.action_fcurves(action, obj)
+    noisy = next(fc for fc in curves if fc.data_path.endswith('["left_elbow"].rotation_quaternion'))
+    noisy.modifiers.new("NOISE").strength = 0.5
+    before = fcurve_snapshot(action, obj)
+    n_actions = len(bpy.data.actions)
+    monkeypatch.setattr(action_io, "BAKE_THRESHOLD", 10 ** 9)
+    evaluated = read_action(obj)
+    monkeypatch.setattr(action_io, "BAKE_THRESHOLD", 0)
+    baked = read_action(obj)
+    np.testing.assert_array_equal(baked.rotations, evaluated.rotations)
+    np.testing.assert_array_equal(baked.root_positions, evaluated.root_positions)
+    assert len(bpy.data.actions) == n_actions and fcurve_snapshot(action, obj) == before
+    assert len(noisy.modifiers) == 1
+    want = blender_joint_positions(obj, detect_rig(obj), baked.frame_numbers)
+    assert np.abs(joint_positions(baked) - want).max() < FK_TOLERANCE
