@@ -45,8 +45,8 @@ _SLOT = {j: k for k, j in enumerate(KEYPOINT_JOINTS)}
 _EX, _EY, _EZ = np.eye(3)
 
 # Twist-hint weights (relative): the bend plane dominates once a knee/elbow bends a few degrees.
-_W_PRIOR = 0.05     # towards zero twist relative to the parent ...
-_PRIOR_FADE = 0.2   # ... used only while the hints' combined strength is below this
+_W_PRIOR = 0.2     # towards zero twist relative to the parent ...
+_PRIOR_FADE = 0.3  # ... used only while the hints' combined strength is below this
 _W_FOOT_ON_HIP = 0.25
 _W_HAND_ON_SHOULDER = 0.2
 
@@ -59,6 +59,15 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+_SOFT_POWER = 2.0
+
+
+def _soft(v: np.ndarray) -> np.ndarray:
+    """Scale hint vectors by ``|v| ** (_SOFT_POWER - 1)``: a hint whose direction is ill-defined
+    (short cross product, e.g. a nearly straight knee) loses weight faster than linearly."""
+    return v * np.linalg.norm(v, axis=-1, keepdims=True) ** (_SOFT_POWER - 1.0)
 
 
 def _unit(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
@@ -159,10 +168,13 @@ class _Fitter:
         self.glob[joint] = world
         self.local[joint] = world if parent is None else np.swapaxes(self.glob[parent], 1, 2) @ world
 
-    def swing_twist(self, joint: int, parent: int, child: int, hints) -> None:
+    def swing_twist(self, joint: int, parent: int, child: int, hints, prior_axis=None) -> None:
         """Solve a one-child joint. ``hints``: list of ``(rest_vector (3,), target_world (F,3), weight)``
         -- the joint's twist makes the rest vector (in the joint's rest frame) point as close as
-        possible to the target direction, in the plane perpendicular to the bone."""
+        possible to the target direction, in the plane perpendicular to the bone. ``prior_axis``:
+        the rest axis kept parallel to the parent's same axis by the weak zero-twist prior; a
+        hinge axis (perpendicular to the bone, unchanged by the joint's main bend) keeps the
+        prior meaningful at large bends."""
         gp = self.glob[parent]
         gpt = np.swapaxes(gp, 1, 2)
         d = self.off[child] / max(np.linalg.norm(self.off[child]), _EPS)
@@ -186,7 +198,7 @@ class _Fitter:
         # biases a well-determined twist and keeps degenerate frames defined and continuous.
         strength = np.hypot(num, den)
         w_prior = _W_PRIOR * np.clip(1.0 - strength / _PRIOR_FADE, 0.0, 1.0) ** 2
-        prior = _any_perpendicular(d)
+        prior = _any_perpendicular(d) if prior_axis is None else np.asarray(prior_axis, dtype=np.float64)
         n, c = moments(prior, np.broadcast_to(prior, (self.F, 3)))
         num += w_prior * n
         den += w_prior * c
@@ -218,14 +230,18 @@ class _Fitter:
             # The knee and ankle hinge about the leg's +X: the thigh's X follows the knee's bend
             # axis (thigh x shin), or the ankle's (foot x shin) when the knee is straight.
             self.swing_twist(hip, 0, knee, [(_EX, _cross(thigh, shin), 1.0),
-                                            (_EX, _cross(foot_dir, shin), _W_FOOT_ON_HIP)])
-            self.swing_twist(knee, hip, ankle, [(foot_rest, foot_dir, 1.0)])
-            self.swing_twist(ankle, knee, foot, [])
+                                            (_EX, _cross(foot_dir, shin), _W_FOOT_ON_HIP)], prior_axis=_EX)
+            # Shin roll: half-way between a pure knee hinge (thigh's X) and the ankle hinge
+            # (foot x shin). The foot hint fades out smoothly when the toes point along the
+            # shin (kicks, pointe), so the knee never flips.
+            self.swing_twist(knee, hip, ankle, [(_EX, self.glob[hip][:, :, 0], 1.0),
+                                                (_EX, _soft(_cross(foot_dir, shin)), 1.0)], prior_axis=_EX)
+            self.swing_twist(ankle, knee, foot, [], prior_axis=_EX)
         # Spine: twist shared between pelvis and chest.
-        self.swing_twist(3, 0, 6, [(_EX, _unit(2 * g0[:, :, 0] + chest[:, :, 0], _EX), 1.0)])
-        self.swing_twist(6, 3, 9, [(_EX, _unit(g0[:, :, 0] + 2 * chest[:, :, 0], _EX), 1.0)])
+        self.swing_twist(3, 0, 6, [(_EX, _unit(2 * g0[:, :, 0] + chest[:, :, 0], _EX), 1.0)], prior_axis=_EX)
+        self.swing_twist(6, 3, 9, [(_EX, _unit(g0[:, :, 0] + 2 * chest[:, :, 0], _EX), 1.0)], prior_axis=_EX)
         self.set_global(9, 6, chest)
-        self.swing_twist(12, 9, 15, [(_EX, _unit(chest[:, :, 0] + head[:, :, 0], _EX), 1.0)])
+        self.swing_twist(12, 9, 15, [(_EX, _unit(chest[:, :, 0] + head[:, :, 0], _EX), 1.0)], prior_axis=_EX)
         self.set_global(15, 12, head)
         # Arms.
         for collar, shoulder, elbow, wrist, index1, ring1 in ((13, 16, 18, 20, 25, 34),
@@ -234,15 +250,16 @@ class _Fitter:
                                      lambda v, i=index1, r=ring1: v[i] - v[r])
             thumb_side = hand[:, :, 2]  # the hand's +Z: the index/thumb side (forward in the T-pose)
             forearm = self.unit_dir(elbow, wrist, chest @ (off[wrist] / np.linalg.norm(off[wrist])))
-            self.swing_twist(collar, 9, shoulder, [])
+            self.swing_twist(collar, 9, shoulder, [], prior_axis=_EZ)
             # The elbow bends the forearm towards the upper arm's +Z (T-pose forward); with a
             # straight elbow the palm normal (hand Y, parallel to the elbow hinge) decides.
             self.swing_twist(shoulder, collar, elbow, [(_EZ, forearm, 1.0),
-                                                       (_EY, hand[:, :, 1], _W_HAND_ON_SHOULDER)])
+                                                       (_EY, hand[:, :, 1], _W_HAND_ON_SHOULDER)], prior_axis=_EZ)
             # Forearm roll: half of the hand's twist goes into the elbow (the other half stays
-            # in the wrist), balanced against the zero-twist prior.
+            # in the wrist): the hand's thumb side (unchanged by wrist flexion) and the upper
+            # arm's Y (the elbow hinge in the T-pose, unchanged by elbow flexion) get equal say.
             self.swing_twist(elbow, shoulder, wrist, [(_EZ, thumb_side, 0.5),
-                                                      (_EZ, self.glob[shoulder][:, :, 2], 0.5)])
+                                                      (_EY, self.glob[shoulder][:, :, 1], 0.5)], prior_axis=_EY)
             self.set_global(wrist, elbow, hand)
         del p
 

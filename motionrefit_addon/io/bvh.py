@@ -280,6 +280,7 @@ def parse_bvh(text: str, source: str = "<string>") -> BvhMotion:
         raise s.error("no ROOT joint before MOTION")
 
     t = s.next_tokens("'Frames:'")
+    frames_line = s.i
     if len(t) != 2 or t[0] != "Frames:":
         raise s.error(f"expected 'Frames: <count>', got {' '.join(t)!r}")
     try:
@@ -310,7 +311,7 @@ def parse_bvh(text: str, source: str = "<string>") -> BvhMotion:
         rows.append(raw)
     if len(rows) != num_frames:
         raise s.error(f"'Frames: {num_frames}' but the file holds {len(rows)} frame lines",
-                      line=len(s.lines))
+                      line=frames_line)
     try:
         frames = np.array(rows, dtype=np.float64).reshape(num_frames, width)
     except ValueError:

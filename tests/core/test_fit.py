@@ -7,18 +7,20 @@ from motionrefit_addon.core.clip import Clip
 from motionrefit_addon.core.fit import _main as fit_main
 from motionrefit_addon.core.fit import bone_direction_errors, fit_rotations
 from motionrefit_addon.core.fk import forward_kinematics_arrays, keypoints
-from motionrefit_addon.core.skeleton import JOINT_INDEX, KEYPOINT_PARENTS, PARENTS, Skeleton, neutral_skeleton
-from motionrefit_addon.io.bandai import load_bandai_clip
+from motionrefit_addon.core.skeleton import (JOINT_INDEX, JOINT_NAMES, KEYPOINT_PARENTS, PARENTS, Skeleton,
+                                             neutral_skeleton)
+from motionrefit_addon.io.bandai import BANDAI_TO_SMPLX, bandai_keypoints, load_bandai_clip
+from motionrefit_addon.io.bvh import read_bvh
 
-PICKS = ("dataset-1_kick_chimpira_001", "dataset-1_dance-short_happy_001", "dataset-2_walk-turn-left_normal_001",
-         "dataset-2_raise-up-both-hands_elderly_002", "dataset-2_wave-left-hand_exhausted_003")
+#: content/style combinations; the first take of each in the team's copy is used
+PICKS = ("dataset-1_kick_normal", "dataset-1_dance-short_normal", "dataset-2_walk-turn-left_normal",
+         "dataset-2_raise-up-both-hands_elderly", "dataset-2_wave-left-hand_exhausted")
 BODY_BONES = np.arange(1, 22)  # keypoint slots 1..21 (body bones), 22..27 eyes and knuckles
 
 
 @pytest.fixture(scope="module")
-def bandai_clips(bandai_bvh):
-    by_stem = {p.stem: p for p in bandai_bvh}
-    clips = [load_bandai_clip(by_stem[s]) for s in PICKS if s in by_stem]
+def bandai_clips(bandai_takes):
+    clips = [load_bandai_clip(p) for p in bandai_takes(PICKS)]
     assert len(clips) >= 3, "expected the picked Bandai clips in the team's copy"
     return clips
 
@@ -82,14 +84,29 @@ def test_noisy_and_drifting_bone_lengths(bandai_clips):
     assert np.all(np.isfinite(fitted.rotations))
 
 
-def test_no_flips_or_sign_jumps(bandai_clips):
-    for clip in bandai_clips:
-        fitted = fit_rotations(keypoints(clip), clip.skeleton)
+def global_steps(glob: np.ndarray) -> np.ndarray:
+    """``(F-1, J)`` degrees each segment's global frame turns between consecutive frames."""
+    rel = np.swapaxes(glob[:-1], -1, -2) @ glob[1:]
+    return np.degrees(Q.angle_between(Q.from_matrix(rel), Q.identity(rel.shape[:-2])))
+
+
+def test_no_flips_or_sign_jumps(bandai_takes):
+    """On real motion (fast kicks, dances, waves) the fitted segments never turn much faster than
+    the source's own segments: no 180-degree twist flips, no quaternion sign jumps."""
+    neutral = neutral_skeleton()
+    for path in bandai_takes(PICKS):
+        motion = read_bvh(path)
+        _, src_glob = motion.forward_kinematics()
+        fitted = fit_rotations(bandai_keypoints(motion, neutral), neutral)
         q = fitted.rotations
         assert np.all(np.sum(q[1:] * q[:-1], -1) >= 0), "quaternion sign jump between frames"
-        step = np.degrees(Q.angle_between(q[1:], q[:-1]))[:, :22]  # per-frame change of body joints
-        src_joint_speed = np.linalg.norm(np.diff(keypoints(clip), axis=0), axis=-1).max()
-        assert step.max() < 45.0, (step.max(), np.unravel_index(step.argmax(), step.shape), src_joint_speed)
+        _, glob = forward_kinematics_arrays(neutral, q, fitted.root_positions, joints=22)
+        ours = global_steps(glob)
+        for j in range(1, 22):
+            bandai = BANDAI_TO_SMPLX[JOINT_NAMES[j]][-1]
+            excess = ours[:, j] - global_steps(src_glob[:, [motion.index(bandai)]])[:, 0]
+            assert excess.max() < 60.0, (path.name, JOINT_NAMES[j], excess.max(), excess.argmax())
+            assert np.percentile(excess, 99) < 15.0, (path.name, JOINT_NAMES[j])
 
 
 def test_hinge_motion_recovers_original_rotations():
