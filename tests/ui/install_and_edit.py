@@ -65,6 +65,11 @@ def main(zip_path: str, weights_dir: str) -> int:
     result["instruction"] = obj.animation_data.action["motionrefit"]["instruction"]
     result["operator_module"] = bpy.types.MOTIONREFIT_OT_edit.__module__
     result["cli_command_registered"] = bool(sys.modules[module_name + ".blender.cli_command"]._handles)
+    # The add-on preference "Model Folder" is used when the operator is given none.
+    bpy.context.preferences.addons[module_name].preferences.weights_folder = weights_dir
+    scene.motionrefit.instruction = "kick"
+    result["edit_with_preferences"] = sorted(bpy.ops.motionrefit.edit())
+    result["assigned_after_second_edit"] = obj.animation_data.action.name
     cli_command = sys.modules[module_name + ".blender.cli_command"]
     result["cli_help_exit"] = cli_command.motionrefit_command(["--help"])
     import addon_utils

@@ -84,6 +84,7 @@ def test_unknown_platform_is_a_clear_error(tmp_path):
 def test_installed_extension_runs_an_edit(built_zip, tiny_weights):
     proc = subprocess.run([sys.executable, str(REPO / "tests" / "ui" / "install_and_edit.py"), str(built_zip),
                            str(tiny_weights)], capture_output=True, text=True, timeout=300)
+    print(proc.stdout[-4000:], proc.stderr[-4000:])   # shown by pytest if an assertion fails
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
     result = json.loads(lines[-1][len("RESULT "):])
@@ -91,6 +92,8 @@ def test_installed_extension_runs_an_edit(built_zip, tiny_weights):
     assert result["operator_module"].startswith("bl_ext.user_default.motionrefit.")
     assert result["edit"] == ["FINISHED"] and result["assigned"] == "Walk | wave with the right hand"
     assert result["instruction"] == "wave with the right hand" and result["cli_command_registered"]
+    assert result["edit_with_preferences"] == ["FINISHED"]
+    assert result["assigned_after_second_edit"] == "Walk | wave with the right hand | kick"
     assert result["cli_help_exit"] == 0 and result["unregistered_on_disable"]
     # The edit ran on the bundled wheels, unpacked into the extensions' shared site-packages.
     assert result["onnxruntime_from"].startswith(result["wheel_dir"])
