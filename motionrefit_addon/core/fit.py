@@ -10,11 +10,15 @@ and vectorised over frames, joint by joint in parent-chain order:
   steps of the orthogonal polar decomposition (the least-squares/Wahba rotation over all child
   directions). This fixes the twist of the pelvis, chest, head and hands.
 * **Joints with one keypoint child** get the minimal swing that points their bone at the
-  child, plus a twist about the bone chosen in closed form from *hints* (the knee/elbow bend
-  plane for hips/shoulders, the foot for the shin, the hand's thumb side for the forearm, an
-  interpolation of pelvis and chest twist for the spine, of chest and head for the neck) and a
-  weak prior towards zero twist relative to the parent, so degenerate cases (straight elbow or
-  knee, zero-length vectors) stay defined and continuous, never NaN.
+  child, plus a twist about the bone chosen in closed form (``atan2`` of the summed moments) from
+  *hints*: the knee's bend axis (or the ankle's, for a straight knee) for the thigh, halfway
+  between knee hinge and ankle hinge for the shin, the elbow's bend plane (or the palm, for a
+  straight elbow: the knuckles decide) for the upper arm, half the hand's roll for the forearm,
+  pelvis/chest twist interpolated along the spine, chest/head for the neck. A hint's weight
+  grows with how well it is defined (e.g. the sine of the knee bend), and a prior keeping a
+  hinge axis parallel to the parent's fades in only where all hints are weak, so degenerate
+  cases (straight elbow or knee, pointed toes, zero-length vectors) stay defined and
+  continuous, never NaN and without 180-degree twist flips.
 * The root position is the pelvis keypoint. Bone lengths are the target skeleton's by
   construction (FK of the result on ``skeleton``); only directions come from the keypoints.
 * Joints the keypoints do not determine -- feet (toe tips), jaw, eyeballs, fingers -- copy the
@@ -212,7 +216,7 @@ class _Fitter:
         return _unit(self.p(b) - self.p(a), fallback)
 
     def run(self) -> None:
-        off, p = self.off, self.p
+        off = self.off
         # Pelvis: hip axis + spine.
         hips = (1, 2, 3)
         self.set_global(0, None, self.target_frame(
@@ -261,7 +265,6 @@ class _Fitter:
             self.swing_twist(elbow, shoulder, wrist, [(_EZ, thumb_side, 0.5),
                                                       (_EY, self.glob[shoulder][:, :, 1], 0.5)], prior_axis=_EY)
             self.set_global(wrist, elbow, hand)
-        del p
 
 
 def fit_rotations(keypoints: np.ndarray, skeleton: Skeleton, *, reference: Clip | None = None,

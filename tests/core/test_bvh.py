@@ -65,6 +65,38 @@ def test_parse_small_hierarchy_and_fk():
     assert np.allclose(m.rest_positions(), [[1, 2, 3], [11, 2, 3], [1, -8, 3], [1, -8, 7]])
 
 
+def test_two_roots_and_zero_channel_joints():
+    text = """HIERARCHY
+ROOT A
+{
+  OFFSET 0 0 0
+  CHANNELS 3 Xposition Yposition Zposition
+}
+ROOT B
+{
+  OFFSET 1 0 0
+  CHANNELS 3 Yrotation Xrotation Zrotation
+  JOINT C
+  {
+    OFFSET 0 2 0
+    End Site
+    {
+      OFFSET 0 1 0
+    }
+  }
+}
+MOTION
+Frames: 1
+Frame Time: 0.0333333
+5 6 7 0 0 90
+"""
+    m = parse_bvh(text)
+    assert m.parents == (-1, -1, 1) and m.channels[2] == ()
+    pos, _ = m.forward_kinematics()
+    assert np.allclose(pos[0], [[5, 6, 7], [1, 0, 0], [1 - 2, 0, 0]])  # B turned 90 deg about Z
+    assert m.local_rotations().shape == (1, 3, 4)
+
+
 def test_euler_order_convention():
     # "Zrotation Xrotation Yrotation" means R = Rz Rx Ry
     q = euler_to_quaternions(np.array([30.0, 40.0, 50.0]), "ZXY")
