@@ -78,12 +78,17 @@ def _active_action(obj):
     return ad.action if ad is not None else None
 
 
-#: Errors whose message is written for the user (no traceback needed).
-KNOWN_ERRORS = ("EditError", "WeightsError", "RigError", "UserError", "UsdUnavailableError")
+def known_error_types() -> tuple[type, ...]:
+    """Errors whose message is written for the user (reported as is, no traceback)."""
+    from ..core.engine import Cancelled, EditError
+    from ..core.usd import UsdUnavailableError
+    from ..core.weights import WeightsError
+    from .rig import RigError
+    return (UserError, EditError, WeightsError, RigError, UsdUnavailableError, Cancelled)
 
 
 def is_known_error(exc: BaseException) -> bool:
-    return bool({cls.__name__ for cls in type(exc).__mro__} & set(KNOWN_ERRORS))
+    return isinstance(exc, known_error_types())
 
 
 def describe_error(exc: BaseException) -> str:
@@ -95,7 +100,8 @@ def describe_error(exc: BaseException) -> str:
 
 
 def _is_cancellation(exc: BaseException) -> bool:
-    return any(cls.__name__ == "Cancelled" for cls in type(exc).__mro__)
+    from ..core.engine import Cancelled
+    return isinstance(exc, Cancelled)
 
 
 def _weights_folder(context) -> str | None:
@@ -150,7 +156,7 @@ class EditJob:
             self.progress, self.status = 1.0, "Done"
         except BaseException as exc:  # reported on the main thread
             self.error = exc
-            if not (_is_cancellation(exc) or is_known_error(exc)):
+            if not is_known_error(exc):
                 traceback.print_exc()
         finally:
             self.seconds = time.perf_counter() - start
