@@ -25,8 +25,9 @@ Pipeline of :func:`load_bandai_clip`:
 3. :func:`~motionrefit_addon.core.fit.fit_rotations` onto the target skeleton (neutral by
    default): bone directions follow the source, bone lengths are the target's. The pelvis
    trajectory is scaled by the ratio of the target's leg length (hip-knee-ankle) to the
-   source's (1 for the neutral skeleton, whose bones are the Bandai ones), so a shorter or
-   longer target keeps its feet on the floor and its stride in proportion.
+   source's (1 for the neutral skeleton, whose bones are the Bandai ones): horizontally about
+   the origin, vertically about the take's stance ankle height, so a shorter or longer target
+   keeps its feet on the floor and its stride in proportion.
 
 Labels come from the sibling ``.json`` (``{"content": i, "style": j}``, indices into the
 dataset's ``cfg/content_label.txt`` / ``cfg/style_label.txt``), or from the file name
@@ -155,6 +156,11 @@ def load_bandai_clip(path: str | Path, skeleton: Skeleton | None = None) -> Clip
     kp = bandai_keypoints(motion, sk)
     ratio = leg_length_ratio(motion, sk)
     if abs(ratio - 1.0) > 1e-6:
-        kp = kp + (ratio - 1.0) * kp[:, :1]
+        # Scale the pelvis path: horizontally about the origin (stride), vertically about the
+        # take's stance ankle height (median lower-ankle height), so the feet stay on the floor.
+        slot = {j: k for k, j in enumerate(KEYPOINT_JOINTS)}
+        ankles = kp[:, [slot[JOINT_INDEX["left_ankle"]], slot[JOINT_INDEX["right_ankle"]]], 1]
+        pivot = np.array([0.0, float(np.median(ankles.min(axis=1))), 0.0])
+        kp = kp + ((ratio - 1.0) * (kp[:, 0] - pivot))[:, None, :]
     clip = fit_rotations(kp, sk, fps=motion.fps if abs(motion.fps - BANDAI_FPS) > 1e-3 else BANDAI_FPS)
     return clip.with_(meta=bandai_labels(path))
