@@ -278,3 +278,30 @@ def test_arm_edit_keeps_legs_full_rate_mocap(bandai_bvh):
     assert max(errs[0::2]) < 2.0                      # arm edit only: legs within 2 cm
     assert max(errs[1::2]) < 2.5                      # plus the 1 cm model wobble
     assert np.mean(errs) < np.mean(plains)
+
+
+def test_clean_feet_removes_sliding_the_model_adds(walk6):
+    """A model that makes the planted feet slide (a slow side-to-side drift of the legs at the model
+    rate): the default cleanup pins them again; clean_feet=False keeps the sliding."""
+    from motionrefit_addon.core.contacts import detect_contacts
+
+    full = keypoints(walk6)
+    model = resample_keypoints(full, walk6.fps, MODEL_FPS, length=engine.model_rate_length(walk6))
+    legs = [KEYPOINT_NAMES.index(n) for n in ("left_knee", "right_knee", "left_ankle", "right_ankle",
+                                              "left_foot", "right_foot")]
+    sliding = model.copy()
+    t = np.arange(model.shape[0]) / MODEL_FPS
+    sliding[:, legs, 0] += 0.03 * np.sin(2 * np.pi * 0.8 * t)[:, None]
+    foot = JOINT_INDEX["left_foot"]
+    planted = detect_contacts(full[:, foot], walk6.fps)            # the source's own contacts
+
+    def skate(clip):
+        p = joint_positions(clip)[:, foot]
+        step = np.linalg.norm(np.delete(np.diff(p, axis=0), 1, axis=1), axis=1)
+        return float(step[planted[1:] & planted[:-1]].mean() * walk6.fps)
+
+    cleaned = engine.Editor.reconstruct(walk6, model, sliding, None, full_keypoints=full)
+    raw = engine.Editor.reconstruct(walk6, model, sliding, None, full_keypoints=full, clean_feet=False)
+    print(f"\nfoot skating on planted frames: source {skate(walk6):.3f} m/s, sliding edit {skate(raw):.3f} m/s, "
+          f"cleaned {skate(cleaned):.3f} m/s")
+    assert skate(cleaned) < 0.5 * skate(raw)
