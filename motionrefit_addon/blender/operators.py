@@ -465,6 +465,26 @@ class MOTIONREFIT_OT_restore_source(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class MOTIONREFIT_OT_range_from_scene(bpy.types.Operator):
+    """Set the edit range to the scene's preview range (if on) or its frame range"""
+
+    bl_idname = "motionrefit.range_from_scene"
+    bl_label = "Range from Scene"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        scene = context.scene
+        preview = scene.use_preview_range
+        first = scene.frame_preview_start if preview else scene.frame_start
+        last = scene.frame_preview_end if preview else scene.frame_end
+        settings = scene.motionrefit
+        settings.frame_mode = "RANGE"
+        settings.frame_end = max(first, last)   # end first: setting start clamps end
+        settings.frame_start = first
+        settings.frame_end = max(first, last)
+        return {"FINISHED"}
+
+
 def ensure_pxr() -> None:
     """Make ``pxr`` importable: Blender's own bundled USD when it is not on ``sys.path`` already
     (the PyPI bpy module keeps it in a separate folder). Raises ``UsdUnavailableError`` otherwise."""
@@ -556,4 +576,4 @@ class MOTIONREFIT_OT_export_usd(bpy.types.Operator, ExportHelper):
 
 
 CLASSES = (MOTIONREFIT_OT_edit, MOTIONREFIT_OT_cancel_edit, MOTIONREFIT_OT_restore_source,
-           MOTIONREFIT_OT_export_usd)
+           MOTIONREFIT_OT_range_from_scene, MOTIONREFIT_OT_export_usd)

@@ -40,6 +40,7 @@ class MOTIONREFIT_PT_edit(bpy.types.Panel):
             row = box.row(align=True)
             row.prop(settings, "frame_start")
             row.prop(settings, "frame_end")
+            row.operator("motionrefit.range_from_scene", text="", icon="PREVIEW_RANGE")
 
         col = layout.column()
         col.prop(settings, "seed")

@@ -52,7 +52,8 @@ def test_register_unregister_cleanly(registered_addon):
     registered_addon.unregister()
     try:
         for name in ("MOTIONREFIT_OT_edit", "MOTIONREFIT_OT_export_usd", "MOTIONREFIT_OT_cancel_edit",
-                     "MOTIONREFIT_OT_restore_source", "MOTIONREFIT_PT_edit", "MOTIONREFIT_PG_settings"):
+                     "MOTIONREFIT_OT_restore_source", "MOTIONREFIT_OT_range_from_scene", "MOTIONREFIT_PT_edit",
+                     "MOTIONREFIT_PG_settings", "MOTIONREFIT_PG_runtime"):
             assert not hasattr(bpy.types, name), name
         assert not hasattr(bpy.types.Scene, "motionrefit")
         assert not hasattr(bpy.types.WindowManager, "motionrefit_runtime")
@@ -165,6 +166,18 @@ def test_range_edit_and_custom_sampler(rig_with_action, tiny_weights):
     same_rotation = np.abs(np.sum(edited.rotations[outside] * original.rotations[outside], axis=-1))
     assert same_rotation.min() > 1 - 1e-9          # equal up to the quaternion sign
     np.testing.assert_allclose(edited.root_positions[outside], original.root_positions[outside], atol=1e-6)
+
+
+def test_range_from_scene(empty_scene):
+    scene = empty_scene
+    scene.frame_start, scene.frame_end = 12, 80
+    assert bpy.ops.motionrefit.range_from_scene() == {"FINISHED"}
+    s = scene.motionrefit
+    assert (s.frame_mode, s.frame_start, s.frame_end) == ("RANGE", 12, 80)
+    scene.use_preview_range = True
+    scene.frame_preview_start, scene.frame_preview_end = 100, 130
+    bpy.ops.motionrefit.range_from_scene()
+    assert (s.frame_start, s.frame_end) == (100, 130)
 
 
 def test_same_seed_same_result(rig_with_action, tiny_weights):
