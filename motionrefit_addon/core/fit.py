@@ -16,7 +16,8 @@ and vectorised over frames, joint by joint in parent-chain order:
   straight elbow: the knuckles decide) for the upper arm, half the hand's roll for the forearm,
   pelvis/chest twist interpolated along the spine, chest/head for the neck. A hint's weight
   grows with how well it is defined (e.g. the sine of the knee bend), and a prior keeping a
-  hinge axis parallel to the parent's fades in only where all hints are weak, so degenerate
+  hinge axis parallel to the parent's (or as in the ``reference`` clip) fades in only where all
+  hints are weak, so degenerate
   cases (straight elbow or knee, pointed toes, zero-length vectors) stay defined and
   continuous, never NaN and without 180-degree twist flips.
 * The root position is the pelvis keypoint. Bone lengths are the target skeleton's by
@@ -136,8 +137,10 @@ def _polar_rotation(b: np.ndarray, fallback: np.ndarray, iterations: int) -> np.
 
 
 class _Fitter:
-    def __init__(self, kp: np.ndarray, skeleton: Skeleton, iterations: int) -> None:
+    def __init__(self, kp: np.ndarray, skeleton: Skeleton, iterations: int,
+                 reference_local: np.ndarray | None = None) -> None:
         self.kp = kp
+        self.reference_local = reference_local  # (F, 55, 3, 3) or None
         self.off = skeleton.offsets
         self.iterations = iterations
         self.F = kp.shape[0]
@@ -176,9 +179,10 @@ class _Fitter:
         """Solve a one-child joint. ``hints``: list of ``(rest_vector (3,), target_world (F,3), weight)``
         -- the joint's twist makes the rest vector (in the joint's rest frame) point as close as
         possible to the target direction, in the plane perpendicular to the bone. ``prior_axis``:
-        the rest axis kept parallel to the parent's same axis by the weak zero-twist prior; a
-        hinge axis (perpendicular to the bone, unchanged by the joint's main bend) keeps the
-        prior meaningful at large bends."""
+        the rest axis kept parallel to the parent's same axis by the weak zero-twist prior (or,
+        with a reference clip, where the reference's local rotation puts it); a hinge axis
+        (perpendicular to the bone, unchanged by the joint's main bend) keeps the prior
+        meaningful at large bends."""
         gp = self.glob[parent]
         gpt = np.swapaxes(gp, 1, 2)
         d = self.off[child] / max(np.linalg.norm(self.off[child]), _EPS)
@@ -203,7 +207,11 @@ class _Fitter:
         strength = np.hypot(num, den)
         w_prior = _W_PRIOR * np.clip(1.0 - strength / _PRIOR_FADE, 0.0, 1.0) ** 2
         prior = _any_perpendicular(d) if prior_axis is None else np.asarray(prior_axis, dtype=np.float64)
-        n, c = moments(prior, np.broadcast_to(prior, (self.F, 3)))
+        if self.reference_local is None:
+            prior_target = np.broadcast_to(prior, (self.F, 3))
+        else:
+            prior_target = np.einsum("fij,j->fi", self.reference_local[:, joint], prior)
+        n, c = moments(prior, prior_target)
         num += w_prior * n
         den += w_prior * c
         theta = np.where(np.abs(num) + np.abs(den) > 1e-12, np.arctan2(num, den), 0.0)
@@ -274,7 +282,9 @@ def fit_rotations(keypoints: np.ndarray, skeleton: Skeleton, *, reference: Clip 
     * ``keypoints``: ``(F, 28, 3)`` MotionReFit keypoints, metres, model space (Y-up).
     * ``skeleton``: the target rest skeleton; the result's bone lengths are exactly its own.
     * ``reference``: optional clip with ``F`` frames whose local rotations are copied for the
-      joints the keypoints do not determine (feet, jaw, eyeballs, fingers); identity otherwise.
+      joints the keypoints do not determine (feet, jaw, eyeballs, fingers; identity otherwise),
+      and whose twists replace "zero twist" as the fallback where the keypoints leave a twist
+      undetermined (collars, ankles, straight limbs).
     * ``iterations``: Newton steps of the least-squares refinement of the multi-child joints
       (0 keeps the plain two-vector frames).
     * ``fps``: the returned clip's frame rate (default ``reference.fps``, else 1.0 placeholder).
@@ -294,7 +304,8 @@ def fit_rotations(keypoints: np.ndarray, skeleton: Skeleton, *, reference: Clip 
     if reference is not None and reference.num_frames != F:
         raise ValueError(f"reference clip has {reference.num_frames} frames but keypoints have {F}; "
                          "resample the reference to the keypoints' frames first")
-    fitter = _Fitter(kp, skeleton, int(iterations))
+    ref_local = None if reference is None else Q.to_matrix(reference.rotations)
+    fitter = _Fitter(kp, skeleton, int(iterations), ref_local)
     fitter.run()
     rot = (np.array(reference.rotations) if reference is not None else Q.identity((F, NUM_JOINTS)))
     joints = sorted(fitter.local)

@@ -183,6 +183,25 @@ def test_reference_fills_undetermined_joints_and_argument_errors():
         fit_rotations(bad, sk)
 
 
+def test_reference_twist_used_where_keypoints_leave_it_open():
+    """An ankle's twist about the foot bone is invisible in the keypoints: with a reference clip
+    it is the reference's, without one it is zero."""
+    sk = neutral_skeleton()
+    F = 10
+    rot = Q.identity((F, 55))
+    twist = np.linspace(0.1, 0.6, F)[:, None]
+    ankles = [JOINT_INDEX["left_ankle"], JOINT_INDEX["right_ankle"]]
+    for ankle, foot in zip(ankles, (JOINT_INDEX["left_foot"], JOINT_INDEX["right_foot"])):
+        rot[:, ankle] = Q.from_axis_angle(twist * sk.offsets[foot] / np.linalg.norm(sk.offsets[foot]))
+    clip = Clip(30, sk, rot, np.tile(sk.offsets[0], (F, 1)))
+    kp = keypoints(clip)
+    assert np.allclose(kp, keypoints(Clip.rest(F, skeleton=sk)))  # pure twists: same keypoints
+    with_ref = fit_rotations(kp, sk, reference=clip)
+    assert np.degrees(Q.angle_between(with_ref.rotations[:, ankles], rot[:, ankles])).max() < 1e-6
+    without = fit_rotations(kp, sk)
+    assert np.degrees(Q.angle_between(without.rotations[:, ankles], Q.identity((F, 2)))).max() < 1e-6
+
+
 def test_refinement_balances_noisy_multi_child_joints():
     """With noisy eyes/knuckles/collars the least-squares refinement is at least as good as the
     plain two-vector frames on the children of the multi-child joints."""
