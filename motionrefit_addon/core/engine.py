@@ -152,6 +152,25 @@ def detail_weights(original_model: np.ndarray, edited_model: np.ndarray, sigma: 
     return np.exp(-0.5 * (change / sigma) ** 2)
 
 
+def upsample_smooth(seq: np.ndarray, fps: float, new_fps: float, length: int) -> np.ndarray:
+    """Catmull-Rom (C1) resampling of ``(L, ...)`` model-rate arrays to ``length`` frames at ``new_fps``.
+
+    Unlike linear interpolation it has no velocity kinks at every model frame (every third frame at
+    30 fps). Frame ``k`` is at time ``k / new_fps``; samples past the end hold the last frame."""
+    seq = np.asarray(seq, dtype=np.float64)
+    n = seq.shape[0]
+    if n == 1:
+        return np.repeat(seq, length, axis=0)
+    t = np.clip(np.arange(length) * (fps / new_fps), 0.0, n - 1)
+    i1 = np.minimum(np.floor(t).astype(int), n - 2)
+    u = (t - i1).reshape((-1,) + (1,) * (seq.ndim - 1))
+    p0 = seq[np.maximum(i1 - 1, 0)]
+    p1, p2 = seq[i1], seq[i1 + 1]
+    p3 = seq[np.minimum(i1 + 2, n - 1)]
+    return 0.5 * (2.0 * p1 + (p2 - p0) * u + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * u ** 2
+                  + (3.0 * p1 - p0 - 3.0 * p2 + p3) * u ** 3)
+
+
 def restore_full_rate(original_full: np.ndarray, fps: float, original_model: np.ndarray,
                       edited_model: np.ndarray, sigma: float = DETAIL_SIGMA_M) -> tuple[np.ndarray, np.ndarray]:
     """Edited keypoints at the clip's rate with the original's full-rate detail added back.
@@ -159,13 +178,13 @@ def restore_full_rate(original_full: np.ndarray, fps: float, original_model: np.
     ``original_full (F, 28, 3)`` at ``fps``; ``original_model``/``edited_model`` ``(L, 28, 3)`` at
     :data:`MODEL_FPS` (``original_model`` sampled from ``original_full``). The residual
     ``original_full - upsample(original_model)`` (what 10 fps cannot represent) is added to
-    ``upsample(edited_model)`` per keypoint, weighted by :func:`detail_weights` (upsampled). Where
-    nothing changed the result is ``original_full`` exactly. Returns ``(keypoints (F, 28, 3),
-    weights (F, 28))``."""
+    ``upsample(edited_model)`` (:func:`upsample_smooth`) per keypoint, weighted by
+    :func:`detail_weights` (upsampled). Where nothing changed the result is ``original_full``
+    (to rounding). Returns ``(keypoints (F, 28, 3), weights (F, 28))``."""
     original_full = np.asarray(original_full, np.float64)
     n = original_full.shape[0]
-    up_orig = resample_keypoints(original_model, MODEL_FPS, fps, length=n)
-    up_edit = resample_keypoints(edited_model, MODEL_FPS, fps, length=n)
+    up_orig = upsample_smooth(original_model, MODEL_FPS, fps, n)
+    up_edit = upsample_smooth(edited_model, MODEL_FPS, fps, n)
     w = resample_keypoints(detail_weights(original_model, edited_model, sigma), MODEL_FPS, fps, length=n)
     return up_edit + w[..., None] * (original_full - up_orig), w
 
@@ -438,7 +457,7 @@ class Editor:
         if restore_detail:
             target, _ = restore_full_rate(full, clip.fps, original_model, edited_model)
         else:
-            target = resample_keypoints(edited_model, MODEL_FPS, clip.fps, length=clip.num_frames)
+            target = upsample_smooth(edited_model, MODEL_FPS, clip.fps, clip.num_frames)
         weight = seam_weights(clip.num_frames, clip.fps, indices)
         if indices is not None:  # outside: the original exactly; seams: cross-faded in keypoint space
             target = full + weight[:, None, None] * (target - full)

@@ -305,3 +305,18 @@ def test_clean_feet_removes_sliding_the_model_adds(walk6):
     print(f"\nfoot skating on planted frames: source {skate(walk6):.3f} m/s, sliding edit {skate(raw):.3f} m/s, "
           f"cleaned {skate(cleaned):.3f} m/s")
     assert skate(cleaned) < 0.5 * skate(raw)
+
+
+def test_upsample_smooth_interpolates_without_kinks():
+    t_model = np.arange(21) / MODEL_FPS
+    signal = np.stack([np.sin(2.0 * t_model), np.cos(3.0 * t_model)], axis=1)    # (21, 2)
+    up = engine.upsample_smooth(signal, MODEL_FPS, 30.0, 61)
+    np.testing.assert_allclose(up[::3], signal, atol=1e-12)                     # through every model frame
+    t = np.arange(61) / 30.0
+    truth = np.stack([np.sin(2.0 * t), np.cos(3.0 * t)], axis=1)
+    lin = resample_keypoints(signal, MODEL_FPS, 30.0, length=61)
+    inner = slice(3, -3)
+    assert np.abs(up - truth)[inner].max() < 0.25 * np.abs(lin - truth)[inner].max()
+    # acceleration stays bounded (linear interpolation spikes it at every model frame)
+    assert np.abs(np.diff(up, 2, axis=0))[inner].max() < 0.5 * np.abs(np.diff(lin, 2, axis=0))[inner].max()
+    assert engine.upsample_smooth(signal[:1], MODEL_FPS, 30.0, 4).shape == (4, 2)
