@@ -35,6 +35,7 @@ def main(argv=None) -> int:
                     help="strength of the 'full' row (default: the checkpoint's sampler value, or 1.0 if that is 0)")
     ap.add_argument("--tasks", nargs="*", default=list(TASK_TITLES))
     ap.add_argument("--ablations", action="store_true", help="also sweep coordinator strength and steps (body-part task)")
+    ap.add_argument("--speed", action="store_true", help="also time the add-on sampler vs the reference-style loop")
     ap.add_argument("--retrain-evaluator", action="store_true")
     ap.add_argument("--evaluator-only", action="store_true")
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "results.md")
@@ -77,15 +78,21 @@ def main(argv=None) -> int:
     if args.ablations and "full" in nets and "body_part" in tests:
         from .report import run_ablations
         ablations = run_ablations(evaluator, tests["body_part"], nets["full"], REPO / "docs" / "figures")
+    speed = None
+    if args.speed and "full" in ckpts:
+        from .speed import compare
+        speed = compare(ckpts["full"], threads=args.threads)
+        print(json.dumps(speed))
     settings = {**{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
                 "coordinator_strength_full": strength,
                 "checkpoints_found": {k: str(v) for k, v in ckpts.items()},
                 "sampler": {k: n.sampler_defaults for k, n in nets.items()},
                 "command": "python -m models.eval " + " ".join(sys.argv[1:] if argv is None else argv)}
     from .report import write_report
-    write_report(args.out, ev_meta, tables, raw, settings, ablations)
+    write_report(args.out, ev_meta, tables, raw, settings, ablations, speed)
     (args.out.with_suffix(".json")).write_text(json.dumps({"settings": settings, "evaluator": ev_meta,
-                                                           "tables": raw, "ablations": ablations}, indent=1))
+                                                           "tables": raw, "ablations": ablations,
+                                                           "speed": speed}, indent=1))
     print(f"wrote {args.out} and {args.out.with_suffix('.json')}")
     return 0
 

@@ -69,7 +69,8 @@ def _fmt_scores(d: dict) -> str:
     return ", ".join(f"{k} {v:.2f}" for k, v in d.items())
 
 
-def write_report(path: Path, evaluator_meta: dict, tables: dict, raw: dict, settings: dict, ablations: dict) -> None:
+def write_report(path: Path, evaluator_meta: dict, tables: dict, raw: dict, settings: dict, ablations: dict,
+                 speed: dict | None = None) -> None:
     """Write ``docs/results.md`` from the run's tables and settings."""
     path.parent.mkdir(parents=True, exist_ok=True)
     ev = evaluator_meta or {}
@@ -123,6 +124,23 @@ def write_report(path: Path, evaluator_meta: dict, tables: dict, raw: dict, sett
         lines += ["## Sampler ablations (affordable without retraining)", "",
                   "![coordinator strength](figures/ablation_coordinator_strength.png)", "",
                   "![sampling steps](figures/ablation_steps.png)", ""]
+    if speed:
+        from .speed import markdown as speed_markdown
+        lines += ["## Speed (issue 7): add-on sampler vs the reference-style loop", "", speed_markdown(speed)]
+    lines += [
+        "## Paper reference (MotionReFit Table 1, body-part replacement on STANCE; TMR evaluator, not comparable in scale)",
+        "",
+        "| Method | FID | Diversity | FS | E2T R@1 | E2S AvgR |",
+        "|---|---|---|---|---|---|",
+        "| MDM-BP | 0.44 | 36.71 | 0.91 | 39.05 | |",
+        "| Ours w/o MCM | 0.23 | 36.34 | 0.96 | 51.18 | 1.27 |",
+        "| Ours w/o coordinator | 0.23 | 36.18 | 0.97 | 60.78 | 7.54 |",
+        "| Ours full | 0.20 | 36.01 | 0.97 | 61.37 | 7.46 (real 8.28) |",
+        "",
+        "Our evaluator, data (Bandai Namco, 16-frame windows) and latent size differ, so only the ordering of rows",
+        " and the distance to our own real-data row are meaningful, not the absolute values.",
+        "",
+    ]
     lines += [
         "## Not run",
         "",
