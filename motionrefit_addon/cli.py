@@ -17,7 +17,8 @@ Subcommands (``--help`` on each)::
 
 Inputs: ``.blend`` (the named or only SMPL-X armature and its assigned or named action), ``.bvh``
 (a BVH on the SMPL-X tree, e.g. written by this tool, reads back directly; a Bandai-Namco-style
-BVH is retargeted onto the neutral skeleton) or ``.npz`` (AMASS-style SMPL-X). Outputs by
+BVH is retargeted onto the neutral skeleton) or ``.npz`` (AMASS-style SMPL-X); frames of .bvh and
+.npz inputs are numbered from 1, as Blender's importers place them. Outputs by
 extension: ``.blend`` (the edited action added next to the source; an input .blend is never
 overwritten unless ``--in-place``), ``.usd/.usda/.usdc``, ``.bvh``, ``.npz``. Every output is
 written to a temporary file and moved into place. Exit codes: 0 success, 1 the edit or a file
@@ -38,6 +39,8 @@ from typing import Any, Sequence
 
 INPUT_SUFFIXES = (".blend", ".bvh", ".npz")
 OUTPUT_SUFFIXES = (".blend", ".usd", ".usda", ".usdc", ".bvh", ".npz")
+#: Frame number of the first frame of a .bvh/.npz input (as Blender's importers place it).
+FIRST_FILE_FRAME = 1
 JOB_KEYS = {"input", "instruction", "output", "frames", "seed", "steps", "guidance", "coordinator",
             "object", "action", "in_place", "clean_feet"}
 
@@ -106,7 +109,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("input", help="input motion: .blend, .bvh or .npz")
     p.add_argument("--instruction", "-i", required=True, help="what should change, e.g. 'raise the left arm higher'")
     p.add_argument("-o", "--output", default=None, help="output: .blend, .usd/.usda/.usdc, .bvh or .npz")
-    p.add_argument("--frames", default=None, metavar="A:B", help="edit only frames A..B (inclusive, the clip's numbers)")
+    p.add_argument("--frames", default=None, metavar="A:B", help="edit only frames A..B (inclusive; the action's frame numbers, "
+                        "or 1-based for .bvh/.npz inputs)")
     p.add_argument("--object", default=None, help="armature object in the .blend (default: the only SMPL-X armature)")
     p.add_argument("--action", default=None, help="action to edit (default: the armature's assigned action)")
     p.add_argument("--in-place", action="store_true", help="write the new action into the input .blend itself")
@@ -189,7 +193,7 @@ def load_bvh_clip(path: str | Path):
                            f"({exc}); export it on an SMPL-X skeleton first") from exc
     # BVH stores the frame time with a few decimals (0.03333333 s): snap to the whole rate it means
     fps = round(clip.fps) if abs(clip.fps - round(clip.fps)) < 1e-3 * clip.fps else clip.fps
-    return clip.with_(fps=float(fps), meta={**clip.meta, "name": Path(path).stem})
+    return clip.with_(fps=float(fps), start_frame=FIRST_FILE_FRAME, meta={**clip.meta, "name": Path(path).stem})
 
 
 @dataclass
@@ -214,7 +218,7 @@ def load_input(path: str | Path, object_name: str | None = None, action_name: st
         return Loaded(load_bvh_clip(path), "bvh", path.stem)
     if kind == ".npz":
         from .io.npz import read_npz
-        return Loaded(read_npz(path), "npz", path.stem)
+        return Loaded(read_npz(path).with_(start_frame=FIRST_FILE_FRAME), "npz", path.stem)
     blend_io = _need_bpy("reading .blend files")
     blend_io.open_blend(path)
     obj, action, clip = blend_io.read_blend_clip(object_name, action_name)
@@ -484,7 +488,6 @@ def cmd_import_bvh(args) -> int:
         clip = load_bvh_clip(args.input)
     except BvhError as exc:
         raise CliError(_one_line(exc)) from exc
-    clip = clip.with_(start_frame=1)
     blend_io.build_rig_file(clip, Path(args.input).stem)
     out = blend_io.save_blend_atomic(args.output)
     print(f"wrote {out} ({clip.num_frames} frames at {clip.fps:g} fps on the neutral rig)")

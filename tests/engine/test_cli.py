@@ -90,8 +90,10 @@ def test_edit_temporal_via_cli_keeps_outside(inputs, tmp_path, tiny_weights):
                 "--weights", tiny_weights, "-q"]) == 0
     src, edited = read_npz(inputs / "walk.npz"), read_npz(out)
     ps, pe = joint_positions(src), joint_positions(edited)
-    np.testing.assert_allclose(pe[:40], ps[:40], atol=1e-9)               # frames 0..39 (before 40)
-    np.testing.assert_allclose(pe[81:], ps[81:], atol=1e-9)
+    # .npz frames are numbered from 1: frames 40..80 are indices 39..79
+    np.testing.assert_allclose(pe[:39], ps[:39], atol=1e-9)
+    np.testing.assert_allclose(pe[80:], ps[80:], atol=1e-9)
+    assert np.abs(pe[39:80] - ps[39:80]).max() > 1e-3
     assert np.abs(pe[50:70] - ps[50:70]).max() > 1e-3
 
 
