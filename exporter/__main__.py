@@ -1,0 +1,82 @@
+"""``python -m exporter {text,denoiser,coordinator,all,check}``: export the ONNX weights and check parity.
+
+* ``text --out motionrefit_addon/weights``: the MiniLM text encoder + tokenizer (``--compare DIR``
+  instead measures every quantisation variant into ``DIR`` and prints the table).
+* ``denoiser|coordinator|all --checkpoints DIR --out motionrefit_addon/weights``: the networks from
+  ``DIR/last.pt`` (``all`` also exports the text encoder).
+* ``check [--weights motionrefit_addon/weights]``: re-runs every parity check against the shipped
+  files, prints a table, exits 1 if one fails.
+
+Every export verifies its parity before writing the manifest and exits 1 on a failed check.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+DEFAULT_OUT = Path(__file__).resolve().parents[1] / "motionrefit_addon" / "weights"
+
+
+def _text(out: Path) -> bool:
+    from . import text_encoder as te
+    from .manifest import update_manifest
+
+    onnx_path, tok_path = te.export_text_encoder(out)
+    parity = te.text_parity(onnx_path, tok_path, te.SHIPPED_VARIANT)
+    print(parity.row())
+    if not parity.ok:
+        print(f"text encoder parity FAILED (need min cosine >= {te.MIN_COSINE}); manifest not updated", file=sys.stderr)
+        return False
+    update_manifest(out, {"text_encoder": te.TEXT_ENCODER_FILE, "tokenizer": te.TOKENIZER_FILE},
+                    export_info={"text_encoder": te.export_info(parity)})
+    print(f"wrote {onnx_path} ({onnx_path.stat().st_size / 1e6:.2f} MB), {tok_path}, {out / 'manifest.json'}")
+    return True
+
+
+def _networks(which: list[str], checkpoints: Path, out: Path) -> bool:
+    from . import networks
+
+    return networks.export_from_checkpoint(checkpoints, out, which)
+
+
+def _check(weights: Path) -> bool:
+    from .check import run_checks
+
+    return run_checks(weights)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m exporter", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p_text = sub.add_parser("text", help="export the MiniLM text encoder and tokenizer")
+    p_text.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    p_text.add_argument("--compare", type=Path, metavar="DIR",
+                        help="measure every quantisation variant into DIR instead of exporting")
+    for name in ("denoiser", "coordinator", "all"):
+        p = sub.add_parser(name, help=f"export {'every network' if name == 'all' else 'the ' + name} from a checkpoint")
+        p.add_argument("--checkpoints", type=Path, required=True, help="folder holding last.pt (python -m models.train)")
+        p.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    p_check = sub.add_parser("check", help="re-run every parity check against the shipped files")
+    p_check.add_argument("--weights", type=Path, default=DEFAULT_OUT)
+    args = parser.parse_args(argv)
+
+    if args.command == "text":
+        if args.compare:
+            from .text_encoder import compare_variants
+
+            results = compare_variants(args.compare)
+            return 0 if any(r.ok for r in results) else 1
+        ok = _text(args.out)
+    elif args.command == "check":
+        ok = _check(args.weights)
+    else:
+        which = ["denoiser", "coordinator"] if args.command == "all" else [args.command]
+        ok = _networks(which, args.checkpoints, args.out)
+        if ok and args.command == "all":
+            ok = _text(args.out)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
