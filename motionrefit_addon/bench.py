@@ -21,7 +21,8 @@ def peak_rss_mb() -> float:
 
 def run_bench(*, seconds: float = 10.0, fps: float = 30.0, instruction: str = "raise the left arm higher",
               seed: int = 0, steps: int | None = None, guidance: float | None = None,
-              coordinator_strength: float | None = None, weights=None, repeats: int = 1) -> dict:
+              coordinator_strength: float | None = None, weights=None, repeats: int = 1,
+              threads: int = 2) -> dict:
     """Run the benchmark; returns ``{"rows": [...], "summary": {...}}`` (summary: e2e_s, fit_s,
     peak_mb, network calls, ...; ``e2e_s`` is the fastest of ``repeats`` edits, excluding the
     one-off network load which is reported as ``load_s``)."""
@@ -30,7 +31,7 @@ def run_bench(*, seconds: float = 10.0, fps: float = 30.0, instruction: str = "r
 
     clip = walk_clip(seconds, fps)
     t = time.perf_counter()
-    editor = Editor(weights)
+    editor = Editor(weights, threads=threads)
     load_s = time.perf_counter() - t
     best = None
     for _ in range(max(1, int(repeats))):
@@ -52,8 +53,10 @@ def run_bench(*, seconds: float = 10.0, fps: float = 30.0, instruction: str = "r
         "sampler_s": round(st.get("sampler_s", 0.0), 4), "detail_s": round(st.get("detail_s", 0.0), 4),
         "contacts_s": round(st.get("contacts_s", 0.0), 4), "fit_s": round(st.get("fit_s", 0.0), 4),
         "denoiser_calls": stats["denoiser_calls"], "coordinator_calls": stats["coordinator_calls"],
+        "ms_per_network_call": round(1000.0 * st.get("sampler_s", 0.0)
+                                     / max(1, stats["denoiser_calls"] + stats["coordinator_calls"]), 3),
         "peak_mb": round(peak_rss_mb(), 1), "model_version": editor.model_version,
-        "threads": 2, "python": platform.python_version(),
+        "threads": threads, "python": platform.python_version(),
     }
     rows = [("load networks (once)", load_s), ("keypoints + resample", st.get("keypoints_s", 0.0)),
             ("text embedding", st.get("text_s", 0.0)), ("sampler (ONNX)", st.get("sampler_s", 0.0)),

@@ -156,6 +156,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--instruction", default="raise the left arm higher")
     p.add_argument("--repeats", type=int, default=1, help="timed edits (the fastest is reported)")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default 2)")
     _add_sampler_options(p)
     return parser
 
@@ -535,7 +536,7 @@ def cmd_bench(args) -> int:
     from .bench import format_report, run_bench
     report = run_bench(seconds=args.seconds, fps=args.fps, instruction=args.instruction, seed=args.seed,
                        steps=args.steps, guidance=args.guidance, coordinator_strength=args.coordinator,
-                       weights=args.weights, repeats=args.repeats)
+                       weights=args.weights, repeats=args.repeats, threads=args.threads)
     print(format_report(report))
     print(json.dumps(report["summary"], sort_keys=True))
     return 0
