@@ -106,7 +106,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 
     p = sub.add_parser("edit", help="edit one motion by a text instruction",
                        description="Edit INPUT (.blend/.bvh/.npz) by a text instruction; write OUTPUT by its extension.")
-    p.add_argument("input", help="input motion: .blend, .bvh or .npz")
+    p.add_argument("input", nargs="?", default=None,
+                   help="input motion: .blend, .bvh or .npz (default inside Blender: the open .blend file)")
     p.add_argument("--instruction", "-i", required=True, help="what should change, e.g. 'raise the left arm higher'")
     p.add_argument("-o", "--output", default=None, help="output: .blend, .usd/.usda/.usdc, .bvh or .npz")
     p.add_argument("--frames", default=None, metavar="A:B", help="edit only frames A..B (inclusive; the action's frame numbers, "
@@ -129,7 +130,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 
     p = sub.add_parser("export-usd", help="write an existing action of a .blend as UsdSkel",
                        description="Export an armature's action from INPUT.blend to a .usd/.usda/.usdc file.")
-    p.add_argument("input", help="input .blend")
+    p.add_argument("input", nargs="?", default=None, help="input .blend (default inside Blender: the open file)")
     p.add_argument("-o", "--output", required=True, help="output .usd, .usda or .usdc")
     p.add_argument("--object", default=None, help="armature object (default: the only SMPL-X armature)")
     p.add_argument("--action", default=None, action="append",
@@ -373,8 +374,24 @@ def _one_line(exc: BaseException) -> str:
 # ----------------------------------------------------------------------------------------------
 # Subcommands
 # ----------------------------------------------------------------------------------------------
+def current_blend_file() -> str | None:
+    """The .blend Blender has open (``blender -b FILE.blend --command motionrefit ...``), if any."""
+    bpy = sys.modules.get("bpy")
+    path = getattr(getattr(bpy, "data", None), "filepath", "") if bpy is not None else ""
+    return path or None
+
+
+def _input_or_open_file(value: str | None) -> str:
+    if value:
+        return value
+    current = current_blend_file()
+    if current is None:
+        raise UsageError("give the INPUT file (.blend, .bvh or .npz)")
+    return current
+
+
 def cmd_edit(args) -> int:
-    job = make_job(args.input, args.instruction, args.output, frames=args.frames, seed=args.seed,
+    job = make_job(_input_or_open_file(args.input), args.instruction, args.output, frames=args.frames, seed=args.seed,
                    steps=args.steps, guidance=args.guidance, coordinator=args.coordinator, object=args.object,
                    action=args.action, in_place=args.in_place, clean_feet=not args.no_clean_feet)
     result = run_job(job, args.weights, args.quiet)
@@ -457,6 +474,7 @@ def summary_table(entries: list, results: list[JobResult]) -> str:
 
 
 def cmd_export_usd(args) -> int:
+    args.input = _input_or_open_file(args.input)
     if _suffix(args.input) != ".blend":
         raise UsageError("export-usd reads a .blend file")
     if _suffix(args.output) not in (".usd", ".usda", ".usdc"):

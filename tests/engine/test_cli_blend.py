@@ -153,3 +153,16 @@ def test_import_bandai_bvh(bandai_bvh, tmp_path):
     assert run(["import-bvh", src, "-o", tmp_path / "bandai.blend"]) == 0
     clip = _read(tmp_path / "bandai.blend")
     assert clip.num_frames > 30 and clip.fps == 30.0
+
+
+def test_input_defaults_to_the_open_blend(demo_dir, tmp_path, tiny_weights):
+    """`blender -b FILE.blend --command motionrefit edit -i ... -o OUT`: INPUT is the open file."""
+    import bpy
+    from motionrefit_addon.cli import run
+    bpy.ops.wm.open_mainfile(filepath=str(demo_dir / "demo_source.blend"), load_ui=False)
+    assert run(["edit", "-i", "wave", "-o", tmp_path / "o.npz", "--weights", tiny_weights, "-q"]) == 0
+    bpy.ops.wm.open_mainfile(filepath=str(demo_dir / "demo_edited.blend"), load_ui=False)
+    assert run(["export-usd", "-o", tmp_path / "o.usda"]) == 0
+    assert (tmp_path / "o.npz").is_file() and (tmp_path / "o.usda").is_file()
+    bpy.ops.wm.read_homefile(use_empty=True)
+    assert run(["edit", "-i", "wave", "-o", tmp_path / "p.npz"]) == 2
