@@ -128,20 +128,22 @@ class TrainingData:
 
 
 def real_training_data(cfg: dict) -> TrainingData:
-    """The Bandai Namco samplers of ``models.data`` and the committed normaliser statistics."""
+    """The Bandai Namco samplers of ``models.data.triplets`` (train and val splits) and the committed
+    normaliser statistics. ``data.fixed_pairs_only`` turns MotionCutMix off (the ablation)."""
     try:
-        from .data import CoordinatorSampler, TripletSampler
+        from .data.triplets import CoordinatorSampler, TripletConfig, TripletSampler
     except ImportError as exc:
-        raise SystemExit(f"models.data has no TripletSampler/CoordinatorSampler yet ({exc}); "
+        raise SystemExit(f"models.data.triplets is not importable ({exc}); "
                          "the data package must be in place before training") from exc
     norm_path = REPO / cfg["data"]["normalizer"]
     if not norm_path.is_file():
-        raise SystemExit(f"normaliser statistics {norm_path} are missing: they are committed by models.data")
+        raise SystemExit(f"normaliser statistics {norm_path} are missing: fit them with models.data "
+                         "(models/data/normalizer.py) first")
     normalizer = Normalizer.from_dict(json.loads(norm_path.read_text()))
-    fixed = bool(cfg["data"]["fixed_pairs_only"])
+    triplet_cfg = TripletConfig(fixed_pairs_only=bool(cfg["data"]["fixed_pairs_only"]))
     return TrainingData(
-        triplets=TripletSampler(split="train", fixed_pairs_only=fixed),
-        triplets_val=TripletSampler(split="val", fixed_pairs_only=fixed),
+        triplets=TripletSampler(split="train", config=triplet_cfg),
+        triplets_val=TripletSampler(split="val", config=triplet_cfg),
         coordinator=CoordinatorSampler(split="train"),
         coordinator_val=CoordinatorSampler(split="val"),
         normalizer=normalizer,
@@ -200,8 +202,9 @@ class Trainer:
         return lo + (1 - lo) * 0.5 * (1 + math.cos(math.pi * frac))
 
     # -- batches -------------------------------------------------------------------------------
-    def denoiser_batch(self, rng: np.random.Generator, gen: torch.Generator, n: int, dropout: float) -> dict:
-        b = self.data.triplets.sample(n, rng)
+    def denoiser_batch(self, rng: np.random.Generator, gen: torch.Generator, n: int, dropout: float,
+                       sampler=None) -> dict:
+        b = (sampler or self.data.triplets).sample(n, rng)
         x0 = _features(self.data.normalizer, b["edited"])
         orig = _features(self.data.normalizer, b["original"])
         text = torch.from_numpy(np.asarray(self.embed(list(b["instruction"])), dtype=np.float32))
@@ -298,7 +301,7 @@ class Trainer:
             n = tc["val_size"]
             rng = np.random.default_rng([tc["seed"], 7919])
             gen = torch.Generator().manual_seed(tc["seed"] + 7919)
-            den = self.denoiser_batch(rng, gen, n, dropout=0.0)
+            den = self.denoiser_batch(rng, gen, n, dropout=0.0, sampler=self.data.triplets_val)
             den["t"] = torch.linspace(0, self.schedule.num_steps - 1, n).round().long()   # every noise level
             coord = self.coordinator_batch(rng, gen, n, sampler=self.data.coordinator_val)
             coord["t"] = torch.zeros_like(coord["t"])                       # clean windows, as the sampler asks
@@ -367,6 +370,35 @@ def save_checkpoint(state: dict, out_dir: Path) -> Path:
 
 def load_checkpoint(path: Path | str) -> dict:
     return torch.load(path, map_location="cpu", weights_only=False)
+
+
+@dataclass
+class TrainedModel:
+    """A checkpoint's networks (eval mode) with what the sampler needs alongside them."""
+
+    denoiser: Denoiser
+    coordinator: Coordinator | None   # None when the run had the coordinator off
+    config: dict
+    normalizer: Normalizer
+    schedule: NoiseSchedule
+    prediction: str
+    step: int
+
+
+def load_trained(path: Path | str, device: str = "cpu") -> TrainedModel:
+    """Load ``last.pt`` (or any checkpoint of :func:`save_checkpoint`'s format) for sampling/export;
+    the denoiser gets the ``denoiser`` weights (EMA when enabled)."""
+    ck = load_checkpoint(path)
+    cfg = merge_config(ck["config"])
+    den = Denoiser(denoiser_config(cfg))
+    den.load_state_dict(ck["denoiser"])
+    coord = None
+    if cfg["coordinator"]["enabled"]:
+        coord = Coordinator(coordinator_config(cfg))
+        coord.load_state_dict(ck["coordinator"])
+        coord = coord.to(device).eval()
+    return TrainedModel(den.to(device).eval(), coord, cfg, Normalizer.from_dict(ck["normalizer"]),
+                        NoiseSchedule.from_dict(cfg["diffusion"]), cfg["diffusion"]["prediction"], int(ck["step"]))
 
 
 def plot_history(history: list[dict], path: Path) -> None:
@@ -552,8 +584,23 @@ def main(argv: list[str] | None = None, *, data: TrainingData | None = None,
     ap.add_argument("--resume", action="store_true", help="continue from OUT/last.pt if it exists")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (overrides train.threads)")
     ap.add_argument("--max-minutes", type=float, default=None, help="override train.max_minutes")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=JSON",
+                    help="override one config value, e.g. --set diffusion.prediction='\"eps\"' "
+                         "--set coordinator.enabled=false (repeatable)")
     args = ap.parse_args(argv)
-    cfg = load_config(args.config)
+    with open(args.config) as f:
+        raw = json.load(f)
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not sep or not dot:
+            ap.error(f"--set expects SECTION.KEY=JSON_VALUE, got {item!r}")
+        try:
+            parsed = json.loads(value)
+        except json.JSONDecodeError:
+            parsed = value                     # a bare string, e.g. --set diffusion.prediction=eps
+        raw.setdefault(section, {})[name] = parsed
+    cfg = merge_config(raw)
     if args.threads is not None:
         cfg["train"]["threads"] = args.threads
     if args.max_minutes is not None:

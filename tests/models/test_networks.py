@@ -46,7 +46,7 @@ def test_coordinator_gradient_matches_finite_differences_and_traces_without_sdpa
         e[idx] = 1e-6
         with torch.no_grad():
             fd = (torch.sigmoid(coord(x + e, t)) - torch.sigmoid(coord(x - e, t))) / 2e-6
-        assert float(fd) == pytest.approx(float(grad[idx]), rel=1e-5, abs=1e-10)
+        assert float(fd) == pytest.approx(float(grad[idx].detach()), rel=1e-5, abs=1e-10)
     graph = make_fx(CoordinatorGuidance(coord))(x, t)
     ops = {str(n.target) for n in graph.graph.nodes if n.op == "call_function"}
     assert not any("scaled_dot_product" in op for op in ops)

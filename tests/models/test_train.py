@@ -52,6 +52,10 @@ def test_loss_decreases_and_coordinator_beats_chance(data, tmp_path):
     assert set(ck) >= {"config", "denoiser", "coordinator", "normalizer", "step", "optimizer", "rng"}
     assert set(ck["config"]) == {"model", "coordinator", "diffusion", "data", "train", "sampler"}
     assert ck["normalizer"] == data.normalizer.to_dict()
+    model = T.load_trained(tmp_path / "last.pt")
+    assert model.step == 60 and model.prediction == "x0" and model.coordinator is not None
+    for name, tensor in model.denoiser.state_dict().items():
+        assert torch.equal(tensor, state["denoiser"][name])
 
 
 def test_eps_prediction_trains_too(data, tmp_path):
