@@ -35,6 +35,7 @@ class Adjustment:
     locomotion_only: bool = False
     time_warp: bool = False
     ground_fix: bool = False
+    exclude_contents: tuple[str, ...] = ()  # e.g. no "faster" for runs and dashes (beyond the natural range)
 
 
 ADJUSTMENTS: dict[str, Adjustment] = {a.name: a for a in (
@@ -52,9 +53,9 @@ ADJUSTMENTS: dict[str, Adjustment] = {a.name: a for a in (
     Adjustment("head_up", (np.radians(10), np.radians(18), np.radians(30))),
     Adjustment("swing_more", (1.3, 1.6, 2.0)),
     Adjustment("swing_less", (0.7, 0.45, 0.2)),
-    Adjustment("faster", (1.2, 1.4, 1.7), time_warp=True),
+    Adjustment("faster", (1.2, 1.4, 1.7), time_warp=True, exclude_contents=("dash", "run")),
     Adjustment("slower", (0.8, 0.65, 0.5), time_warp=True),
-    Adjustment("bigger_steps", (1.15, 1.3, 1.5), locomotion_only=True, ground_fix=True),
+    Adjustment("bigger_steps", (1.15, 1.3, 1.5), locomotion_only=True, ground_fix=True, exclude_contents=("dash", "run")),
     Adjustment("smaller_steps", (0.85, 0.7, 0.5), locomotion_only=True, ground_fix=True),
 )}
 

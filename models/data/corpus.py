@@ -297,11 +297,13 @@ class Corpus:
 
     @classmethod
     def load(cls, ids: Iterable[str] | None = None, corpus_dir: Path | None = None) -> "Corpus":
-        """Load prepared clips (all ready clips of the index, or ``ids``) from the npz cache."""
+        """Load prepared clips (all ready clips of the index, or ``ids``) from the npz cache.
+
+        Ids that ``prepare`` skipped (e.g. too short) are left out; ids it never saw raise."""
         d = Path(corpus_dir or CORPUS_DIR)
         index = load_index(d)
         ready = {k for k, e in index["clips"].items() if e["status"] == "ok"}
-        wanted = sorted(ready) if ids is None else list(ids)
+        wanted = sorted(ready) if ids is None else [i for i in ids if i in ready or i not in index["clips"]]
         missing = [i for i in wanted if i not in ready]
         if missing:
             raise KeyError(f"{len(missing)} clips not in the prepared corpus at {d} (e.g. {missing[:3]}): "

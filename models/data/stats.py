@@ -60,8 +60,9 @@ def corpus_table(markdown: bool = False, corpus_dir: Path | None = None, splits_
         widths = [max(len(r[i]) for r in lines + [head]) for i in range(len(head))]
         out = ["  ".join(h.ljust(w) for h, w in zip(head, widths))]
         out += ["  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in lines]
-    out.append(f"\nskipped clips: {len(skipped)}")
-    out += [f"  {k}: {why}" for k, why in sorted(skipped.items())]
+    out.append(f"\nskipped clips: {len(skipped)} (`python -m models.data prepare` lists each one)")
+    groups = Counter((k.rsplit("_", 1)[0], why.split(":")[0]) for k, why in skipped.items())
+    out += [f"  {cell}: {n} {why}" for (cell, why), n in sorted(groups.items())]
     return "\n".join(out)
 
 

@@ -426,6 +426,8 @@ class TripletSampler:
             adj = A.ADJUSTMENTS[name]
             strength = np.array(adj.strengths)[amount_idx[idx]] * jitter[idx]
             pool = self.locomotion if adj.locomotion_only else self.all_clips
+            if adj.exclude_contents:
+                pool = np.array([i for i in pool if self.corpus.labels[i].content not in adj.exclude_contents])
             if adj.time_warp:
                 speed = np.array(adj.strengths)[amount_idx[idx]]  # exact speed factors, no jitter
                 need = int(np.ceil(max(speed.max(), 1.0) * (WINDOW - 1))) + 1
