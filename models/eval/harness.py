@@ -72,11 +72,13 @@ class Networks:
     sampler_defaults: dict = field(default_factory=dict)
 
 
-def keypoints_moved_by(joints_mask: np.ndarray) -> np.ndarray:
-    """``(..., 22)`` bool mask of body joints whose rotation an edit changes -> ``(..., 28)`` keypoints that
-    the edit may move, in MDM's position-space sense: a masked joint's own keypoint and every keypoint below
-    it in the tree. (A masked pelvis counts for the pelvis keypoint only; otherwise a lower-body mask would
-    free the whole body.)"""
+def keypoints_moved_by(joints_mask: np.ndarray, soft_mask: np.ndarray | None = None) -> np.ndarray:
+    """Body-part joint masks ``(..., 22)`` -> the ``(..., 28)`` keypoints an MDM-style position-space mask frees.
+
+    ``joints_mask``: joints whose rotation the edit takes from the target (the *hard* set): their own keypoint
+    and every keypoint below them in the tree are freed; a masked pelvis frees the pelvis keypoint only
+    (otherwise a lower-body mask would free the whole body). ``soft_mask``: boundary joints that are only
+    partly blended (e.g. spine1 for a lower-body mask): their own keypoint is freed, not their descendants."""
     jm = np.asarray(joints_mask, dtype=bool)
     out = np.zeros(jm.shape[:-1] + (NUM_KEYPOINTS,), dtype=bool)
     for k in range(NUM_KEYPOINTS):
@@ -90,6 +92,9 @@ def keypoints_moved_by(joints_mask: np.ndarray) -> np.ndarray:
             if a < jm.shape[-1] and (a != 0 or k == 0):
                 hits |= jm[..., a]
         out[..., k] = hits
+    if soft_mask is not None:
+        sm = np.asarray(soft_mask, dtype=bool)
+        out[..., :sm.shape[-1]] |= sm
     return out
 
 

@@ -120,21 +120,21 @@ def find_checkpoints(folder: Path) -> dict[str, Path]:
 
 
 # -- test sets -------------------------------------------------------------------------------------------
-def regen_joints(detail: str, masks) -> np.ndarray | None:
-    """The ``(22,)`` body joints a test triplet's edit changes, from its sampler ``detail`` string, or
-    ``None`` when the edit has no body-part mask (fine-grained adjustments).
+def regen_joints(detail: str, masks) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(hard (22,), soft (22,))`` body-joint masks of the part a test triplet's edit changes, from its
+    sampler ``detail`` string, or ``None`` when the edit has no body-part mask (fine-grained adjustments).
 
-    ``body_part:<content>:<part>`` -> the target content's mask (hard + soft joints);
-    ``style:<style>:upper|lower`` -> that half; ``style:<style>:whole`` -> every body joint."""
+    ``body_part:<content>:<part>`` -> the target content's mask; ``style:<style>:upper|lower`` -> that
+    half's mask; ``style:<style>:whole`` -> every body joint (hard)."""
     fields = detail.split(":")
     if fields[0] == "body_part":
         m = masks.for_content(fields[1])
-        return None if m is None else (m.hard | m.soft)
+        return None if m is None else (m.hard, m.soft)
     if fields[0] == "style":
         if fields[2] == "whole":
-            return np.ones(22, dtype=bool)
+            return np.ones(22, dtype=bool), np.zeros(22, dtype=bool)
         m = masks.parts[f"{fields[2]}_body"]
-        return m.hard | m.soft
+        return m.hard, m.soft
     return None
 
 
@@ -155,7 +155,7 @@ def load_test_sets(embed, cases: int, seed: int = TEST_SEED, tasks=None) -> dict
         joints = [regen_joints(d, masks) for d in b["detail"]]
         regen = None
         if all(j is not None for j in joints):
-            regen = keypoints_moved_by(np.stack(joints))
+            regen = keypoints_moved_by(np.stack([j[0] for j in joints]), np.stack([j[1] for j in joints]))
         sets[task] = TestSet(task, np.asarray(b["original"], np.float32), np.asarray(b["edited"], np.float32),
                              list(b["instruction"]), np.asarray(embed(list(b["instruction"])), np.float32), regen)
     return sets

@@ -15,6 +15,15 @@ def test_left_arm_mask_moves_the_left_arm_chain_only():
     assert moved == {"left_collar", "left_shoulder", "left_elbow", "left_wrist", "left_index1", "left_ring1"}
 
 
+def test_soft_joints_free_only_their_own_keypoint():
+    hard = np.zeros(22, bool)
+    hard[[0, *BODY_PARTS["left_leg"], *BODY_PARTS["right_leg"]]] = True
+    soft = np.zeros(22, bool)
+    soft[3] = True  # spine1
+    moved = keypoints_moved_by(hard, soft)
+    assert moved[3] and not moved[[6, 9, 12, 15, 16, 20]].any()
+
+
 def test_lower_body_mask_frees_legs_and_pelvis_not_the_torso():
     jm = np.zeros(22, bool)
     jm[[0, *BODY_PARTS["left_leg"], *BODY_PARTS["right_leg"]]] = True
@@ -58,9 +67,10 @@ def test_regen_joints_from_sampler_details():
     from models.eval.pipeline import regen_joints
 
     masks = MaskTable.load()
-    wave = regen_joints("body_part:wave-left-hand:left_arm", masks)
-    assert wave is not None and wave[20] and not wave[21] and not wave[4]
-    upper = regen_joints("style:old:upper", masks)
-    assert upper[16] and upper[17] and not upper[7]
-    assert regen_joints("style:old:whole", masks).all()
+    hard, soft = regen_joints("body_part:wave-left-hand:left_arm", masks)
+    assert hard[20] and not hard[21] and not (hard | soft)[4]
+    hard, soft = regen_joints("style:old:upper", masks)
+    assert hard[16] and hard[17] and not (hard | soft)[7]
+    hard, soft = regen_joints("style:old:whole", masks)
+    assert hard.all() and not soft.any()
     assert regen_joints("adjust:raise_arm:left:large", masks) is None
