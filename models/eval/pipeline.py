@@ -75,28 +75,21 @@ def load_or_train_evaluator(embed, *, retrain: bool = False, path: Path = EVALUA
 
 # -- networks --------------------------------------------------------------------------------------------
 def load_networks(checkpoint: Path, label: str, threads: int = 2) -> Networks:
-    """A ``models.train`` checkpoint (``last.pt``) as batched numpy functions for the sampler."""
+    """A ``models.train`` checkpoint (``last.pt``, via ``models.train.load_trained``) as batched numpy
+    functions for the sampler."""
     import torch
 
-    from models.networks import (Coordinator, CoordinatorConfig, Denoiser, DenoiserConfig,
-                                 numpy_coordinator_grad_fn, numpy_denoise_fn)
+    from models.networks import numpy_coordinator_grad_fn, numpy_denoise_fn
+    from models.train import load_trained
 
     torch.set_num_threads(threads)
-    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    cfg = ck["config"]
-    den = Denoiser(DenoiserConfig.from_dict(cfg["model"]))
-    den.load_state_dict(ck["denoiser"])
-    coord_fn = None
-    if cfg["coordinator"].get("enabled", True) and ck.get("coordinator") is not None:
-        coord = Coordinator(CoordinatorConfig.from_dict({k: v for k, v in cfg["coordinator"].items() if k != "enabled"}))
-        coord.load_state_dict(ck["coordinator"])
-        coord_fn = numpy_coordinator_grad_fn(coord)
-    return Networks(label=label, denoise_fn=numpy_denoise_fn(den), coordinator_grad_fn=coord_fn,
-                    normalizer=Normalizer.from_dict(ck["normalizer"]),
-                    schedule=NoiseSchedule.from_dict(cfg["diffusion"]), prediction=cfg["diffusion"]["prediction"],
-                    sampler_defaults=dict(cfg.get("sampler", {})) | {"step": int(ck.get("step", 0)),
-                                                                     "checkpoint": str(checkpoint),
-                                                                     "fixed_pairs_only": bool(cfg["data"].get("fixed_pairs_only", False))})
+    m = load_trained(checkpoint)
+    coord_fn = numpy_coordinator_grad_fn(m.coordinator) if m.coordinator is not None else None
+    return Networks(label=label, denoise_fn=numpy_denoise_fn(m.denoiser), coordinator_grad_fn=coord_fn,
+                    normalizer=m.normalizer, schedule=m.schedule, prediction=m.prediction,
+                    sampler_defaults=dict(m.config.get("sampler", {})) | {
+                        "step": m.step, "checkpoint": str(checkpoint),
+                        "fixed_pairs_only": bool(m.config["data"].get("fixed_pairs_only", False))})
 
 
 def find_checkpoints(folder: Path) -> dict[str, Path]:

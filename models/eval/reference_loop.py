@@ -112,20 +112,10 @@ def reference_edit(original: np.ndarray, text_embedding: np.ndarray, denoiser, c
 def load_torch_networks(checkpoint):
     """``(denoiser, coordinator or None, normalizer, schedule, prediction)`` from a ``models.train`` ``last.pt``
     (the weights the ONNX export was made from: ``denoiser`` holds the exported, EMA, weights)."""
-    import torch
+    from models.train import load_trained
 
-    from models.networks import Coordinator, CoordinatorConfig, Denoiser, DenoiserConfig
-
-    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    cfg = ck["config"]
-    den = Denoiser(DenoiserConfig.from_dict(cfg["model"]))
-    den.load_state_dict(ck["denoiser"])
-    coord = None
-    if cfg["coordinator"].get("enabled", True) and ck.get("coordinator") is not None:
-        coord = Coordinator(CoordinatorConfig.from_dict({k: v for k, v in cfg["coordinator"].items() if k != "enabled"}))
-        coord.load_state_dict(ck["coordinator"])
-    return (den.eval(), coord.eval() if coord is not None else None, Normalizer.from_dict(ck["normalizer"]),
-            NoiseSchedule.from_dict(cfg["diffusion"]), cfg["diffusion"]["prediction"])
+    m = load_trained(checkpoint)
+    return m.denoiser, m.coordinator, m.normalizer, m.schedule, m.prediction
 
 
 def time_reference(checkpoint, original: np.ndarray, text_embedding: np.ndarray, *, threads: int = 1,
