@@ -12,6 +12,8 @@ Every export verifies its parity before writing the manifest and exits 1 on a fa
 from __future__ import annotations
 
 import argparse
+import os
+import tempfile
 import sys
 from pathlib import Path
 
@@ -22,12 +24,18 @@ def _text(out: Path) -> bool:
     from . import text_encoder as te
     from .manifest import update_manifest
 
-    onnx_path, tok_path = te.export_text_encoder(out)
-    parity = te.text_parity(onnx_path, tok_path, te.SHIPPED_VARIANT)
-    print(parity.row())
-    if not parity.ok:
-        print(f"text encoder parity FAILED (need min cosine >= {te.MIN_COSINE}); manifest not updated", file=sys.stderr)
-        return False
+    out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out, prefix=".staging-") as staging:
+        staged = te.export_text_encoder(Path(staging))
+        parity = te.text_parity(*staged, te.SHIPPED_VARIANT)
+        print(parity.row())
+        if not parity.ok:
+            print(f"text encoder parity FAILED (need min cosine >= {te.MIN_COSINE}); shipped files left unchanged",
+                  file=sys.stderr)
+            return False
+        onnx_path, tok_path = out / staged[0].name, out / staged[1].name
+        os.replace(staged[0], onnx_path)
+        os.replace(staged[1], tok_path)
     update_manifest(out, {"text_encoder": te.TEXT_ENCODER_FILE, "tokenizer": te.TOKENIZER_FILE},
                     export_info={"text_encoder": te.export_info(parity)})
     print(f"wrote {onnx_path} ({onnx_path.stat().st_size / 1e6:.2f} MB), {tok_path}, {out / 'manifest.json'}")
@@ -40,10 +48,10 @@ def _networks(which: list[str], checkpoints: Path, out: Path) -> bool:
     return networks.export_from_checkpoint(checkpoints, out, which)
 
 
-def _check(weights: Path) -> bool:
+def _check(weights: Path, checkpoints: Path | None) -> bool:
     from .check import run_checks
 
-    return run_checks(weights)
+    return run_checks(weights, checkpoints)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -59,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     p_check = sub.add_parser("check", help="re-run every parity check against the shipped files")
     p_check.add_argument("--weights", type=Path, default=DEFAULT_OUT)
+    p_check.add_argument("--checkpoints", type=Path, default=None,
+                         help="checkpoint folder (default: the path recorded in the manifest)")
     args = parser.parse_args(argv)
 
     if args.command == "text":
@@ -69,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0 if any(r.ok for r in results) else 1
         ok = _text(args.out)
     elif args.command == "check":
-        ok = _check(args.weights)
+        ok = _check(args.weights, args.checkpoints)
     else:
         which = ["denoiser", "coordinator"] if args.command == "all" else [args.command]
         ok = _networks(which, args.checkpoints, args.out)

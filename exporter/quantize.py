@@ -111,7 +111,8 @@ def quantize_matmul_weights(
       * ``"fp16"``: stored float16, ``Cast`` back to float32.
       * ``"int8-channel"``: int8 with one float32 scale per output column ``N``.
       * ``"int8-block"``: int8 with one float16 scale per ``block_size`` rows of each column
-        (like onnxruntime's 8-bit ``MatMulNBits`` blocks), rebuilt with Reshape.
+        (like onnxruntime's 8-bit ``MatMulNBits`` blocks), rebuilt with Reshape; weights whose
+        ``K`` is not a multiple of ``block_size`` stay float32.
 
     Weights with fewer than ``min_elements`` entries are left float32 (scales would cost
     more than they save); with ``only``, just the MatMul nodes of those names are compressed.
@@ -149,8 +150,9 @@ def quantize_matmul_weights(
                 helper.make_node("Mul", [f"{base}.f", f"{name}.col_scale"], [dq_name], name=f"{base}.mul"),
             ]
         else:
-            if k % block_size:
-                raise ValueError(f"{name!r}: K={k} is not a multiple of block_size={block_size}")
+            if k % block_size:  # e.g. an 84-feature input layer: leave it float32
+                new_nodes.append(node)
+                continue
             blocks = w.reshape(k // block_size, block_size, n)
             q, scale = _symmetric_int8(blocks, axis=1)  # scale (K/b, 1, N)
             scale16 = scale.astype(np.float16)

@@ -313,7 +313,8 @@ def _median_ms(fn, repeats: int) -> float:
 def text_parity(onnx_path: Path, tokenizer_path: Path, variant: str = "", *, reference=None,
                 repeats: int = 20) -> TextParity:
     """Cosine of the ONNX embeddings against the torch float32 reference on the 50 instructions
-    (and the blank ones at graph level), token-id agreement, and single-thread latencies."""
+    (and the blank ones at graph level), token-id agreement, and single-thread latencies (median of
+    ``repeats`` runs; ``repeats=0`` skips timing)."""
     texts = list(PARITY_INSTRUCTIONS) + list(BLANK_INSTRUCTIONS)
     ref, ref_ids = reference if reference is not None else torch_reference(texts)
     enc = TextEncoder(onnx_path, tokenizer_path, threads=1)
@@ -329,8 +330,9 @@ def text_parity(onnx_path: Path, tokenizer_path: Path, variant: str = "", *, ref
         min_cosine=float(cos[:n].min()),
         mean_cosine=float(cos[:n].mean()),
         blank_min_cosine=float(cos[n:].min()),
-        latency_ms_1=_median_ms(lambda: enc.embed(short), repeats),
-        latency_ms_50=_median_ms(lambda: enc.embed(list(PARITY_INSTRUCTIONS)), max(3, repeats // 4)),
+        latency_ms_1=_median_ms(lambda: enc.embed(short), repeats) if repeats > 0 else float("nan"),
+        latency_ms_50=(_median_ms(lambda: enc.embed(list(PARITY_INSTRUCTIONS)), max(3, repeats // 4))
+                       if repeats > 0 else float("nan")),
         tokens_match=ours_ids == ref_ids,
     )
 
