@@ -1,41 +1,43 @@
-"""Sampler throughput: windows per second on one core (run with ``OMP_NUM_THREADS=1``; the
-``bench`` command sets it)."""
+"""Sampler throughput: windows per second on one core.
+
+Rates are windows per **CPU second of this process** (``time.process_time``), which is what one
+core delivers even when the shared machine is busy; the wall-clock rate is printed beside it.
+The DTW alignments of the style pairs are computed before timing (a long run computes each once;
+:meth:`TripletSampler.precompute_alignments` caches them on disk).
+"""
 from __future__ import annotations
 
 import time
 
 import numpy as np
 
-from .corpus import Corpus
+from .corpus import CORPUS_DIR, Corpus
 from .splits import split_ids
 from .triplets import CoordinatorSampler, TripletSampler
 
 
-def _rate(fn, batch: int, seconds: float) -> float:
+def _rate(fn, batch: int, seconds: float) -> tuple[float, float]:
     rng = np.random.default_rng(0)
-    fn(batch, rng)  # warm-up (DTW alignments are cached on first use)
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
+    fn(batch, rng)  # warm-up
+    n, cpu0, wall0 = 0, time.process_time(), time.perf_counter()
+    while time.process_time() - cpu0 < seconds:
         fn(batch, rng)
         n += batch
-    return n / (time.perf_counter() - t0)
+    return n / (time.process_time() - cpu0), n / (time.perf_counter() - wall0)
 
 
 def run_bench(batch: int = 256, seconds: float = 10.0, corpus: Corpus | None = None) -> str:
     corpus = corpus if corpus is not None else Corpus.load(split_ids("train"))
-    t0 = time.perf_counter()
+    cpu0 = time.process_time()
     triplets = TripletSampler(corpus, split="train")
-    setup = time.perf_counter() - t0
-    warm = TripletSampler(corpus, split="train")
-    rng = np.random.default_rng(1)
-    t0 = time.perf_counter()
-    for _ in range(20):  # fill the DTW cache the way a long run does
-        warm.sample(batch, rng)
-    triplets._warp_cache = warm._warp_cache
-    warm_s = time.perf_counter() - t0
-    tr = _rate(triplets.sample, batch, seconds)
-    co = _rate(CoordinatorSampler(corpus, split="train").sample, batch, seconds)
-    return (f"corpus: {len(corpus)} training clips, {int(corpus.lengths.sum())} model-rate frames; "
-            f"sampler set-up {setup:.1f} s, first {20 * batch} triplets (DTW cache filling) {warm_s:.1f} s\n"
-            f"TripletSampler:     {tr:8.0f} windows/s (batch {batch}, one core)\n"
-            f"CoordinatorSampler: {co:8.0f} windows/s (batch {batch}, one core)")
+    setup = time.process_time() - cpu0
+    cpu0 = time.process_time()
+    computed = triplets.precompute_alignments(CORPUS_DIR / "alignments-train.npz")
+    align = time.process_time() - cpu0
+    tr_cpu, tr_wall = _rate(triplets.sample, batch, seconds)
+    co_cpu, co_wall = _rate(CoordinatorSampler(corpus, split="train").sample, batch, seconds)
+    return (f"corpus: {len(corpus)} training clips, {int(corpus.lengths.sum())} model-rate frames; sampler set-up "
+            f"{setup:.1f} s; DTW alignments of {sum(len(v) for v in triplets.style_pairs.values())} style pairs: "
+            f"{computed} computed in {align:.1f} CPU s (the rest from the cache)\n"
+            f"TripletSampler:     {tr_cpu:8.0f} windows per CPU second ({tr_wall:.0f}/s wall clock), batch {batch}\n"
+            f"CoordinatorSampler: {co_cpu:8.0f} windows per CPU second ({co_wall:.0f}/s wall clock), batch {batch}")

@@ -25,18 +25,22 @@ def pose_features(kp: np.ndarray) -> np.ndarray:
 def dtw_path(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
     """Optimal DTW path between feature sequences ``a (n, D)`` and ``b (m, D)`` (Euclidean cost,
     steps (1,0), (0,1), (1,1)). Returns ``(path (L, 2) int [i, j] from (0,0) to (n-1, m-1),
-    total cost)``. The accumulation is vectorised over anti-diagonals."""
+    total cost)``.
+
+    Each row of the accumulated cost is computed at once: with ``a_j = c_ij + min(D[i-1,j-1],
+    D[i-1,j])`` and ``C = cumsum(c_i)``, ``D[i,j] = min_k<=j (a_k + C_j - C_k) = C_j + cummin(a - C)_j``."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     n, m = len(a), len(b)
-    cost = np.sqrt(np.maximum(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1), 0.0))
+    sq = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T
+    cost = np.sqrt(np.maximum(sq, 0.0))
     acc = np.full((n + 1, m + 1), np.inf)
     acc[0, 0] = 0.0
-    for k in range(n + m - 1):  # cells with i + j == k
-        i = np.arange(max(0, k - m + 1), min(n, k + 1))
-        j = k - i
-        best = np.minimum(np.minimum(acc[i, j], acc[i, j + 1]), acc[i + 1, j])
-        acc[i + 1, j + 1] = cost[i, j] + best
+    for i in range(n):
+        c = cost[i]
+        first = c + np.minimum(acc[i, :-1], acc[i, 1:])  # from (i-1, j-1) or (i-1, j)
+        csum = np.cumsum(c)
+        acc[i + 1, 1:] = csum + np.minimum.accumulate(first - csum)
     # backtrack
     path = [(n - 1, m - 1)]
     i, j = n, m

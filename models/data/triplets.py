@@ -25,7 +25,9 @@ canonical keypoints, each window canonicalised by its own first frame (core cano
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -322,6 +324,30 @@ class TripletSampler:
             c = self.corpus
             self._warp_cache[key] = align_onto(c.keypoints[c.clip_slice(reference)], c.keypoints[c.clip_slice(other)])
         return self._warp_cache[key]
+
+    def precompute_alignments(self, cache_file: Path | None = None, progress: bool = False) -> int:
+        """Compute the DTW alignment of every style pair now (otherwise each is computed on first
+        use), loading/saving them in ``cache_file`` (an npz keyed ``"<reference id>|<other id>"``),
+        so later samplers and data-loader workers skip the work. Returns the number computed."""
+        pairs = sorted({p for v in self.style_pairs.values() for p in v})
+        ids = self.corpus.ids
+        stored = {}
+        if cache_file is not None and Path(cache_file).exists():
+            with np.load(cache_file) as z:
+                stored = {k: z[k] for k in z.files}
+        computed = 0
+        for ref, other in pairs:
+            key = f"{ids[ref]}|{ids[other]}"
+            if key in stored and len(stored[key]) == self.corpus.lengths[ref]:
+                self._warp_cache[(ref, other)] = stored[key]
+            else:
+                stored[key] = self.warp(ref, other)
+                computed += 1
+        if cache_file is not None and computed:
+            tmp = Path(cache_file).with_suffix(".tmp.npz")
+            np.savez(tmp, **stored)
+            os.replace(tmp, cache_file)
+        return computed
 
     # -- generators -----------------------------------------------------------------------
     def _empty_meta(self, m: int):

@@ -39,3 +39,17 @@ def test_dtw_path_is_a_monotone_connected_path():
     steps = np.diff(path, axis=0)
     assert np.all((steps >= 0) & (steps <= 1)) and np.all(steps.sum(1) >= 1)
     assert cost <= np.linalg.norm(a[:9] - b, axis=1).sum() + np.linalg.norm(a[9:] - b[-1], axis=1).sum() + 1e-9
+
+
+def test_row_scan_matches_the_textbook_recurrence():
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(15, 3)), rng.normal(size=(11, 3))
+    cost = np.linalg.norm(a[:, None] - b[None], axis=-1)
+    acc = np.full((16, 12), np.inf)
+    acc[0, 0] = 0
+    for i in range(15):
+        for j in range(11):
+            acc[i + 1, j + 1] = cost[i, j] + min(acc[i, j], acc[i, j + 1], acc[i + 1, j])
+    path, total = dtw_path(a, b)
+    assert np.isclose(total, acc[15, 11])
+    assert np.isclose(cost[path[:, 0], path[:, 1]].sum(), total)

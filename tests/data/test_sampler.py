@@ -137,3 +137,16 @@ def test_coordinator_sampler_is_half_natural(small_corpus):
     assert {p for p, l in zip(b["part"], b["label"]) if l == 1} == {"natural"}
     c = cs.sample(64, np.random.default_rng(0))
     np.testing.assert_array_equal(b["window"], c["window"])
+
+
+def test_alignment_cache_gives_the_same_triplets(small_corpus, tmp_path):
+    cache = tmp_path / "alignments.npz"
+    first = TripletSampler(small_corpus, split="train")
+    assert first.precompute_alignments(cache) == sum(len(v) for v in first.style_pairs.values()) > 0
+    second = TripletSampler(small_corpus, split="train")
+    assert second.precompute_alignments(cache) == 0
+    lazy = TripletSampler(small_corpus, split="train", config=TripletConfig(ratios={"style": 1.0}))
+    cached = TripletSampler(small_corpus, split="train", config=TripletConfig(ratios={"style": 1.0}))
+    cached.precompute_alignments(cache)
+    a, b = lazy.sample(16, np.random.default_rng(9)), cached.sample(16, np.random.default_rng(9))
+    np.testing.assert_array_equal(a["edited"], b["edited"])
