@@ -32,31 +32,55 @@ class Adjustment:
     name: str
     strengths: tuple[float, float, float]
     sided: bool = False
-    locomotion_only: bool = False
+    applies_to: str = "all"  # "all", "locomotion" or "arm_gesture" (contents where the edit is visible)
     time_warp: bool = False
     ground_fix: bool = False
     exclude_contents: tuple[str, ...] = ()  # e.g. no "faster" for runs and dashes (beyond the natural range)
 
+    def applies(self, content: str) -> bool:
+        if content in self.exclude_contents:
+            return False
+        return self.applies_to == "all" or content in CONTENT_GROUPS[self.applies_to]
+
+
+#: Content groups an adjustment can be restricted to: straightening or less swing needs bent,
+#: swinging limbs (locomotion); lowering an arm needs a raised one (arm gestures).
+CONTENT_GROUPS = {
+    "locomotion": frozenset({"walk", "run", "dash", "walk-back", "walk-left", "walk-right",
+                             "walk-turn-left", "walk-turn-right"}),
+    "arm_gesture": frozenset({"wave-left-hand", "wave-right-hand", "wave-both-hands", "raise-up-left-hand",
+                              "raise-up-right-hand", "raise-up-both-hands", "bye", "byebye", "guide", "respond",
+                              "call", "punch", "slash"}),
+}
+
+
+def content_side(content: str) -> str | None:
+    """The hand a content names ("left"/"right"), or ``None``."""
+    for side in ("left", "right"):
+        if f"{side}-hand" in content:
+            return side
+    return None
+
 
 ADJUSTMENTS: dict[str, Adjustment] = {a.name: a for a in (
     Adjustment("raise_arm", (np.radians(12), np.radians(25), np.radians(40)), sided=True),
-    Adjustment("lower_arm", (np.radians(12), np.radians(22), np.radians(35)), sided=True),
+    Adjustment("lower_arm", (np.radians(12), np.radians(22), np.radians(35)), sided=True, applies_to="arm_gesture"),
     Adjustment("raise_arms", (np.radians(12), np.radians(25), np.radians(40))),
-    Adjustment("lower_arms", (np.radians(12), np.radians(22), np.radians(35))),
+    Adjustment("lower_arms", (np.radians(12), np.radians(22), np.radians(35)), applies_to="arm_gesture"),
     Adjustment("bend_elbows", (np.radians(12), np.radians(25), np.radians(40))),
     Adjustment("straighten_elbows", (0.3, 0.55, 0.85)),
     Adjustment("bend_knees", (np.radians(10), np.radians(20), np.radians(32)), ground_fix=True),
-    Adjustment("straighten_knees", (0.3, 0.55, 0.85), ground_fix=True),
+    Adjustment("straighten_knees", (0.3, 0.55, 0.85), applies_to="locomotion", ground_fix=True),
     Adjustment("lean_forward", (np.radians(8), np.radians(16), np.radians(28))),
     Adjustment("lean_back", (np.radians(6), np.radians(12), np.radians(20))),
     Adjustment("head_down", (np.radians(10), np.radians(20), np.radians(35))),
     Adjustment("head_up", (np.radians(10), np.radians(18), np.radians(30))),
-    Adjustment("swing_more", (1.3, 1.6, 2.0)),
-    Adjustment("swing_less", (0.7, 0.45, 0.2)),
+    Adjustment("swing_more", (1.3, 1.6, 2.0), applies_to="locomotion"),
+    Adjustment("swing_less", (0.7, 0.45, 0.2), applies_to="locomotion"),
     Adjustment("faster", (1.2, 1.4, 1.7), time_warp=True, exclude_contents=("dash", "run")),
     Adjustment("slower", (0.8, 0.65, 0.5), time_warp=True),
-    Adjustment("bigger_steps", (1.15, 1.3, 1.5), locomotion_only=True, ground_fix=True, exclude_contents=("dash", "run")),
-    Adjustment("smaller_steps", (0.85, 0.7, 0.5), locomotion_only=True, ground_fix=True),
+    Adjustment("bigger_steps", (1.15, 1.3, 1.5), applies_to="locomotion", ground_fix=True, exclude_contents=("dash", "run")),
+    Adjustment("smaller_steps", (0.85, 0.7, 0.5), applies_to="locomotion", ground_fix=True),
 )}
 
 _X = np.array([1.0, 0.0, 0.0])

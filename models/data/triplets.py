@@ -44,8 +44,6 @@ from .masks import MaskTable
 from .splits import split_ids
 
 KINDS = ("body_part", "style", "adjust", "temporal")
-LOCOMOTION = frozenset({"walk", "run", "dash", "walk-back", "walk-left", "walk-right",
-                        "walk-turn-left", "walk-turn-right"})
 #: Contents whose phrasing already names the body part (so the part is not named again).
 PART_IN_PHRASE = frozenset({"wave-left-hand", "wave-right-hand", "wave-both-hands", "raise-up-left-hand",
                             "raise-up-right-hand", "raise-up-both-hands", "byebye"})
@@ -265,7 +263,8 @@ class TripletSampler:
         for c in sorted({lab.content for lab in labels}):
             self.by_content[c] = self.corpus.select(lambda lab, c=c: lab.content == c)
         self.annotated = [c for c in self.by_content if self.masks.for_content(c) is not None]
-        self.locomotion = self.corpus.select(lambda lab: lab.content in LOCOMOTION)
+        self.adjust_pools = {name: self.corpus.select(lambda lab, a=adj: a.applies(lab.content))
+                             for name, adj in A.ADJUSTMENTS.items()}
         self._warp_cache: dict[tuple[int, int], np.ndarray] = {}
         self._build_style_pairs()
         self._build_arm_pairs()
@@ -441,7 +440,7 @@ class TripletSampler:
     def _adjust(self, m: int, rng: np.random.Generator, allow_time_warp: bool = True) -> _Batch:
         W = self.windows
         names = [n for n, a in A.ADJUSTMENTS.items()
-                 if (allow_time_warp or not a.time_warp) and (not a.locomotion_only or len(self.locomotion))]
+                 if (allow_time_warp or not a.time_warp) and len(self.adjust_pools[n])]
         chosen = np.array([names[int(i)] for i in rng.integers(len(names), size=m)])
         amount_idx = rng.integers(3, size=m)
         jitter = rng.uniform(0.9, 1.1, size=m)
@@ -451,9 +450,7 @@ class TripletSampler:
             k = len(idx)
             adj = A.ADJUSTMENTS[name]
             strength = np.array(adj.strengths)[amount_idx[idx]] * jitter[idx]
-            pool = self.locomotion if adj.locomotion_only else self.all_clips
-            if adj.exclude_contents:
-                pool = np.array([i for i in pool if self.corpus.labels[i].content not in adj.exclude_contents])
+            pool = self.adjust_pools[name]
             if adj.time_warp:
                 speed = np.array(adj.strengths)[amount_idx[idx]]  # exact speed factors, no jitter
                 need = int(np.ceil(max(speed.max(), 1.0) * (WINDOW - 1))) + 1
@@ -466,8 +463,10 @@ class TripletSampler:
             else:
                 clips, starts = W.random_windows(pool, k, rng)
                 o_rot, o_root, o_kp = W.gather(clips, starts)
-                if adj.sided:
-                    side_of = np.where(rng.random(k) < 0.5, "left", "right")
+                if adj.sided:  # the hand the content names (lowering a raised hand), else either
+                    named = [A.content_side(self.corpus.labels[c].content) for c in clips]
+                    coin = rng.random(k) < 0.5
+                    side_of = np.array([n or ("left" if h else "right") for n, h in zip(named, coin)])
                     e_rot, e_root = np.empty_like(o_rot), np.empty_like(o_root)
                     for s in ("left", "right"):
                         sel = side_of == s

@@ -150,3 +150,16 @@ def test_alignment_cache_gives_the_same_triplets(small_corpus, tmp_path):
     cached.precompute_alignments(cache)
     a, b = lazy.sample(16, np.random.default_rng(9)), cached.sample(16, np.random.default_rng(9))
     np.testing.assert_array_equal(a["edited"], b["edited"])
+
+
+def test_adjustments_go_where_they_show(small_corpus):
+    s = TripletSampler(small_corpus, split="train", config=TripletConfig(ratios={"adjust": 1.0}))
+    b = s.sample(300, np.random.default_rng(11))
+    content = {lab.id: lab.content for lab in small_corpus.labels}
+    for d, src in zip(b["detail"], b["source_id"]):
+        name, side = d.split(":")[1:3]
+        adj = A.ADJUSTMENTS[name]
+        assert adj.applies(content[src]), (d, src)
+        if adj.sided and A.content_side(content[src]):
+            assert side == A.content_side(content[src])
+    assert any(d.startswith("adjust:lower_arm") for d in b["detail"])
