@@ -41,9 +41,11 @@ SOURCE_FPS = 30.0
 CORPUS_DIR = CACHE / "corpus"
 INDEX_NAME = "index.json"
 _REPO = Path(__file__).resolve().parents[2]
-#: Source files whose changes invalidate the cache (the retargeting code), relative to the repo.
+#: Source files whose changes invalidate the cache (the retargeting, resampling and FK code),
+#: relative to the repo. Changes to the npz layout bump ``CORPUS_FORMAT`` instead.
 _RETARGET_SOURCES = ("motionrefit_addon/io/bandai.py", "motionrefit_addon/io/bvh.py",
-                     "models/data/corpus.py", "motionrefit_addon/core/resample.py")
+                     "motionrefit_addon/core/fit.py", "motionrefit_addon/core/resample.py",
+                     "motionrefit_addon/core/fk.py", "motionrefit_addon/core/skeleton.py")
 
 
 def code_version() -> str:
