@@ -28,7 +28,7 @@ from bpy.props import EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
 from ..core.clip import Clip
-from .props import addon_preferences
+from .props import addon_preferences, frames_argument, sampler_arguments
 
 #: Name of the custom property group stored on every action MotionReFit creates.
 EDIT_PROPERTY = "motionrefit"
@@ -198,11 +198,14 @@ def prepare_job(context, weights_folder: str | None = None) -> EditJob:
     instruction = " ".join(settings.instruction.split())
     if not instruction:
         raise UserError("Type an instruction first, e.g. \"raise the left arm higher\"")
-    frames = settings.frames_argument()
+    try:
+        frames = frames_argument(settings)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
     from .action_io import read_action
     clip = read_action(obj, action)
     return EditJob(object_name=obj.name, action_name=action.name, clip=clip, instruction=instruction,
-                   frames=frames, sampler=settings.sampler_arguments(), quality=settings.quality,
+                   frames=frames, sampler=sampler_arguments(settings), quality=settings.quality,
                    weights_folder=weights_folder or _weights_folder(context))
 
 
@@ -479,9 +482,7 @@ class MOTIONREFIT_OT_range_from_scene(bpy.types.Operator):
         last = scene.frame_preview_end if preview else scene.frame_end
         settings = scene.motionrefit
         settings.frame_mode = "RANGE"
-        settings.frame_end = max(first, last)   # end first: setting start clamps end
-        settings.frame_start = first
-        settings.frame_end = max(first, last)
+        settings.frame_start, settings.frame_end = first, max(first, last)
         return {"FINISHED"}
 
 

@@ -22,11 +22,6 @@ QUALITY_STEPS: dict[str, int | None] = {"DRAFT": 10, "STANDARD": None, "HIGH": 5
 ADDON_PACKAGE = __package__.rpartition(".")[0]
 
 
-def _clamp_end(self, _context) -> None:
-    if self.frame_end < self.frame_start:
-        self.frame_end = self.frame_start
-
-
 class MOTIONREFIT_PG_settings(bpy.types.PropertyGroup):
     """Edit settings stored on the scene."""
 
@@ -37,10 +32,10 @@ class MOTIONREFIT_PG_settings(bpy.types.PropertyGroup):
         name="Frames", default="ACTION",
         items=[("ACTION", "Whole Action", "Edit every frame of the active action"),
                ("RANGE", "Range", "Edit only frames A..B (inclusive); frames outside keep their keys exactly")])
-    frame_start: IntProperty(name="Start", default=1, description="First frame to edit (inclusive)",
-                             update=_clamp_end)
-    frame_end: IntProperty(name="End", default=60, description="Last frame to edit (inclusive)",
-                           update=_clamp_end)
+    # No ``update=`` callbacks and no methods on PropertyGroups: with either, the Blender 4.2 module
+    # segfaults at interpreter exit (helpers are module functions below).
+    frame_start: IntProperty(name="Start", default=1, description="First frame to edit (inclusive)")
+    frame_end: IntProperty(name="End", default=60, description="Last frame to edit (inclusive)")
     seed: IntProperty(name="Seed", default=0, min=0, description="Random seed: the same seed gives the same edit")
     quality: EnumProperty(
         name="Quality", default="STANDARD",
@@ -57,19 +52,27 @@ class MOTIONREFIT_PG_settings(bpy.types.PropertyGroup):
         name="Coordinator", default=1.0, min=0.0, soft_max=10.0,
         description="Strength of the body-coordinator guidance that keeps the motion natural (0 turns it off)")
 
-    def sampler_arguments(self) -> dict:
-        """Keyword arguments for ``core.engine.edit``: ``seed``, ``steps``, ``guidance``,
-        ``coordinator_strength`` (``None`` = the model's default)."""
-        custom = bool(self.use_custom_sampler)
-        return {"seed": int(self.seed), "steps": QUALITY_STEPS[self.quality],
-                "guidance": float(self.guidance) if custom else None,
-                "coordinator_strength": float(self.coordinator_strength) if custom else None}
 
-    def frames_argument(self) -> tuple[int, int] | None:
-        """``(a, b)`` inclusive frame numbers, or ``None`` for the whole action."""
-        if self.frame_mode == "RANGE":
-            return int(self.frame_start), int(self.frame_end)
+def sampler_arguments(settings: MOTIONREFIT_PG_settings) -> dict:
+    """Keyword arguments for ``core.engine.edit``: ``seed``, ``steps``, ``guidance``,
+    ``coordinator_strength`` (``None`` = the model's default)."""
+    custom = bool(settings.use_custom_sampler)
+    return {"seed": int(settings.seed), "steps": QUALITY_STEPS[settings.quality],
+            "guidance": float(settings.guidance) if custom else None,
+            "coordinator_strength": float(settings.coordinator_strength) if custom else None}
+
+
+def frames_argument(settings: MOTIONREFIT_PG_settings) -> tuple[int, int] | None:
+    """``(a, b)`` inclusive frame numbers, or ``None`` for the whole action.
+
+    Raises ``ValueError`` when the range is reversed."""
+    if settings.frame_mode != "RANGE":
         return None
+    first, last = int(settings.frame_start), int(settings.frame_end)
+    if last < first:
+        raise ValueError(f"the frame range ends (frame {last}) before it starts (frame {first}): "
+                         "set End to a frame after Start")
+    return first, last
 
 
 class MOTIONREFIT_PG_runtime(bpy.types.PropertyGroup):

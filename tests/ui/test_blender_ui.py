@@ -63,6 +63,21 @@ def test_register_unregister_cleanly(registered_addon):
     assert hasattr(bpy.types.Scene, "motionrefit") and len(cli_command._handles) == 1
 
 
+def test_register_unregister_then_exit_cleanly(tmp_path):
+    """A fresh Blender that registers and unregisters the add-on exits with status 0 (Blender 4.2's
+    module segfaulted at exit after registering a PropertyGroup with methods or update callbacks)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    repo = Path(__file__).resolve().parents[2]
+    code = ("import os, sys; os.environ['BLENDER_USER_RESOURCES'] = sys.argv[1]; sys.path.insert(0, sys.argv[2]); "
+            "import bpy, motionrefit_addon; motionrefit_addon.register(); motionrefit_addon.unregister(); "
+            "motionrefit_addon.register(); motionrefit_addon.unregister(); print('registered')")
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path), str(repo)], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0 and "registered" in proc.stdout, (proc.returncode, proc.stderr[-2000:])
+
+
 # -- panel -----------------------------------------------------------------------------------
 
 def draw_panel():
@@ -191,8 +206,8 @@ def test_same_seed_same_result(rig_with_action, tiny_weights):
     np.testing.assert_array_equal(read_action(obj, first).rotations, read_action(obj, second).rotations)
 
 
-@pytest.mark.parametrize("case", ["empty instruction", "frames outside", "too short", "bad weights",
-                                  "no action", "not smplx"])
+@pytest.mark.parametrize("case", ["empty instruction", "frames outside", "reversed range", "too short",
+                                  "bad weights", "no action", "not smplx"])
 def test_failing_edit_leaves_scene_unchanged(rig_with_action, tiny_weights, tmp_path, case):
     obj, source = rig_with_action
     weights = tiny_weights
@@ -203,6 +218,9 @@ def test_failing_edit_leaves_scene_unchanged(rig_with_action, tiny_weights, tmp_
     elif case == "frames outside":
         settings.update(frame_mode="RANGE", frame_start=500, frame_end=600)
         expected = "outside the clip"
+    elif case == "reversed range":
+        settings.update(frame_mode="RANGE", frame_start=40, frame_end=20)
+        expected = "before it starts"
     elif case == "too short":
         from motionrefit_addon.blender.action_io import write_action
         from tests.ui.conftest import random_clip
