@@ -96,3 +96,14 @@ def test_joint_paths_rejects_bad_order():
     assert joint_paths(JOINT_NAMES, PARENTS)[15] == "pelvis/spine1/spine2/spine3/neck/head"
     with pytest.raises(ValueError, match="parents must come before"):
         joint_paths(["a", "b"], [1, -1])
+
+
+def test_missing_pxr_is_a_clear_error(tmp_path, monkeypatch):
+    import sys
+    from motionrefit_addon.core.usd import UsdUnavailableError
+    for name in [m for m in sys.modules if m == "pxr" or m.startswith("pxr.")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "pxr", None)   # "import pxr" now fails as if usd-core were absent
+    with pytest.raises(UsdUnavailableError, match="pip install usd-core"):
+        write_usd_skel(_random_clip(), tmp_path / "x.usda")
+    assert not (tmp_path / "x.usda").exists()
