@@ -83,7 +83,7 @@ def export_fp32(embedder, path: Path, vocab_size: int = 30522):
     import torch
 
     g = torch.Generator().manual_seed(0)
-    ids = torch.randint(1000, vocab_size, (2, 7), generator=g)
+    ids = torch.randint(min(1000, vocab_size // 2), vocab_size, (2, 7), generator=g)
     ids[:, 0] = 101
     ids[0, -1] = 102
     ids[1, 4] = 102

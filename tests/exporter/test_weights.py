@@ -1,0 +1,106 @@
+"""core/weights.py: manifest schema, sha256/size verification and load failures, on copies of the
+real shipped files (no torch)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from motionrefit_addon.core.text import TextEncoder
+from motionrefit_addon.core.weights import (DEFAULT_FOLDER, WeightsError, file_entry, load_manifest,
+                                            open_session)
+
+
+def test_shipped_manifest_verifies_and_names_the_roles():
+    manifest = load_manifest()
+    assert manifest.folder == DEFAULT_FOLDER
+    assert {"text_encoder", "tokenizer"} <= set(manifest.files)
+    c = manifest.constants
+    assert (c["fps"], c["window"], c["context"], c["text_dim"]) == (10, 16, 2, 384)
+    assert len(c["keypoints"]) == 28 and c["feature_layout"] == "joint-major xyz"
+    total = sum(f.bytes for f in manifest.files.values())
+    assert total <= 60e6 - 15e6, f"weights folder {total / 1e6:.1f} MB leaves too little room for the denoiser"
+
+
+def test_tampered_file_is_refused_with_its_name(weights_copy):
+    target = weights_copy / "tokenizer.json"
+    data = bytearray(target.read_bytes())
+    data[100] ^= 0x01                      # same size, one bit changed
+    target.write_bytes(bytes(data))
+    with pytest.raises(WeightsError) as info:
+        load_manifest(weights_copy)
+    msg = str(info.value)
+    assert "tokenizer.json" in msg and "hash mismatch" in msg
+    assert "python -m exporter" in msg and "Reinstall" in msg
+    assert info.value.path == target
+
+
+def test_truncated_and_missing_files(weights_copy):
+    onnx_path = weights_copy / "text_encoder.onnx"
+    onnx_path.write_bytes(onnx_path.read_bytes()[:1000])
+    with pytest.raises(WeightsError, match="text_encoder.onnx has a size mismatch"):
+        load_manifest(weights_copy)
+    onnx_path.unlink()
+    with pytest.raises(WeightsError, match="text_encoder.onnx is missing"):
+        load_manifest(weights_copy)
+    (weights_copy / "manifest.json").unlink()
+    with pytest.raises(WeightsError, match="manifest.json is missing"):
+        load_manifest(weights_copy)
+
+
+def test_corrupt_onnx_with_a_matching_manifest_fails_to_load(weights_copy):
+    """A corrupt file whose hash was (wrongly) recorded passes the hash check but must still raise
+    WeightsError, not an onnxruntime exception, when the session is created."""
+    onnx_path = weights_copy / "text_encoder.onnx"
+    data = bytearray(onnx_path.read_bytes())
+    data[: len(data) // 2] = bytes(len(data) // 2)    # zero the first half
+    onnx_path.write_bytes(bytes(data))
+    manifest = json.loads((weights_copy / "manifest.json").read_text())
+    manifest["files"]["text_encoder"] = file_entry(weights_copy, onnx_path)
+    (weights_copy / "manifest.json").write_text(json.dumps(manifest))
+    loaded = load_manifest(weights_copy)
+    with pytest.raises(WeightsError, match="text_encoder.onnx does not load"):
+        TextEncoder.from_manifest(loaded)
+    with pytest.raises(WeightsError, match="does not load"):
+        open_session(onnx_path)
+
+
+def test_invalid_manifests(weights_copy):
+    path = weights_copy / "manifest.json"
+    good = json.loads(path.read_text())
+    path.write_text("{not json")
+    with pytest.raises(WeightsError, match="manifest.json is unreadable"):
+        load_manifest(weights_copy)
+    for change, needle in (({"format_version": 99}, "format_version"),
+                           ({"files": {k: v for k, v in good["files"].items() if k != "tokenizer"}}, "tokenizer"),
+                           ({"files": {**good["files"], "vocoder": good["files"]["tokenizer"]}}, "vocoder"),
+                           ({"files": {**good["files"], "denoiser": good["files"]["tokenizer"]},
+                             "constants": {**good["constants"], "normalizer": None}}, "normalizer")):
+        path.write_text(json.dumps({**good, **change}))
+        with pytest.raises(WeightsError, match=needle):
+            load_manifest(weights_copy)
+    escaping = {**good, "files": {**good["files"], "tokenizer": {**good["files"]["tokenizer"], "path": "../x.json"}}}
+    path.write_text(json.dumps(escaping))
+    with pytest.raises(WeightsError, match="inside the folder"):
+        load_manifest(weights_copy)
+
+
+def test_unverified_load_skips_hashing_and_absent_roles_are_named(weights_copy):
+    path = weights_copy / "manifest.json"
+    data = json.loads(path.read_text())
+    data["files"] = {k: v for k, v in data["files"].items() if k in ("text_encoder", "tokenizer")}
+    path.write_text(json.dumps(data))
+    (weights_copy / "tokenizer.json").write_text("{}")
+    manifest = load_manifest(weights_copy, verify=False)
+    assert manifest.path("tokenizer").name == "tokenizer.json"
+    assert not manifest.has("denoiser")
+    with pytest.raises(WeightsError, match="role 'denoiser' is not shipped"):
+        manifest.path("denoiser")
+
+
+def test_text_encoder_from_shipped_manifest():
+    enc = TextEncoder.from_manifest(load_manifest())
+    emb = enc.embed(["wave with the right hand", "raise the left arm", "walk like a zombie"])
+    assert emb.shape == (3, 384) and emb.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(emb, axis=1), 1.0, atol=1e-5)
