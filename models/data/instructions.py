@@ -86,6 +86,7 @@ class Instructions:
         """Instruction for a fine-grained adjustment (``amount`` in small/medium/large)."""
         t = self._pick(self.data["adjust"][adjustment], rng)
         return self.render(t, rng, amount=self._pick(self.data["amount"][amount], rng),
+                           more=self._pick(self.data["more"][amount], rng),
                            side=self._pick(self.data["sides"][side], rng) if side else "",
                            imperative=self.content(content, "imperative", rng))
 

@@ -36,7 +36,7 @@ def test_train_and_heldout_phrasings_are_disjoint():
 def test_templates_only_use_known_placeholders():
     data = Instructions("train").data
     known = {"imperative", "third", "gerund", "source_gerund", "part", "adjective", "manner", "half", "side",
-             "amount", "instruction", "when", "When"}
+             "amount", "more", "instruction", "when", "When"}
     for group in (data["templates"], data["adjust"]):
         for entry in group.values():
             for t in entry["train"] + entry["heldout"]:
