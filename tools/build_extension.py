@@ -172,6 +172,24 @@ def stage(stage_dir: Path, platforms: list[str], wheels: list[Path]) -> Path:
     return stage_dir
 
 
+def check_weights(stage_dir: Path) -> str:
+    """Verify the staged ``weights/`` (every file's sha256 against ``manifest.json``) so a damaged model
+    is never packaged; returns a one-line summary (a warning when no weights are shipped yet)."""
+    folder = stage_dir / "weights"
+    if not (folder / "manifest.json").is_file():
+        return ("warning: no weights/manifest.json: the extension runs only with a Model Folder set in its "
+                "preferences until the exporter ships the weights")
+    if str(REPO) not in sys.path:
+        sys.path.insert(0, str(REPO))
+    from motionrefit_addon.core.weights import WeightsError, load_manifest
+    try:
+        manifest = load_manifest(folder)
+    except WeightsError as exc:
+        raise BuildError(f"the weights to be packaged are not valid: {exc}") from exc
+    roles = ", ".join(sorted(manifest.files))
+    return f"weights: model_version {manifest.model_version!r} ({roles}), hashes verified"
+
+
 def run_blender_ext(args: list[str]) -> str:
     script, tags = blender_ext_script()
     cmd = [sys.executable, str(script), *args]
@@ -195,6 +213,7 @@ def build(platforms: list[str], out_dir: Path, *, split_platforms: bool = False,
         for w in download_wheels(platform, wheel_cache, offline=offline):
             wheels.setdefault(w.name, w)
     stage(stage_dir, platforms, sorted(wheels.values(), key=lambda p: p.name))
+    print(check_weights(stage_dir))
     run_blender_ext(["validate", str(stage_dir)])
     out_dir.mkdir(parents=True, exist_ok=True)
     version = tomllib.loads(MANIFEST.read_text())["version"]

@@ -99,3 +99,17 @@ def test_installed_extension_runs_an_edit(built_zip, tiny_weights):
     assert result["onnxruntime_from"].startswith(result["wheel_dir"])
     assert result["tokenizers_from"].startswith(result["wheel_dir"])
     assert not [w for w in result["bundled_wheels"] if w.startswith(("numpy", "usd_core", "huggingface"))]
+
+
+def test_damaged_weights_are_never_packaged(tmp_path, tiny_weights):
+    import shutil
+    stage = tmp_path / "stage"
+    assert build_extension.check_weights(stage).startswith("warning: no weights")
+    shutil.copytree(tiny_weights, stage / "weights")
+    assert "tiny-random-test" in build_extension.check_weights(stage)
+    denoiser = stage / "weights" / "denoiser.onnx"
+    data = bytearray(denoiser.read_bytes())
+    data[-1] ^= 0xFF
+    denoiser.write_bytes(bytes(data))
+    with pytest.raises(build_extension.BuildError, match="denoiser.onnx"):
+        build_extension.check_weights(stage)
