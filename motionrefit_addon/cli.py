@@ -22,7 +22,7 @@ BVH is retargeted onto the neutral skeleton) or ``.npz`` (AMASS-style SMPL-X); f
 extension: ``.blend`` (the edited action added next to the source; an input .blend is never
 overwritten unless ``--in-place``), ``.usd/.usda/.usdc``, ``.bvh``, ``.npz``. Every output is
 written to a temporary file and moved into place. Exit codes: 0 success, 1 the edit or a file
-failed (message on stderr), 2 bad arguments.
+failed (message on stderr), 2 bad arguments, 130 interrupted (Ctrl+C).
 """
 from __future__ import annotations
 
@@ -592,3 +592,6 @@ def run(argv: Sequence[str] | None = None) -> int:
     except (CliError, EditError, Cancelled) as exc:
         print(f"error: {_one_line(exc)}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("interrupted: nothing half-written was left behind (outputs are written atomically)", file=sys.stderr)
+        return 130
