@@ -478,3 +478,24 @@ def test_modal_escape_cancels_without_changes(rig_with_action, tiny_weights):
     job.start()
     status, _ = driver.run()
     assert status == {"CANCELLED"} and scene_state(obj) == state
+
+
+def test_edit_with_the_shipped_weights(rig_with_action):
+    """No weights folder given: the operator uses the add-on's own weights/. Until a trained denoiser
+    ships, that must be a clear error that changes nothing; afterwards, a real edit."""
+    import json
+    from pathlib import Path
+    obj, source = rig_with_action
+    manifest = json.loads((Path(__file__).resolve().parents[2] / "motionrefit_addon" / "weights" /
+                           "manifest.json").read_text())
+    bpy.context.scene.motionrefit.instruction = "raise the left arm higher"
+    bpy.context.scene.motionrefit.quality = "DRAFT"
+    if "denoiser" not in manifest["files"]:
+        state = scene_state(obj)
+        with pytest.raises(RuntimeError, match="no trained denoiser"):
+            bpy.ops.motionrefit.edit()
+        assert scene_state(obj) == state
+    else:
+        assert bpy.ops.motionrefit.edit() == {"FINISHED"}
+        meta = edit_metadata(obj.animation_data.action)
+        assert meta["model_version"] == manifest["model_version"] and meta["steps"] == 10
