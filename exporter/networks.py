@@ -137,7 +137,7 @@ def export_coordinator(coordinator, path: Path) -> Path:
             return self.graph_module(x, t)
 
     program = torch.onnx.export(
-        TracedGuidance(traced), (x, t), None, input_names=["x", "t"], output_names=["score", "grad"],
+        TracedGuidance(traced).eval(), (x, t), None, input_names=["x", "t"], output_names=["score", "grad"],
         dynamo=True, external_data=False, verbose=False,
     )
     _write(program.model_proto, Path(path),

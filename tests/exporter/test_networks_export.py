@@ -1,0 +1,134 @@
+"""Denoiser / coordinator export from a (tiny, random) models.train checkpoint through the CLI:
+parity with torch, the coordinator's gradient against autograd, byte-identical re-export, the
+manifest fields, the parity gate (a wrong graph never replaces shipped files) and ``check``."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from exporter import networks  # noqa: E402
+from exporter.__main__ import main  # noqa: E402
+from motionrefit_addon.core.diffusion import NoiseSchedule  # noqa: E402
+from motionrefit_addon.core.weights import load_manifest, open_session  # noqa: E402
+
+pytestmark = pytest.mark.torch
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory, tiny_checkpoint):
+    from tests.exporter.conftest import SHIPPED
+
+    folder = tmp_path_factory.mktemp("export") / "weights"
+    shutil.copytree(SHIPPED, folder)
+    assert main(["denoiser", "--checkpoints", str(tiny_checkpoint), "--out", str(folder)]) == 0
+    assert main(["coordinator", "--checkpoints", str(tiny_checkpoint), "--out", str(folder)]) == 0
+    ck, _ = networks.load_checkpoint(tiny_checkpoint)
+    return folder, ck
+
+
+def test_manifest_after_network_export(exported):
+    folder, ck = exported
+    m = load_manifest(folder)
+    assert set(m.files) == {"text_encoder", "tokenizer", "denoiser", "coordinator"}
+    assert m.model_version == "step-7"
+    assert m.constants["normalizer"] == {"lo": [-1.0, -0.1, -1.0], "hi": [1.0, 1.9, 1.0]}
+    assert m.constants["diffusion"] == ck["config"]["diffusion"]
+    assert m.sampler_defaults == ck["config"]["sampler"]
+    assert m.export["text_encoder"]["variant"]          # the text export info survived the merge
+    assert not list(folder.glob("*.new"))
+
+
+def test_denoiser_graph_matches_torch_for_several_batches(exported):
+    folder, ck = exported
+    den, _ = networks.build_networks(ck)
+    sess = open_session(folder / networks.DENOISER_FILE)
+    assert [i.name for i in sess.get_inputs()] == list(networks.DENOISER_INPUTS)
+    assert [o.name for o in sess.get_outputs()] == ["prediction"]
+    for batch in (1, 3, 7):
+        arrays = networks.real_like_denoiser_inputs(batch, batch, NoiseSchedule())
+        with torch.no_grad():
+            ref = den(*[torch.from_numpy(a) for a in arrays]).numpy()
+        got = sess.run(None, dict(zip(networks.DENOISER_INPUTS, arrays)))[0]
+        assert got.shape == (batch, 16, 84)
+        assert np.abs(got - ref).max() <= 1e-4
+        assert np.abs(ref).max() > 0.1                  # not a trivially small output
+
+
+def test_coordinator_gradient_matches_autograd(exported):
+    folder, ck = exported
+    _, coord = networks.build_networks(ck)
+    sess = open_session(folder / networks.COORDINATOR_FILE)
+    rng = np.random.default_rng(3)
+    for t_value in (0.0, 42.0, 99.0):
+        x = rng.standard_normal((1, 16, 84)).astype(np.float32)
+        t = np.array([t_value], np.float32)
+        xt = torch.from_numpy(x).requires_grad_(True)
+        score = torch.sigmoid(coord(xt, torch.from_numpy(t)))
+        (grad,) = torch.autograd.grad(score.sum(), xt)
+        s, g = sess.run(["score", "grad"], {"x": x, "t": t})
+        assert s.shape == (1,) and g.shape == (1, 16, 84)
+        assert abs(float(s[0]) - float(score.detach()[0])) <= 1e-5
+        assert np.abs(g - grad.numpy()).max() <= 1e-4 * np.abs(grad.numpy()).max()
+        assert np.abs(grad.numpy()).max() > 1e-6
+
+
+def test_network_export_is_byte_identical(exported, tmp_path):
+    folder, ck = exported
+    den, coord = networks.build_networks(ck)
+    assert networks.export_denoiser(den, tmp_path / "d.onnx").read_bytes() == (folder / "denoiser.onnx").read_bytes()
+    assert networks.export_coordinator(coord, tmp_path / "c.onnx").read_bytes() == (folder / "coordinator.onnx").read_bytes()
+
+
+def test_failed_parity_leaves_the_shipped_files_alone(exported, tiny_checkpoint, tmp_path, monkeypatch):
+    """A wrong graph (the real exporter run on different weights) must be refused by the parity gate."""
+    from models.networks import Denoiser
+
+    folder, ck = exported
+    work = tmp_path / "w"
+    shutil.copytree(folder, work)
+    before = {p.name: p.read_bytes() for p in work.iterdir()}
+    real_export = networks.export_denoiser
+
+    def export_other_weights(denoiser, path):
+        torch.manual_seed(123)
+        return real_export(Denoiser(denoiser.cfg).eval(), path)
+
+    monkeypatch.setattr(networks, "export_denoiser", export_other_weights)
+    assert main(["denoiser", "--checkpoints", str(tiny_checkpoint), "--out", str(work)]) == 1
+    assert {p.name: p.read_bytes() for p in work.iterdir()} == before
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(networks.CheckpointError, match="python -m models.train"):
+        networks.load_checkpoint(tmp_path)
+
+
+def test_check_command(exported, tiny_checkpoint, tmp_path, capsys):
+    from exporter.check import run_checks
+
+    folder, _ = exported
+    assert main(["check", "--weights", str(folder), "--checkpoints", str(tiny_checkpoint)]) == 0
+    out = capsys.readouterr().out
+    for role in ("manifest", "text_encoder", "denoiser", "coordinator"):
+        assert any(line.startswith(role) and " PASS " in line for line in out.splitlines()), out
+    # A tampered copy fails at the manifest row.
+    work = tmp_path / "w"
+    shutil.copytree(folder, work)
+    data = bytearray((work / "coordinator.onnx").read_bytes())
+    data[-10] ^= 0xFF
+    (work / "coordinator.onnx").write_bytes(bytes(data))
+    assert not run_checks(work)
+    assert "coordinator.onnx has a hash mismatch" in capsys.readouterr().out
+    # A checkpoint that is not the exported one: the network rows are skipped, not passed.
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["export"]["checkpoint"]["sha256"] = "0" * 64
+    shutil.copytree(folder, tmp_path / "w2")
+    (tmp_path / "w2" / "manifest.json").write_text(json.dumps(manifest))
+    assert run_checks(tmp_path / "w2", latency=False)
+    out = capsys.readouterr().out
+    assert any(line.startswith("denoiser") and "SKIP" in line and "sha256 differs" in line for line in out.splitlines())
