@@ -2,12 +2,17 @@
 
 Training must see exactly the numbers the add-on computes, so embeddings come from
 ``motionrefit_addon.core.text.TextEncoder`` on the shipped ``motionrefit_addon/weights`` files
-(``text_encoder`` + ``tokenizer`` roles of the manifest). Each unique instruction is embedded once
-per process (in memory) and persisted across runs in ``cache/text/`` by the encoder's own
-``embed_cached`` (keyed by the encoder files' sha256, so a new encoder never reuses stale vectors).
+(``text_encoder`` + ``tokenizer`` roles of the manifest). Each unique instruction is embedded once and
+kept in memory. The sampler's phrasings make most instructions new for thousands of steps (5,120 samples
+held 2,867 distinct sentences), and the encoder costs more per sentence than a denoiser training step
+per sample, so the table is also stored on disk, ``cache/text/instructions-<encoder sha256[:16]>.npz``
+(keyed by the encoder and tokenizer files, so a new encoder never reuses stale vectors), loaded at start
+and rewritten by :meth:`InstructionEmbeddings.save` (training calls it at every checkpoint).
 """
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -20,11 +25,19 @@ EmbedFn = Callable[[Sequence[str]], np.ndarray]
 
 
 class InstructionEmbeddings:
-    """``embeddings(list[str]) -> (N, 384) float32``, computing each unique text once with ``embed_fn``."""
+    """``embeddings(list[str]) -> (N, 384) float32``, computing each unique text once with ``embed_fn``.
 
-    def __init__(self, embed_fn: EmbedFn):
+    ``store``: optional ``.npz`` file holding the table between runs (see the module docstring)."""
+
+    def __init__(self, embed_fn: EmbedFn, store: Path | str | None = None):
         self._embed_fn = embed_fn
         self._cache: dict[str, np.ndarray] = {}
+        self.store = Path(store) if store is not None else None
+        self._saved = 0
+        if self.store is not None and self.store.is_file():
+            with np.load(self.store, allow_pickle=False) as data:
+                self._cache = dict(zip(data["texts"].tolist(), data["vectors"].astype(np.float32)))
+            self._saved = len(self._cache)
 
     def __len__(self) -> int:
         return len(self._cache)
@@ -41,13 +54,30 @@ class InstructionEmbeddings:
             return np.zeros((0, TEXT_DIM), np.float32)
         return np.stack([self._cache[t] for t in texts])
 
+    def save(self) -> None:
+        """Write the table to ``store`` atomically (no-op without a store or when nothing is new)."""
+        if self.store is None or len(self._cache) == self._saved:
+            return
+        self.store.parent.mkdir(parents=True, exist_ok=True)
+        texts = sorted(self._cache)
+        fd, tmp = tempfile.mkstemp(dir=self.store.parent, suffix=".npz")
+        os.close(fd)
+        try:
+            np.savez(tmp, texts=np.array(texts, dtype=str), vectors=np.stack([self._cache[t] for t in texts]))
+            os.replace(tmp, self.store)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+        self._saved = len(texts)
+
     @classmethod
-    def shipped(cls, weights_folder: Path | None = None, cache_dir: Path | None = None,
-                threads: int = 1) -> "InstructionEmbeddings":
-        """Embeddings from the shipped text encoder (verified by the weights manifest)."""
+    def shipped(cls, weights_folder: Path | None = None, threads: int = 1,
+                cache_dir: Path | None = CACHE / "text") -> "InstructionEmbeddings":
+        """Embeddings from the shipped text encoder (verified by the weights manifest), stored under
+        ``cache_dir`` (``None``: memory only)."""
         from motionrefit_addon.core.text import TextEncoder
         from motionrefit_addon.core.weights import load_manifest
 
         encoder = TextEncoder.from_manifest(load_manifest(weights_folder), threads=threads)
-        cache_dir = Path(cache_dir) if cache_dir is not None else CACHE / "text"
-        return cls(lambda texts: encoder.embed_cached(texts, cache_dir))
+        store = None if cache_dir is None else Path(cache_dir) / f"instructions-{encoder.sha256[:16]}.npz"
+        return cls(encoder.embed, store)

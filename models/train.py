@@ -61,13 +61,15 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "coordinator_lr": 3e-4,
         "weight_decay": 0.01,
         "warmup_steps": 200,
-        "min_lr_fraction": 0.1,          # cosine decay to this fraction of lr at max_steps
+        "min_lr_fraction": 0.1,          # cosine decay to this fraction of lr at the end
+        "lr_clock": "steps",             # "steps": decay over max_steps (exactly resumable);
+                                         # "wall": over max(step/max_steps, minutes/max_minutes)
         "grad_clip": 1.0,
         "cfg_dropout": 0.1,
         "ema_decay": 0.999,              # 0 disables the EMA copy of the denoiser
         "coordinator_clean_fraction": 0.5,
         "max_steps": 20000,
-        "max_minutes": 0,                # 0 = no wall-clock limit
+        "max_minutes": 0,                # wall-clock limit over all (resumed) runs; 0 = none
         "val_every": 500,
         "val_size": 256,
         "checkpoint_every": 500,
@@ -140,12 +142,16 @@ def real_training_data(cfg: dict) -> TrainingData:
         raise SystemExit(f"normaliser statistics {norm_path} are missing: fit them with models.data "
                          "(models/data/normalizer.py) first")
     normalizer = Normalizer.from_dict(json.loads(norm_path.read_text()))
+    from .data.corpus import Corpus
+    from .data.splits import split_ids
+
     triplet_cfg = TripletConfig(fixed_pairs_only=bool(cfg["data"]["fixed_pairs_only"]))
+    train_corpus, val_corpus = Corpus.load(split_ids("train")), Corpus.load(split_ids("val"))
     return TrainingData(
-        triplets=TripletSampler(split="train", config=triplet_cfg),
-        triplets_val=TripletSampler(split="val", config=triplet_cfg),
-        coordinator=CoordinatorSampler(split="train"),
-        coordinator_val=CoordinatorSampler(split="val"),
+        triplets=TripletSampler(train_corpus, split="train", config=triplet_cfg),
+        triplets_val=TripletSampler(val_corpus, split="val", config=triplet_cfg),
+        coordinator=CoordinatorSampler(train_corpus, split="train"),
+        coordinator_val=CoordinatorSampler(val_corpus, split="val"),
         normalizer=normalizer,
     )
 
@@ -188,16 +194,28 @@ class Trainer:
         self.coord_opt = torch.optim.AdamW(self.coordinator.parameters(), lr=tc["coordinator_lr"],
                                            weight_decay=tc["weight_decay"])
         self.step_count = 0
+        self.minutes_before = 0.0          # training minutes of earlier (resumed) runs
+        self.run_start = time.monotonic()
         self.history: list[dict] = []
         self._val_cache: dict | None = None
 
     # -- learning rate -------------------------------------------------------------------------
+    def minutes(self) -> float:
+        """Training minutes so far, over all resumed runs."""
+        return self.minutes_before + (time.monotonic() - self.run_start) / 60
+
     def lr_factor(self, step: int) -> float:
+        """Linear warm-up, then cosine decay to ``min_lr_fraction`` (by steps, or by steps or wall clock)."""
         tc = self.cfg["train"]
         if step < tc["warmup_steps"]:
             return (step + 1) / tc["warmup_steps"]
         span = max(tc["max_steps"] - tc["warmup_steps"], 1)
-        frac = min((step - tc["warmup_steps"]) / span, 1.0)
+        frac = (step - tc["warmup_steps"]) / span
+        if tc["lr_clock"] == "wall" and tc["max_minutes"]:
+            frac = max(frac, self.minutes() / tc["max_minutes"])
+        elif tc["lr_clock"] not in ("steps", "wall"):
+            raise ValueError(f"train.lr_clock must be 'steps' or 'wall', got {tc['lr_clock']!r}")
+        frac = min(frac, 1.0)
         lo = tc["min_lr_fraction"]
         return lo + (1 - lo) * 0.5 * (1 + math.cos(math.pi * frac))
 
@@ -335,6 +353,7 @@ class Trainer:
             "coordinator": self.coordinator.state_dict(),
             "normalizer": self.data.normalizer.to_dict(),
             "step": self.step_count,
+            "elapsed_minutes": self.minutes(),
             "optimizer": self.opt.state_dict(),
             "coordinator_optimizer": self.coord_opt.state_dict(),
             "rng": {"scheme": "per-step generators seeded by (seed, rank, step)", "seed": self.cfg["train"]["seed"]},
@@ -349,6 +368,8 @@ class Trainer:
         self.opt.load_state_dict(ck["optimizer"])
         self.coord_opt.load_state_dict(ck["coordinator_optimizer"])
         self.step_count = int(ck["step"])
+        self.minutes_before = float(ck.get("elapsed_minutes", 0.0))
+        self.run_start = time.monotonic()
         self.history = list(ck.get("history", []))
 
 
@@ -470,7 +491,7 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
     data = data or real_training_data(cfg)
     if embed is None:
         from .text_cache import InstructionEmbeddings
-        embed = InstructionEmbeddings.shipped()
+        embed = InstructionEmbeddings.shipped(threads=max(int(tc["threads"] or 1), 1))
     trainer = Trainer(cfg, data, embed, dev, rank, world_size)
     ck_path = out_dir / "last.pt"
     if resume and ck_path.is_file():
@@ -534,9 +555,8 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
                 bar.update(1)
                 bar.set_postfix(loss=f"{metrics['loss']:.4f}", **({"c_acc": f"{metrics['coord_acc']:.2f}"}
                                                                   if "coord_acc" in metrics else {}))
-            elapsed_min = (time.monotonic() - start) / 60
             want_stop = 0
-            if tc["max_minutes"] and elapsed_min >= tc["max_minutes"]:
+            if tc["max_minutes"] and trainer.minutes() >= tc["max_minutes"]:
                 want_stop, reason = 1, f"wall-clock limit {tc['max_minutes']} min"
             if stop["signal"] is not None:
                 want_stop, reason = 1, f"signal {stop['signal']}"
@@ -551,12 +571,16 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
                 if rank == 0:
                     save_checkpoint(trainer.state(), out_dir)
                     plot_history(trainer.history, out_dir / "loss.png")
+                    if hasattr(embed, "save"):
+                        embed.save()
             if want_stop:
                 break
         else:
             if rank == 0:
                 save_checkpoint(trainer.state(), out_dir)
                 plot_history(trainer.history, out_dir / "loss.png")
+                if hasattr(embed, "save"):
+                    embed.save()
     finally:
         if bar is not None:
             bar.close()

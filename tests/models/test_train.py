@@ -105,19 +105,34 @@ def test_config_errors_are_clear():
     assert shipped["train"]["max_minutes"] > 0
 
 
-def test_instruction_embeddings_compute_each_text_once():
+def test_instruction_embeddings_compute_each_text_once_and_persist(tmp_path):
     calls = []
 
     def embed(texts):
         calls.append(list(texts))
         return synthetic_embed(texts)
 
-    cache = InstructionEmbeddings(embed)
+    store = tmp_path / "text" / "instructions.npz"
+    cache = InstructionEmbeddings(embed, store)
     a = cache(["walk faster", "crouch while walking", "walk faster"])
     b = cache(["crouch while walking", "walk faster"])
     assert calls == [["crouch while walking", "walk faster"]]
     np.testing.assert_array_equal(a[0], b[1])
     assert a.shape == (3, 384) and a.dtype == np.float32
+    cache.save()
+    again = InstructionEmbeddings(embed, store)                  # a later run: nothing re-embedded
+    np.testing.assert_array_equal(again(["walk faster", "crouch while walking"]), a[[0, 1]])
+    assert len(calls) == 1 and len(again) == 2
+
+
+def test_wall_clock_lr_schedule_decays_with_time(data):
+    cfg = tiny(max_steps=1000, max_minutes=10.0, warmup_steps=0, lr_clock="wall")
+    trainer = T.Trainer(cfg, data, synthetic_embed, torch.device("cpu"))
+    assert trainer.lr_factor(0) == pytest.approx(1.0)
+    trainer.minutes_before = 5.0                                 # half the time used: half-way down
+    assert trainer.lr_factor(0) == pytest.approx(0.1 + 0.9 * 0.5, abs=1e-3)
+    trainer.minutes_before = 20.0
+    assert trainer.lr_factor(0) == pytest.approx(0.1)
 
 
 def test_ddp_two_gloo_ranks_stay_in_sync(tmp_path):
