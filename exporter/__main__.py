@@ -3,7 +3,8 @@
 * ``text --out motionrefit_addon/weights``: the MiniLM text encoder + tokenizer (``--compare DIR``
   instead measures every quantisation variant into ``DIR`` and prints the table).
 * ``denoiser|coordinator|all --checkpoints DIR --out motionrefit_addon/weights``: the networks from
-  ``DIR/last.pt`` (``all`` also exports the text encoder).
+  ``DIR/last.pt`` (``all`` also exports the text encoder); ``denoiser --compare DIR`` measures the
+  fp16 / int8 variants instead.
 * ``check [--weights motionrefit_addon/weights]``: re-runs every parity check against the shipped
   files, prints a table, exits 1 if one fails.
 
@@ -65,6 +66,9 @@ def main(argv: list[str] | None = None) -> int:
         p = sub.add_parser(name, help=f"export {'every network' if name == 'all' else 'the ' + name} from a checkpoint")
         p.add_argument("--checkpoints", type=Path, required=True, help="folder holding last.pt (python -m models.train)")
         p.add_argument("--out", type=Path, default=DEFAULT_OUT)
+        if name == "denoiser":
+            p.add_argument("--compare", type=Path, metavar="DIR",
+                           help="measure fp32 / fp16 / int8 variants into DIR instead of exporting")
     p_check = sub.add_parser("check", help="re-run every parity check against the shipped files")
     p_check.add_argument("--weights", type=Path, default=DEFAULT_OUT)
     p_check.add_argument("--checkpoints", type=Path, default=None,
@@ -80,6 +84,16 @@ def main(argv: list[str] | None = None) -> int:
         ok = _text(args.out)
     elif args.command == "check":
         ok = _check(args.weights, args.checkpoints)
+    elif args.command == "denoiser" and args.compare:
+        from . import networks
+        from motionrefit_addon.core.diffusion import NoiseSchedule
+
+        ck, _ = networks.load_checkpoint(args.checkpoints)
+        den, _ = networks.build_networks(ck)
+        diffusion = {k: v for k, v in ck["config"].get("diffusion", {}).items() if k != "prediction"}
+        for result in networks.denoiser_variants(den, args.compare, NoiseSchedule.from_dict(diffusion)):
+            print(result.row())
+        ok = True
     else:
         which = ["denoiser", "coordinator"] if args.command == "all" else [args.command]
         ok = _networks(which, args.checkpoints, args.out)
