@@ -22,6 +22,7 @@ from .weights import WeightsError, open_session, sha256_of
 TEXT_DIM = 384
 MAX_TOKENS = 128
 PAD_ID = 0
+TOKENS_PER_BATCH = 2048  #: padded tokens per onnxruntime call (batches of similar-length texts)
 INPUT_NAMES = ("input_ids", "attention_mask")
 OUTPUT_NAME = "embedding"
 
@@ -46,9 +47,9 @@ def load_tokenizer(tokenizer_path: Path | str, max_tokens: int = MAX_TOKENS):
 class TextEncoder:
     """``TextEncoder(onnx_path, tokenizer_path, threads=1).embed(texts) -> (N, 384) float32``.
 
-    Rows are L2-normalised (norm 1 within float32 rounding). ``batch_size`` texts are run per
-    onnxruntime call; results do not depend on how texts are batched beyond float rounding
-    (~1e-7).
+    Rows are L2-normalised (norm 1 within float32 rounding). Texts are sorted by token length and
+    run in batches of at most ``batch_size`` texts and :data:`TOKENS_PER_BATCH` padded tokens;
+    results do not depend on the batching beyond float rounding (~1e-7).
     """
 
     def __init__(self, onnx_path: Path | str, tokenizer_path: Path | str, threads: int = 1, batch_size: int = 64):
@@ -93,8 +94,13 @@ class TextEncoder:
         # Batch texts of similar token length together so little compute goes to padding.
         lengths = [sum(e.attention_mask) for e in self.tokenizer.encode_batch(texts)] if len(texts) > 1 else [0]
         order = sorted(range(len(texts)), key=lambda i: (lengths[i], i))
-        for start in range(0, len(order), self.batch_size):
-            rows = order[start:start + self.batch_size]
+        batches: list[list[int]] = [[]]
+        for i in order:  # ascending length: the newest text is the batch's longest
+            rows = batches[-1]
+            if rows and (len(rows) >= self.batch_size or (len(rows) + 1) * lengths[i] > TOKENS_PER_BATCH):
+                batches.append(rows := [])
+            rows.append(i)
+        for rows in batches:
             ids, mask = self.tokenize([texts[i] for i in rows])
             (emb,) = self.session.run([OUTPUT_NAME], {"input_ids": ids, "attention_mask": mask})
             out[rows] = emb

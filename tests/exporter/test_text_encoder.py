@@ -35,6 +35,11 @@ def test_batching_and_order_do_not_change_embeddings(encoder):
     np.testing.assert_allclose(together, one_by_one, atol=2e-6)
     reversed_ = encoder.embed(texts[::-1])[::-1]
     np.testing.assert_allclose(together, reversed_, atol=2e-6)
+    # Many small batches (by count and by the token budget, incl. 128-token texts).
+    small = TextEncoder(encoder.onnx_path, encoder.tokenizer_path, batch_size=3)
+    everything = list(PARITY_INSTRUCTIONS)
+    np.testing.assert_allclose(small.embed(everything), encoder.embed(everything), atol=2e-6)
+    np.testing.assert_allclose(small.embed(everything)[:12], together, atol=2e-6)
 
 
 def test_meaning_is_preserved(encoder):
