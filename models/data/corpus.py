@@ -237,7 +237,7 @@ class Corpus:
     * ``rotations`` ``(T, 22, 4)`` float32 local body-joint quaternions (the only joints the 28
       keypoints depend on), ``root`` ``(T, 3)`` float32 pelvis positions, ``keypoints`` ``(T, 28, 3)``
       float32 (metres, Y-up, world), all at ``MODEL_FPS``;
-    * ``skeleton``: the one rest skeleton of every clip.
+    * ``skeleton``: the one rest skeleton of every clip; ``version``: the prepared cache's version.
     """
 
     labels: list[ClipLabels]
@@ -247,6 +247,7 @@ class Corpus:
     root: np.ndarray
     keypoints: np.ndarray
     skeleton: Skeleton
+    version: str = "in-memory"  # the prepared corpus' code version (cache keys derived from it)
     _by_id: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
@@ -321,4 +322,6 @@ class Corpus:
                                      "re-run `python -m models.data prepare`")
                 lab = ClipLabels.from_dict(json.loads(str(z["labels"])))
                 items.append((lab, z["rotations_10"], z["root_10"], z["keypoints_10"]))
-        return cls.from_arrays(items, skel)
+        corpus = cls.from_arrays(items, skel)
+        corpus.version = index["version"]
+        return corpus

@@ -6,7 +6,7 @@
    annotated content, ``edited = BLD(source, target, target's mask)``; the instruction names the
    target content (and the part when its phrase does not).
 2. ``style``: the same content in ``normal`` and in style X, the X take DTW-aligned onto the normal
-   take so the windows correspond; with probability ``style_half_prob`` only one half changes: the
+   take so the windows start at the same phase (then the X take keeps its own speed); with probability ``style_half_prob`` only one half changes: the
    other half of *both* motions is replaced by the same extra motion (BLD), and the instruction
    names the style and the half.
 3. ``adjust``: procedural fine-grained edits of real windows (:mod:`models.data.adjust`: arm
@@ -67,6 +67,7 @@ class TripletConfig:
     temporal_windows: tuple[int, int] = (2, 4)        # K range of the virtual sequence
     temporal_ramp: float = 3.0                        # frames of the smooth blend in/out
     fixed_pairs_only: bool = False                    # MotionCutMix off (ablation)
+    keep_timing: bool = True                          # paired takes: DTW-aligned start, own speed
     seed: int = 0                                     # pairing of style takes (not the sampling rng)
 
     def kind_probabilities(self) -> tuple[tuple[str, ...], np.ndarray]:
@@ -324,16 +325,33 @@ class TripletSampler:
             self._warp_cache[key] = align_onto(c.keypoints[c.clip_slice(reference)], c.keypoints[c.clip_slice(other)])
         return self._warp_cache[key]
 
+    def corresponding_frames(self, ref_clips: np.ndarray, other_clips: np.ndarray, ref_starts: np.ndarray) -> np.ndarray:
+        """Fractional frames ``(m, 16)`` of ``other_clips`` matching the windows of ``ref_clips`` at
+        ``ref_starts``. With ``keep_timing`` (default) DTW only places the window's start (same phase,
+        so the context frames correspond) and the other take then plays at its own speed (an old
+        person's walk stays slow); otherwise every frame follows the DTW map."""
+        out = np.empty((len(ref_clips), WINDOW))
+        for i, (a, b, s) in enumerate(zip(ref_clips, other_clips, ref_starts)):
+            warp = self.warp(int(a), int(b))
+            if self.config.keep_timing:
+                last_start = self.corpus.lengths[b] - WINDOW
+                out[i] = min(warp[s], last_start) + np.arange(WINDOW)
+            else:
+                out[i] = warp[s:s + WINDOW]
+        return out
+
     def precompute_alignments(self, cache_file: Path | None = None, progress: bool = False) -> int:
         """Compute the DTW alignment of every style pair now (otherwise each is computed on first
-        use), loading/saving them in ``cache_file`` (an npz keyed ``"<reference id>|<other id>"``),
-        so later samplers and data-loader workers skip the work. Returns the number computed."""
+        use), loading/saving them in ``cache_file`` (an npz keyed ``"<reference id>|<other id>"``,
+        valid for one corpus version), so later samplers and data-loader workers skip the work.
+        Returns the number computed."""
         pairs = sorted({p for v in self.style_pairs.values() for p in v})
         ids = self.corpus.ids
         stored = {}
         if cache_file is not None and Path(cache_file).exists():
             with np.load(cache_file) as z:
-                stored = {k: z[k] for k in z.files}
+                if "__corpus_version__" in z.files and str(z["__corpus_version__"]) == self.corpus.version:
+                    stored = {k: z[k] for k in z.files if k != "__corpus_version__"}
         computed = 0
         for ref, other in pairs:
             key = f"{ids[ref]}|{ids[other]}"
@@ -344,7 +362,7 @@ class TripletSampler:
                 computed += 1
         if cache_file is not None and computed:
             tmp = Path(cache_file).with_suffix(".tmp.npz")
-            np.savez(tmp, **stored)
+            np.savez(tmp, __corpus_version__=np.array(self.corpus.version), **stored)
             os.replace(tmp, cache_file)
         return computed
 
@@ -389,7 +407,7 @@ class TripletSampler:
         b_clip = np.array([self.arm_cells[(t, st)][int(rng.integers(len(self.arm_cells[(t, st)])))] for _, t, st in picks])
         a_start = np.floor(rng.random(m) * (self.corpus.lengths[a_clip] - WINDOW + 1)).astype(np.int64)
         a_rot, a_root, a_kp = W.gather(a_clip, a_start)
-        frames = np.stack([self.warp(int(a), int(b))[s:s + WINDOW] for a, b, s in zip(a_clip, b_clip, a_start)])
+        frames = self.corresponding_frames(a_clip, b_clip, a_start)
         b_rot, b_root = W.gather_fractional(b_clip, frames)
         b_rot, b_root = align_to_first_frame(b_rot, b_root, a_rot, a_root)
         instr = [self.instructions.body_part(t, s, self.masks.for_content(t).part, False, rng, mention_source=False)
@@ -408,7 +426,7 @@ class TripletSampler:
         x_clip = np.array([p[1] for p in pairs])
         n_start = np.floor(rng.random(m) * (self.corpus.lengths[n_clip] - WINDOW + 1)).astype(np.int64)
         n_rot, n_root, n_kp = W.gather(n_clip, n_start)
-        frames = np.stack([self.warp(int(a), int(b))[s:s + WINDOW] for a, b, s in zip(n_clip, x_clip, n_start)])
+        frames = self.corresponding_frames(n_clip, x_clip, n_start)
         x_rot, x_root = W.gather_fractional(x_clip, frames)
         x_rot, x_root = align_to_first_frame(x_rot, x_root, n_rot, n_root)
         half_prob = 0.0 if self.config.fixed_pairs_only else self.config.style_half_prob

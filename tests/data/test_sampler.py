@@ -163,3 +163,17 @@ def test_adjustments_go_where_they_show(small_corpus):
         if adj.sided and A.content_side(content[src]):
             assert side == A.content_side(content[src])
     assert any(d.startswith("adjust:lower_arm") for d in b["detail"])
+
+
+def test_paired_takes_keep_their_own_timing(small_corpus):
+    keep = TripletSampler(small_corpus, split="train")
+    warped = TripletSampler(small_corpus, split="train", config=TripletConfig(keep_timing=False))
+    n, x = small_corpus.index("dataset-2_walk_normal_001"), small_corpus.index("dataset-2_walk_elderly_001")
+    starts = np.array([0, 5, int(small_corpus.lengths[n]) - 16])
+    a = keep.corresponding_frames(np.array([n] * 3), np.array([x] * 3), starts)
+    b = warped.corresponding_frames(np.array([n] * 3), np.array([x] * 3), starts)
+    warp = keep.warp(n, x)
+    np.testing.assert_allclose(np.diff(a, axis=1), 1.0)
+    assert np.all(a[:, -1] <= small_corpus.lengths[x] - 1)
+    np.testing.assert_allclose(a[:2, 0], warp[starts[:2]])
+    np.testing.assert_allclose(b, np.stack([warp[s:s + 16] for s in starts]))
