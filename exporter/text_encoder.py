@@ -76,10 +76,9 @@ def build_embedder(model_dir: Path | None = None, bert=None):
     return SentenceEmbedder(bert).eval()
 
 
-def export_fp32(embedder, path: Path, vocab_size: int = 30522):
-    """Export ``embedder`` to an in-memory ``onnx.ModelProto`` (float32, dynamic batch/sequence).
-
-    ``path`` is unused except for naming diagnostics; nothing is written."""
+def export_fp32(embedder, vocab_size: int = 30522):
+    """Export ``embedder`` to an in-memory ``onnx.ModelProto`` (float32, dynamic batch/sequence;
+    traced on a fixed batch of token ids below ``vocab_size``); nothing is written."""
     import torch
 
     g = torch.Generator().manual_seed(0)
@@ -256,7 +255,7 @@ def export_text_encoder(out_dir: Path, variant: str = SHIPPED_VARIANT, *, model_
     embedder = build_embedder(model_dir, bert=bert)
     vocab = embedder.bert.config.vocab_size
     onnx_path, tok_path = Path(out_dir) / TEXT_ENCODER_FILE, Path(out_dir) / TOKENIZER_FILE
-    model = VARIANTS[variant](export_fp32(embedder, onnx_path, vocab_size=vocab))
+    model = VARIANTS[variant](export_fp32(embedder, vocab_size=vocab))
     _finish(model, onnx_path)
     write_tokenizer(tokenizer_src or (model_dir / "tokenizer.json"), tok_path)
     return onnx_path, tok_path
@@ -342,8 +341,7 @@ def compare_variants(work_dir: Path, variants: Sequence[str] | None = None) -> l
     texts = list(PARITY_INSTRUCTIONS) + list(BLANK_INSTRUCTIONS)
     reference = torch_reference(texts)
     embedder = build_embedder()
-    base_path = Path(work_dir) / "fp32-base.onnx"
-    base = export_fp32(embedder, base_path)
+    base = export_fp32(embedder)
     results = []
     for name in variants or VARIANTS:
         import onnx
