@@ -63,6 +63,9 @@ class TextEncoder:
         if sorted(names) != sorted(INPUT_NAMES) or outputs != [OUTPUT_NAME]:
             raise WeightsError(self.onnx_path, "is not a text encoder",
                                f"inputs {names} / outputs {outputs}, expected {INPUT_NAMES} / ['{OUTPUT_NAME}']")
+        width = self.session.get_outputs()[0].shape[-1]
+        if width != TEXT_DIM:
+            raise WeightsError(self.onnx_path, "is not a 384-d text encoder", f"its embedding has {width} columns")
         self._sha256: str | None = None
 
     @classmethod

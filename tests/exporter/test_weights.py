@@ -104,3 +104,13 @@ def test_text_encoder_from_shipped_manifest():
     emb = enc.embed(["wave with the right hand", "raise the left arm", "walk like a zombie"])
     assert emb.shape == (3, 384) and emb.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(emb, axis=1), 1.0, atol=1e-5)
+
+
+def test_a_network_that_is_not_a_text_encoder_is_refused():
+    other = DEFAULT_FOLDER.parents[1] / "tests" / "engine" / "data" / "tiny_weights" / "denoiser.onnx"
+    if not other.is_file():
+        pytest.skip("tests/engine/data/tiny_weights/denoiser.onnx not present")
+    with pytest.raises(WeightsError, match="denoiser.onnx is not a text encoder"):
+        TextEncoder(other, DEFAULT_FOLDER / "tokenizer.json")
+    with pytest.raises(WeightsError, match="denoiser.onnx does not load: tokenizers"):
+        TextEncoder(DEFAULT_FOLDER / "text_encoder.onnx", other)
