@@ -26,13 +26,14 @@ def _rate(fn, batch: int, seconds: float) -> tuple[float, float]:
     return n / (time.process_time() - cpu0), n / (time.perf_counter() - wall0)
 
 
-def run_bench(batch: int = 256, seconds: float = 10.0, corpus: Corpus | None = None) -> str:
+def run_bench(batch: int = 256, seconds: float = 10.0, corpus: Corpus | None = None,
+              alignment_cache=CORPUS_DIR / "alignments-train.npz") -> str:
     corpus = corpus if corpus is not None else Corpus.load(split_ids("train"))
     cpu0 = time.process_time()
     triplets = TripletSampler(corpus, split="train")
     setup = time.process_time() - cpu0
     cpu0 = time.process_time()
-    computed = triplets.precompute_alignments(CORPUS_DIR / "alignments-train.npz")
+    computed = triplets.precompute_alignments(alignment_cache)
     align = time.process_time() - cpu0
     tr_cpu, tr_wall = _rate(triplets.sample, batch, seconds)
     co_cpu, co_wall = _rate(CoordinatorSampler(corpus, split="train").sample, batch, seconds)

@@ -177,3 +177,24 @@ def test_paired_takes_keep_their_own_timing(small_corpus):
     assert np.all(a[:, -1] <= small_corpus.lengths[x] - 1)
     np.testing.assert_allclose(a[:2, 0], warp[starts[:2]])
     np.testing.assert_allclose(b, np.stack([warp[s:s + 16] for s in starts]))
+
+
+def test_style_on_the_upper_half_shares_the_extra_lower_body(small_corpus):
+    s = TripletSampler(small_corpus, split="train", config=TripletConfig(ratios={"style": 1.0}, style_half_prob=1.0))
+    b = s.sample(40, np.random.default_rng(12))
+    legs = [KP[n] for n in ("pelvis", "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle",
+                            "right_ankle", "left_foot", "right_foot")]
+    upper = [i for i, d in enumerate(b["detail"]) if d.endswith(":upper")]
+    assert upper and all(d.endswith((":upper", ":lower")) for d in b["detail"])
+    for i in upper:
+        np.testing.assert_allclose(b["edited"][i][:, legs], b["original"][i][:, legs], atol=1e-5)
+        assert np.abs(b["edited"][i] - b["original"][i]).max() > 0.01  # the upper body did change
+
+
+def test_sheet_and_bench_run_on_a_small_corpus(small_corpus, tmp_path):
+    from models.data.bench import run_bench
+    from models.data.sheet import draw_sheet
+    out = draw_sheet(tmp_path / "sheet.png", corpus=small_corpus, per_kind=1)
+    assert out.stat().st_size > 10_000
+    report = run_bench(batch=32, seconds=0.2, corpus=small_corpus, alignment_cache=None)
+    assert "TripletSampler" in report and "windows per CPU second" in report
