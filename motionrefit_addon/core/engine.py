@@ -30,6 +30,7 @@ import numpy as np
 
 from . import quaternion as Q
 from .axes import MODEL_FPS
+from .canonical import heading, yaw_matrix
 from .clip import Clip
 from .contacts import ContactSettings, clean_foot_contacts
 from .fk import keypoints as clip_keypoints
@@ -46,6 +47,8 @@ except ImportError:  # pragma: no cover - the sampler ships with the add-on
 MIN_SECONDS = (WINDOW - 1) / MODEL_FPS
 #: Soft weight of the original's full-rate detail: exp(-0.5 (change / DETAIL_SIGMA_M)^2).
 DETAIL_SIGMA_M = 0.05
+#: Time scale (s) turning a pelvis velocity change into a displacement for the detail weight.
+PELVIS_SECONDS = 0.2
 #: Seam cross-fade (seconds, keypoint space) at the inner ends of a temporal edit.
 SEAM_SECONDS = 0.2
 DEFAULT_THREADS = 2
@@ -134,21 +137,30 @@ def frame_indices(clip: Clip, frames) -> tuple[int, int] | None:
 # ----------------------------------------------------------------------------------------------
 # Full-rate reconstruction (pure functions, testable without a model)
 # ----------------------------------------------------------------------------------------------
+def _heading_turn(original_model: np.ndarray, edited_model: np.ndarray) -> np.ndarray:
+    """``(L,)`` radians the edited body is turned about +Y relative to the original, per frame."""
+    turn = heading(edited_model) - heading(original_model)
+    return np.unwrap((turn + np.pi) % (2.0 * np.pi) - np.pi)
+
+
 def detail_weights(original_model: np.ndarray, edited_model: np.ndarray, sigma: float = DETAIL_SIGMA_M) -> np.ndarray:
     """``(L, 28)`` weights in (0, 1]: how little each keypoint changed in the edit at the model rate.
 
-    Change is measured relative to the pelvis (so a body that drifts as a whole keeps its limbs'
-    detail); the pelvis's own change is measured after removing its slow drift (a 1 s moving
-    average). ``w = exp(-0.5 (change / sigma)^2)``."""
-    delta = np.asarray(edited_model, np.float64) - np.asarray(original_model, np.float64)   # (L, 28, 3)
-    change = np.empty(delta.shape[:2])
-    change[:, 1:] = np.linalg.norm(delta[:, 1:] - delta[:, :1], axis=-1)
-    root = delta[:, 0]
-    k = int(MODEL_FPS)
-    pad = np.pad(root, ((k // 2, k // 2), (0, 0)), mode="edge")
-    kernel = np.ones(k + (k % 2 == 0)) / (k + (k % 2 == 0))
-    slow = np.stack([np.convolve(pad[:, i], kernel, mode="valid")[:root.shape[0]] for i in range(3)], axis=1)
-    change[:, 0] = np.linalg.norm(root - slow, axis=-1)
+    Change is measured relative to the pelvis and in each body's own heading (so a body that drifts
+    or turns as a whole keeps its limbs' detail); the pelvis's own change is the difference of its
+    velocities (in each body's heading) times :data:`PELVIS_SECONDS`. ``w = exp(-0.5 (change / sigma)^2)``."""
+    orig = np.asarray(original_model, np.float64)
+    edit = np.asarray(edited_model, np.float64)
+    turn = _heading_turn(orig, edit)
+    # the edited limbs, turned back into the original's heading, relative to each pelvis
+    local_edit = np.einsum("fij,fkj->fki", yaw_matrix(-turn), edit[:, 1:] - edit[:, :1])
+    change = np.empty(orig.shape[:2])
+    change[:, 1:] = np.linalg.norm(local_edit - (orig[:, 1:] - orig[:, :1]), axis=-1)
+    # pelvis: how differently it moves, in each body's own heading, over PELVIS_SECONDS (a body
+    # that keeps its path, or drifts/turns as a whole, has not changed its pelvis motion)
+    v_orig = np.gradient(orig[:, 0], axis=0) * MODEL_FPS
+    v_edit = np.einsum("fij,fj->fi", yaw_matrix(-turn), np.gradient(edit[:, 0], axis=0) * MODEL_FPS)
+    change[:, 0] = np.linalg.norm(v_edit - v_orig, axis=-1) * PELVIS_SECONDS
     return np.exp(-0.5 * (change / sigma) ** 2)
 
 
@@ -179,14 +191,17 @@ def restore_full_rate(original_full: np.ndarray, fps: float, original_model: np.
     :data:`MODEL_FPS` (``original_model`` sampled from ``original_full``). The residual
     ``original_full - upsample(original_model)`` (what 10 fps cannot represent) is added to
     ``upsample(edited_model)`` (:func:`upsample_smooth`) per keypoint, weighted by
-    :func:`detail_weights` (upsampled). Where nothing changed the result is ``original_full``
-    (to rounding). Returns ``(keypoints (F, 28, 3), weights (F, 28))``."""
+    :func:`detail_weights` (upsampled) and turned with the body if the edit changed its heading.
+    Where nothing changed the result is ``original_full`` (to rounding). Returns ``(keypoints (F, 28, 3), weights (F, 28))``."""
     original_full = np.asarray(original_full, np.float64)
     n = original_full.shape[0]
     up_orig = upsample_smooth(original_model, MODEL_FPS, fps, n)
     up_edit = upsample_smooth(edited_model, MODEL_FPS, fps, n)
     w = resample_keypoints(detail_weights(original_model, edited_model, sigma), MODEL_FPS, fps, length=n)
-    return up_edit + w[..., None] * (original_full - up_orig), w
+    # the residual follows the body if the edit turned it (about +Y)
+    turn = resample_keypoints(_heading_turn(original_model, edited_model), MODEL_FPS, fps, length=n)
+    residual = np.einsum("fij,fkj->fki", yaw_matrix(turn), original_full - up_orig)
+    return up_edit + w[..., None] * residual, w
 
 
 def model_rate_length(clip: Clip) -> int:

@@ -320,3 +320,17 @@ def test_upsample_smooth_interpolates_without_kinks():
     # acceleration stays bounded (linear interpolation spikes it at every model frame)
     assert np.abs(np.diff(up, 2, axis=0))[inner].max() < 0.5 * np.abs(np.diff(lin, 2, axis=0))[inner].max()
     assert engine.upsample_smooth(signal[:1], MODEL_FPS, 30.0, 4).shape == (4, 2)
+
+
+def test_detail_follows_a_turned_body(walk6):
+    """If the edit turns the whole body (a heading change), the restored detail turns with it: the
+    result is the original's full-rate motion, rotated."""
+    from motionrefit_addon.core.canonical import yaw_matrix
+    full = keypoints(walk6)
+    model = resample_keypoints(full, walk6.fps, MODEL_FPS, length=engine.model_rate_length(walk6))
+    rot = yaw_matrix(np.radians(50.0))
+    turned = model @ rot.T
+    out, weights = engine.restore_full_rate(full, walk6.fps, model, turned)
+    assert weights[:, 1:].min() > 0.999                                # limbs unchanged relative to the body
+    np.testing.assert_allclose(out[:, 1:], full[:, 1:] @ rot.T, atol=1e-9)
+    assert np.abs(out[:, 0] - full[:, 0] @ rot.T).max() < 0.005        # the pelvis path: its sway is a change
