@@ -523,14 +523,13 @@ def cmd_demo(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
     t = time.perf_counter()
+    editor = engine.get_editor(args.weights)      # first: fail before writing anything
+    timings["load networks"] = time.perf_counter() - t
+    t = time.perf_counter()
     source = walk_clip(args.seconds, 30.0)
     obj, action = blend_io.build_rig_file(source, "demo_walk")
     blend_io.save_blend_atomic(out / "demo_source.blend")
     timings["build source"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    editor = engine.get_editor(args.weights)
-    timings["load networks"] = time.perf_counter() - t
     t = time.perf_counter()
     edited = editor.edit(source, args.instruction, seed=args.seed, steps=args.steps, guidance=args.guidance,
                          coordinator_strength=args.coordinator,
