@@ -520,11 +520,11 @@ def cmd_demo(args) -> int:
 
     blend_io = _need_bpy("demo (it writes .blend files)")
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     timings = {}
     t = time.perf_counter()
     editor = engine.get_editor(args.weights)      # first: fail before writing anything
     timings["load networks"] = time.perf_counter() - t
+    out.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
     source = walk_clip(args.seconds, 30.0)
     obj, action = blend_io.build_rig_file(source, "demo_walk")
