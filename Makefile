@@ -5,7 +5,7 @@ VENV42 := .venv-blender42
 PY := $(VENV)/bin/python
 PY42 := $(VENV42)/bin/python
 
-.PHONY: venv venv42 test test-core test-blender42 demo clean-venv
+.PHONY: venv venv42 test test-core demo bench extension clean-venv
 
 $(VENV)/.installed: requirements/runtime.txt requirements/dev.txt requirements/text-model.txt
 	$(PYTHON) -m venv $(VENV)
@@ -23,15 +23,23 @@ venv42: $(VENV42)/.installed
 
 ## make test: every test on Blender 5.0 (.venv), then the Blender tests again on Blender 4.2 LTS.
 test: venv venv42
-	$(PY) -m pytest tests -q -p no:cacheprovider
-	$(PY42) -m pytest tests -q -p no:cacheprovider -m blender
+	$(PY) tools/run_tests.py tests -q -p no:cacheprovider
+	$(PY42) tools/run_tests.py tests -q -p no:cacheprovider -m blender
 
 test-core: venv
-	$(PY) -m pytest tests -q -p no:cacheprovider -m "not blender"
+	$(PY) tools/run_tests.py tests -q -p no:cacheprovider -m "not blender"
 
 ## make demo: a headless edit of a demo clip the project makes itself.
 demo: venv
 	$(PY) -m motionrefit_addon demo --out demo_output
+
+## make bench: the speed benchmark (prints a table; last line is JSON).
+bench: venv
+	$(PY) -m motionrefit_addon bench
+
+## make extension: the installable extension zip for this platform -> dist/
+extension: venv
+	$(PY) tools/build_extension.py --out dist
 
 clean-venv:
 	rm -rf $(VENV) $(VENV42)
