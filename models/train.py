@@ -496,8 +496,9 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
     ck_path = out_dir / "last.pt"
     if resume and ck_path.is_file():
         ck = load_checkpoint(ck_path)
-        saved = {k: v for k, v in ck["config"].items() if k != "train"}
-        if saved != {k: v for k, v in cfg.items() if k != "train"}:
+        # the train section (time limits, logging) and the sampler defaults may change on resume
+        frozen = ("model", "coordinator", "diffusion", "data")
+        if any(ck["config"].get(k) != cfg[k] for k in frozen):
             raise SystemExit(f"{ck_path} was trained with a different model/data config; use another --out "
                              "or the checkpoint's own config")
         trainer.load_state(ck)
