@@ -34,28 +34,60 @@ def data():
     return synthetic_training_data()
 
 
-def test_loss_decreases_and_coordinator_beats_chance(data, tmp_path):
-    cfg = tiny(max_steps=60, val_every=60, checkpoint_every=60)
+@pytest.fixture(scope="module")
+def tiny_run(data, tmp_path_factory):
+    """80 steps of the tiny config on synthetic data: (validation before training, final state, out dir)."""
+    out = tmp_path_factory.mktemp("tiny_run")
+    cfg = tiny(max_steps=80, val_every=80, checkpoint_every=80)
     before = T.Trainer(cfg, data, synthetic_embed, torch.device("cpu")).validate()
-    state = T.train(cfg, tmp_path, data=data, embed=synthetic_embed, log=quiet)
+    state = T.train(cfg, out, data=data, embed=synthetic_embed, log=quiet)
+    return before, state, out
+
+
+def test_loss_decreases_and_coordinator_beats_chance(data, tiny_run):
+    before, state, out = tiny_run
     after = state["history"][-1]
-    assert state["step"] == 60
+    assert state["step"] == 80
     assert after["val_x0_mse"] < 0.25 * before["val_x0_mse"]
     assert after["val_x0_mse_ema"] < 0.5 * before["val_x0_mse_ema"]
     assert before["val_coord_acc"] <= 0.6
     assert after["val_coord_acc"] >= 0.8                     # held-out windows, chance is 0.5
     train_losses = [h["loss"] for h in state["history"] if "loss" in h]
     assert np.mean(train_losses[-3:]) < 0.5 * np.mean(train_losses[:2])
-    assert (tmp_path / "loss.png").stat().st_size > 1000
-    assert len((tmp_path / "log.jsonl").read_text().splitlines()) == len(state["history"])
-    ck = T.load_checkpoint(tmp_path / "last.pt")
+    assert (out / "loss.png").stat().st_size > 1000
+    assert len((out / "log.jsonl").read_text().splitlines()) == len(state["history"])
+    ck = T.load_checkpoint(out / "last.pt")
     assert set(ck) >= {"config", "denoiser", "coordinator", "normalizer", "step", "optimizer", "rng"}
     assert set(ck["config"]) == {"model", "coordinator", "diffusion", "data", "train", "sampler"}
     assert ck["normalizer"] == data.normalizer.to_dict()
-    model = T.load_trained(tmp_path / "last.pt")
-    assert model.step == 60 and model.prediction == "x0" and model.coordinator is not None
+    model = T.load_trained(out / "last.pt")
+    assert model.step == 80 and model.prediction == "x0" and model.coordinator is not None
     for name, tensor in model.denoiser.state_dict().items():
         assert torch.equal(tensor, state["denoiser"][name])
+
+
+def test_trained_model_follows_the_instruction_through_the_sampler(tiny_run):
+    """End to end: the shipped sampler with the trained tiny model raises the left wrist for
+    "raise the left arm" (and not for the other instructions); guidance strengthens the edit."""
+    from models.networks import numpy_denoise_fn
+    from motionrefit_addon.core.sampler import edit_keypoints
+    from motionrefit_addon.core.skeleton import KEYPOINT_NAMES
+    from tests.models.synthetic import INSTRUCTIONS, synthetic_sequence
+
+    model = T.load_trained(tiny_run[2] / "last.pt")
+    fn = numpy_denoise_fn(model.denoiser)
+    seq = synthetic_sequence(44, seed=11)
+    wrist = KEYPOINT_NAMES.index("left_wrist")
+
+    def wrist_height(instruction, guidance):
+        out = edit_keypoints(seq, synthetic_embed([instruction])[0], fn, None, model.normalizer, seed=0,
+                             steps=10, guidance=guidance)
+        return float((out[2:, wrist, 1] - out[2:, 0, 1]).mean())     # above the pelvis, metres
+
+    raised = wrist_height("raise the left arm", 0.0)
+    others = [wrist_height(i, 0.0) for i in INSTRUCTIONS if i != "raise the left arm"]
+    assert raised > max(others) + 0.1
+    assert wrist_height("raise the left arm", 2.0) > raised + 0.05
 
 
 def test_eps_prediction_trains_too(data, tmp_path):
