@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .pipeline import (EVALUATOR_PATH, REPO, TASK_TITLES, evaluate_task, find_checkpoints, load_networks,
+from .pipeline import (EVALUATOR_PATH, REPO, TASK_TITLES, choose_coordinator_strength, evaluate_task,
+                       find_checkpoints, load_networks,
                        load_or_train_evaluator, load_test_sets, markdown_table, to_jsonable)
 
 
@@ -32,10 +33,13 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="sampling steps (default: the checkpoint's)")
     ap.add_argument("--guidance", type=float, default=None)
     ap.add_argument("--coordinator-strength", type=float, default=None,
-                    help="strength of the 'full' row (default: the checkpoint's sampler value, or 1.0 if that is 0)")
+                    help="strength of the 'full' row (default: the checkpoint's sampler value, or, if that is 0, "
+                         "the best of a small grid on validation body-part cases)")
     ap.add_argument("--tasks", nargs="*", default=list(TASK_TITLES))
     ap.add_argument("--ablations", action="store_true", help="also sweep coordinator strength and steps (body-part task)")
     ap.add_argument("--speed", action="store_true", help="also time the add-on sampler vs the reference-style loop")
+    ap.add_argument("--speed-only", action="store_true",
+                    help="only time the speed comparison and add it to an existing results.json/results.md")
     ap.add_argument("--retrain-evaluator", action="store_true")
     ap.add_argument("--evaluator-only", action="store_true")
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "results.md")
@@ -46,6 +50,16 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
+    if args.speed_only:
+        from .report import rerender
+        from .speed import compare
+        ckpts = find_checkpoints(args.checkpoints)
+        if "full" not in ckpts:
+            raise SystemExit(f"no full-model checkpoint under {args.checkpoints}/*/last.pt")
+        speed = compare(ckpts["full"], threads=args.threads)
+        print(json.dumps(speed))
+        rerender(args.out.with_suffix(".json"), args.out, speed)
+        return 0
     from models.text_cache import InstructionEmbeddings
 
     embed = InstructionEmbeddings.shipped(threads=args.threads)
@@ -61,10 +75,16 @@ def main(argv=None) -> int:
     print(f"checkpoints: {ckpts or 'none'}")
     nets = {k: load_networks(p, k, args.threads) for k, p in ckpts.items()}
     strength = args.coordinator_strength
-    if strength is None:
-        base = nets.get("full")
-        strength = float(base.sampler_defaults.get("coordinator_strength", 0.0)) if base else 0.0
-        strength = strength or 1.0
+    strength_choice = None
+    base = nets.get("full")
+    if strength is None and base is not None:
+        strength = float(base.sampler_defaults.get("coordinator_strength", 0.0))
+        if strength == 0.0 and base.coordinator_grad_fn is not None:
+            print("choosing the coordinator strength on validation body-part cases")
+            val = load_test_sets(embed, args.cases, tasks=["body_part"], split="val")["body_part"]
+            strength, strength_choice = choose_coordinator_strength(evaluator, val, base)
+            print(f"coordinator strength for the full row: {strength:g}")
+    strength = 0.0 if strength is None else strength
     tests = load_test_sets(embed, args.cases, tasks=args.tasks)
     tables, raw = {}, {}
     for task in args.tasks:
@@ -85,6 +105,7 @@ def main(argv=None) -> int:
         print(json.dumps(speed))
     settings = {**{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
                 "coordinator_strength_full": strength,
+                "coordinator_strength_validation": strength_choice,
                 "checkpoints_found": {k: str(v) for k, v in ckpts.items()},
                 "sampler": {k: n.sampler_defaults for k, n in nets.items()},
                 "command": "python -m models.eval " + " ".join(sys.argv[1:] if argv is None else argv)}

@@ -168,3 +168,11 @@ def score(evaluator, test: TestSet, edited: np.ndarray, rng: np.random.Generator
 def summarise(runs: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
     """``{metric: (mean, 95% half-width)}`` over runs."""
     return {k: M.mean_ci95([r[k] for r in runs]) for k in runs[0]}
+
+
+def RowResult_from_json(d: dict):
+    """A :class:`models.eval.pipeline.RowResult` from its ``results.json`` form."""
+    from .pipeline import RowResult
+
+    summary = {k: (v["mean"], v["ci95"]) for k, v in d.get("metrics", {}).items()} or None
+    return RowResult(d["method"], d["status"], summary, d.get("seconds", 0.0), d.get("settings"))

@@ -131,19 +131,20 @@ def regen_joints(detail: str, masks) -> tuple[np.ndarray, np.ndarray] | None:
     return None
 
 
-def load_test_sets(embed, cases: int, seed: int = TEST_SEED, tasks=None) -> dict[str, TestSet]:
-    """``cases`` fixed test triplets per task, drawn by ``models.data``'s ``TripletSampler`` on the **test**
-    split (test-only phrasings) with only that task's generator enabled; deterministic for ``seed``."""
+def load_test_sets(embed, cases: int, seed: int = TEST_SEED, tasks=None, split: str = "test") -> dict[str, TestSet]:
+    """``cases`` fixed triplets per task, drawn by ``models.data``'s ``TripletSampler`` on ``split`` (the
+    **test** split and its test-only phrasings by default; ``"val"`` for choosing sampler settings) with only
+    that task's generator enabled; deterministic for ``seed``."""
     from models.data.corpus import Corpus
     from models.data.masks import MaskTable
     from models.data.splits import split_ids
     from models.data.triplets import TripletConfig, TripletSampler
 
-    corpus = Corpus.load(split_ids("test"))
+    corpus = Corpus.load(split_ids(split))
     masks = MaskTable.load()
     sets = {}
     for k, task in enumerate(tasks or TASK_TITLES):
-        sampler = TripletSampler(corpus=corpus, split="test", config=TripletConfig(ratios={task: 1.0}), masks=masks)
+        sampler = TripletSampler(corpus=corpus, split=split, config=TripletConfig(ratios={task: 1.0}), masks=masks)
         b = sampler.sample(cases, np.random.default_rng([seed, k]))
         joints = [regen_joints(d, masks) for d in b["detail"]]
         regen = None
@@ -226,3 +227,23 @@ def markdown_table(rows: list[RowResult]) -> str:
 def to_jsonable(rows: list[RowResult]) -> list[dict]:
     return [{"method": r.method, "status": r.status, "seconds": round(r.seconds, 1), "settings": r.settings,
              "metrics": {k: {"mean": v[0], "ci95": v[1]} for k, v in (r.summary or {}).items()}} for r in rows]
+
+
+#: Coordinator strengths tried when choosing the full row's strength on the validation split.
+STRENGTH_GRID = (0.0, 1.0, 4.0, 16.0, 64.0)
+
+
+def choose_coordinator_strength(evaluator, val: TestSet, nets: Networks, grid=STRENGTH_GRID, log=print) -> tuple[float, dict]:
+    """The strength in ``grid`` with the lowest E2T AvgR on *validation* cases (one run; ties -> the smaller
+    strength). Returns ``(strength, {strength: scores})``; the test split is never used for this choice."""
+    d = nets.sampler_defaults
+    kw = dict(steps=int(d.get("steps", 25)), guidance=float(d.get("guidance", 2.0)),
+              coordinator_steps=int(d.get("coordinator_steps", 5)))
+    emb: dict = {}
+    scores = {}
+    for s in grid:
+        edited, _ = generate(nets, val, run=0, coordinator_strength=s, **kw)
+        scores[s] = score(evaluator, val, edited, np.random.default_rng(0), emb)
+        log(f"  val strength {s:g}: E2T AvgR {scores[s]['E2T AvgR']:.3f}  E2T R@1 {scores[s]['E2T R@1']:.1f}  FID {scores[s]['FID']:.2f}")
+    best = min(grid, key=lambda s: (round(scores[s]["E2T AvgR"], 6), s))
+    return float(best), {str(k): v for k, v in scores.items()}

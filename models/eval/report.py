@@ -9,7 +9,7 @@ import numpy as np
 from .harness import generate, score
 from .pipeline import TASK_TITLES
 
-STRENGTHS = (0.0, 0.5, 1.0, 2.0, 4.0)
+STRENGTHS = (0.0, 1.0, 4.0, 16.0, 64.0)
 STEPS = (10, 25, 50)
 
 
@@ -47,17 +47,20 @@ def run_ablations(evaluator, test, nets, fig_dir: Path, runs: int = 2) -> dict:
         if not pts:
             continue
         xs = sorted(pts)
-        fig, ax = plt.subplots(1, 3, figsize=(12, 3.4))
+        fig, ax = plt.subplots(1, 4, figsize=(15, 3.4))
         ax[0].plot(xs, [pts[x]["E2T AvgR"] for x in xs], "o-", label="E2T AvgR (lower = closer to target)")
         ax[0].plot(xs, [pts[x]["E2S AvgR"] for x in xs], "s-", label="E2S AvgR")
         ax[0].legend(fontsize=7)
         ax[1].plot(xs, [pts[x]["E2T R@1"] for x in xs], "o-")
         ax[1].set_ylabel("E2T R@1 (%)")
-        ax[2].plot(xs, [pts[x]["FS"] for x in xs], "o-", label="foot score")
-        ax[2].plot(xs, [pts[x]["FID"] for x in xs], "s-", label="FID")
-        ax[2].legend(fontsize=7)
+        ax[2].plot(xs, [pts[x]["FID"] for x in xs], "o-")
+        ax[2].set_ylabel("FID (evaluator latents)")
+        ax[3].plot(xs, [pts[x]["FS"] for x in xs], "o-")
+        ax[3].set_ylabel("foot score")
         for a in ax:
             a.set_xlabel(xlabel)
+            if key == "coordinator_strength":
+                a.set_xscale("symlog", linthresh=1.0)
         fig.suptitle(f"{TASK_TITLES.get(test.task, test.task)}: {len(test)} test cases, mean of {runs} runs")
         fig.tight_layout()
         fig.savefig(fig_dir / name, dpi=80)
@@ -118,6 +121,11 @@ def write_report(path: Path, evaluator_meta: dict, tables: dict, raw: dict, sett
         ]
         for task, table in tables.items():
             lines += [f"### {TASK_TITLES.get(task, task)}", "", table, ""]
+        val = settings.get("coordinator_strength_validation")
+        if val:
+            lines += ["Coordinator strength of the full row, chosen on **validation** body-part cases (1 run, lowest"
+                      " E2T AvgR): " + ", ".join(f"{k}: E2T AvgR {v['E2T AvgR']:.2f} / R@1 {v['E2T R@1']:.1f} / FID {v['FID']:.2f}"
+                                                  for k, v in val.items()), ""]
         lines += ["Settings: " + f"coordinator strength of the full row {settings.get('coordinator_strength_full')};"
                   f" checkpoints {settings.get('checkpoints_found')}; sampler {settings.get('sampler')}", ""]
     if ablations:
@@ -149,3 +157,19 @@ def write_report(path: Path, evaluator_meta: dict, tables: dict, raw: dict, sett
         "",
     ]
     path.write_text("\n".join(lines))
+
+
+def rerender(json_path: Path, md_path: Path, speed: dict | None = None) -> None:
+    """Rebuild ``results.md`` from ``results.json`` (optionally with a new speed section) without re-running."""
+    import json
+
+    from .harness import RowResult_from_json
+    from .pipeline import markdown_table
+
+    data = json.loads(json_path.read_text())
+    if speed is not None:
+        data["speed"] = speed
+        json_path.write_text(json.dumps(data, indent=1))
+    tables = {t: markdown_table([RowResult_from_json(r) for r in rows]) for t, rows in data["tables"].items()}
+    write_report(md_path, data["evaluator"], tables, data["tables"], data["settings"], data.get("ablations") or {},
+                 data.get("speed"))
