@@ -119,6 +119,20 @@ def write_report(path: Path, evaluator_meta: dict, tables: dict, raw: dict, sett
             " E2S AvgR is judged by closeness to the real-data row (an edit that copies its source gets 1).",
             "",
         ]
+        lines += [
+            "Rows: *Real data* scores the test targets themselves (E2S = targets vs their sources);"
+            " *MDM-BP-style inpainting* is **not** a separately trained MDM: it is the shipped denoiser run through"
+            " the shipped sampler with MDM's inpainting rule (every step's x0 prediction is overwritten with the"
+            " source on the keypoints outside the ground-truth body-part mask; no coordinator), so it isolates what"
+            " a given mask buys versus letting the model decide; adjustments carry no body-part mask, so it is n/a"
+            " there. *w/o MotionCutMix* is the checkpoint trained with `data.fixed_pairs_only` (real pairs only);"
+            " *w/o coordinator* is the full checkpoint with coordinator strength 0; *full* adds the coordinator.",
+            "",
+            "Test cases: `TripletSampler(split=\"test\")` with one task's generator enabled (held-out takes and"
+            " held-out instruction phrasings), fixed seed, one 16-frame window (1.6 s at 10 fps) per case; every"
+            " run re-samples the edits with new seeds (seed = 1000 run + case).",
+            "",
+        ]
         for task, table in tables.items():
             lines += [f"### {TASK_TITLES.get(task, task)}", "", table, ""]
         val = settings.get("coordinator_strength_validation")

@@ -69,3 +69,26 @@ def test_task_table_end_to_end(tmp_path, real_windows):
     assert by["full"].settings["coordinator_strength"] == 1.0
     table = markdown_table(rows)
     assert "not trained" in table and table.count("\n") == 2 + 5
+
+
+def test_coordinator_strength_is_chosen_from_the_grid(tmp_path, real_windows):
+    from models.eval.harness import Networks, TestSet
+    from models.eval.pipeline import choose_coordinator_strength
+    from models.evaluator import EvaluatorConfig, RetrievalEvaluator
+    from models.networks import (Coordinator, CoordinatorConfig, Denoiser, DenoiserConfig,
+                                 numpy_coordinator_grad_fn, numpy_denoise_fn)
+    from motionrefit_addon.core.diffusion import NoiseSchedule
+    from motionrefit_addon.core.normalize import Normalizer
+
+    torch.set_num_threads(1)
+    torch.manual_seed(1)
+    nets = Networks("full", numpy_denoise_fn(Denoiser(DenoiserConfig(d_model=32, n_layers=1, n_heads=2))),
+                    numpy_coordinator_grad_fn(Coordinator(CoordinatorConfig(d_model=32, n_layers=1, n_heads=2))),
+                    Normalizer((-1.5, -0.1, -1.0), (1.5, 2.0, 3.0)), NoiseSchedule(), "x0", {"steps": 3})
+    w = real_windows[:32]
+    val = TestSet("body_part", w, w[::-1].copy(), ["x"] * 32, np.random.default_rng(0).normal(size=(32, 384)).astype(np.float32))
+    ev = RetrievalEvaluator(EvaluatorConfig(d_model=32, n_layers=1, latent=16))
+    best, scores = choose_coordinator_strength(ev, val, nets, grid=(0.0, 50.0), log=lambda *_: None)
+    assert best in (0.0, 50.0) and set(scores) == {"0.0", "50.0"}
+    assert best == min((0.0, 50.0), key=lambda s: (round(scores[str(s)]["E2T AvgR"], 6), s))
+    assert scores["0.0"]["FID"] != scores["50.0"]["FID"]  # the strength reaches the sampler
