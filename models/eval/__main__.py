@@ -94,6 +94,13 @@ def main(argv=None) -> int:
         tables[task] = markdown_table(rows)
         raw[task] = to_jsonable(rows)
         print(tables[task])
+        partial = {"command": "python -m models.eval " + " ".join(sys.argv[1:] if argv is None else argv),
+                   "runs": args.runs, "cases": args.cases, "coordinator_strength_full": strength,
+                   "coordinator_strength_validation": strength_choice, "partial": True}
+        from .report import write_report as _write
+        _write(args.out, ev_meta, tables, raw, partial, {})   # keep finished tasks if the run is cut short
+        args.out.with_suffix(".json").write_text(json.dumps({"settings": partial, "evaluator": ev_meta,
+                                                             "tables": raw}, indent=1))
     ablations = {}
     if args.ablations and "full" in nets and "body_part" in tests:
         from .report import run_ablations
