@@ -67,13 +67,13 @@ def load_checkpoint(checkpoints: Path | str) -> tuple[dict, Path]:
 
 def build_networks(ck: dict):
     """``(Denoiser, Coordinator)`` in eval mode with the checkpoint's weights."""
-    from models.networks import Coordinator, CoordinatorConfig, Denoiser, DenoiserConfig
+    from models.networks import Coordinator, Denoiser, DenoiserConfig
+    from models.train import coordinator_config   # drops the training-only keys (enabled, t_max)
 
     cfg = ck["config"]
     den = Denoiser(DenoiserConfig.from_dict(cfg["model"]))
     den.load_state_dict(ck["denoiser"])
-    coord_cfg = {k: v for k, v in cfg["coordinator"].items() if k != "enabled"}
-    coord = Coordinator(CoordinatorConfig.from_dict(coord_cfg))
+    coord = Coordinator(coordinator_config(cfg))
     coord.load_state_dict(ck["coordinator"])
     return den.eval(), coord.eval()
 
@@ -280,13 +280,16 @@ def manifest_fields(ck: dict, ck_path: Path) -> dict[str, Any]:
     cfg = ck["config"]
     diffusion = dict(cfg.get("diffusion") or {})
     sampler = dict(cfg.get("sampler") or {})
+    # the coordinator was trained at steps t <= coordinator.t_max only: the sampler guides only there
+    t_max = (cfg.get("coordinator") or {}).get("t_max")
+    coordinator_t_max = {} if t_max is None else {"coordinator_t_max": int(t_max)}
     return {
         "model_version": f"step-{int(ck.get('step', 0))}",
         "constants": {"normalizer": {"lo": list(map(float, ck["normalizer"]["lo"])),
                                      "hi": list(map(float, ck["normalizer"]["hi"]))},
                       "diffusion": diffusion},
         "sampler_defaults": {k: sampler[k] for k in ("steps", "guidance", "coordinator_strength", "coordinator_steps")
-                             if k in sampler},
+                             if k in sampler} | coordinator_t_max,
         "checkpoint": {"path": _display_path(ck_path), "sha256": sha256_of(ck_path), "step": int(ck.get("step", 0))},
     }
 

@@ -12,6 +12,7 @@ Denoiser
     output       = Linear(d -> 84) of the 16 frame tokens (an x0 or eps prediction, see the diffusion config)
 Coordinator
     tokens = [MLP(sinusoid(t)) ; Linear(x) per frame] + learned positions
+             (``velocity_features``: Linear([x, 10 * (x_f - x_{f-1})]) per frame)
     output = MLP(mean of the frame tokens) -> one logit per window, positive = "natural" motion
 """
 from __future__ import annotations
@@ -28,6 +29,7 @@ WINDOW = 16          # frames per window (motionrefit_addon.core.windows.WINDOW)
 CONTEXT = 2          # clean context frames at the start of a window
 FEATURES = 84        # 28 keypoints x 3
 TEXT_DIM = 384       # MiniLM sentence embedding
+VELOCITY_SCALE = 10.0  # coordinator velocity features: per-frame feature deltas (std ~0.02) x 10 ~ positions' scale
 
 
 def _from_dict(cls, d: dict | None):
@@ -61,6 +63,9 @@ class CoordinatorConfig:
     n_heads: int = 4
     ff_mult: int = 4
     dropout: float = 0.0
+    #: also feed per-frame velocities (x[1:] - x[:-1], zero for frame 0, times VELOCITY_SCALE) next to
+    #: the positions; False = the original input layer (checkpoints without the key load unchanged)
+    velocity_features: bool = False
 
     to_dict = asdict
 
@@ -184,7 +189,7 @@ class Coordinator(nn.Module):
         super().__init__()
         self.cfg = cfg = cfg or CoordinatorConfig()
         d = cfg.d_model
-        self.in_motion = nn.Linear(FEATURES, d)
+        self.in_motion = nn.Linear(FEATURES * (2 if cfg.velocity_features else 1), d)
         self.t_embed = ScalarEmbedding(d)
         self.pos = nn.Parameter(torch.zeros(WINDOW + 1, d))
         self.drop = nn.Dropout(cfg.dropout)
@@ -195,6 +200,10 @@ class Coordinator(nn.Module):
         nn.init.normal_(self.pos, std=0.02)
 
     def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """``x (B,16,84)`` window features (noised to step ``t``), ``t (B,)`` float32 -> ``(B,)`` logit."""
+        if self.cfg.velocity_features:
+            vel = torch.cat([torch.zeros_like(x[:, :1]), x[:, 1:] - x[:, :-1]], dim=1) * VELOCITY_SCALE
+            x = torch.cat([x, vel], dim=-1)                                    # (B, 16, 168)
         h = torch.cat([self.t_embed(t)[:, None, :], self.in_motion(x)], dim=1) + self.pos
         h = self.drop(h)
         for block in self.blocks:

@@ -13,8 +13,14 @@ instruction, the progress indicator) -> features (``Normalizer``), instruction e
 shipped text encoder (``models.text_cache``), instruction dropout ``cfg_dropout`` (zero vector, the
 sampler's unconditional branch), ``t ~ U{0..T-1}``, ``x_t = q_sample(edited)`` with the 2 context frames
 clean, loss = MSE of the prediction (x0 or eps) on frames 2-15. The coordinator gets a window batch
-(``models.data.CoordinatorSampler``: natural = 1, composited = 0), noised to a random step (half the
-batch at ``t = 0``, the step the sampler queries it at), and a BCE loss.
+(``models.data.CoordinatorSampler``: natural = 1, composited = 0), noised to a random step
+``t ~ U{0..coordinator.t_max}`` (half the batch at ``t = 0``, the step the sampler queries it at), and a
+BCE loss. ``train.only = "coordinator"`` skips the denoiser update (its weights are written unchanged).
+
+Coordinator fine-tuning from an existing run (its config, denoiser, coordinator and normaliser)::
+
+    python -m models.train --init-from checkpoints/shipped/last.pt --out checkpoints/shipped_coord \
+        --set train.only=coordinator --set coordinator.t_max=20 --max-minutes 12 --threads 2
 
 Determinism and resume: the data and noise of step ``s`` on rank ``r`` are drawn from generators seeded
 by ``(seed, r, s)``, so a run resumed from ``OUT/last.pt`` (weights, optimiser and EMA states, step,
@@ -27,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import math
 import os
@@ -50,7 +57,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 DEFAULTS: dict[str, dict[str, Any]] = {
     "model": DenoiserConfig().to_dict(),
-    "coordinator": {**CoordinatorConfig().to_dict(), "enabled": True},
+    # t_max: the coordinator trains on q(x_t | x0) at t in [0, t_max] only (None: every step, the
+    # behaviour of checkpoints made before the key existed); the sampler applies its guidance only
+    # at DDIM steps with t <= t_max (the sampler queries it in the final low-noise steps)
+    "coordinator": {**CoordinatorConfig().to_dict(), "enabled": True, "t_max": None},
     "diffusion": {"num_steps": 100, "kind": "cosine", "prediction": "x0"},
     "data": {"fixed_pairs_only": False, "normalizer": "models/data/normalizer.json"},
     "train": {
@@ -76,9 +86,16 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "log_every": 25,
         "threads": 2,
         "progress_bar": True,
+        "only": "all",                   # "coordinator": train only the coordinator (denoiser frozen,
+                                         # copied unchanged), e.g. fine-tuning via --init-from
     },
     "sampler": {"steps": 25, "guidance": 2.0, "coordinator_strength": 0.0, "coordinator_steps": 5},
 }
+
+
+TRAIN_ONLY = ("all", "coordinator")
+#: coordinator keys that are training settings, not part of the network architecture
+COORDINATOR_TRAINING_KEYS = ("enabled", "t_max")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -97,6 +114,14 @@ def merge_config(overrides: dict | None) -> dict:
             raise ValueError(f"unknown keys {sorted(unknown)} in config section {section!r}; "
                              f"known: {sorted(cfg[section])}")
         cfg[section].update(values)
+    t_max, num_steps = cfg["coordinator"]["t_max"], int(cfg["diffusion"]["num_steps"])
+    if t_max is not None and not (isinstance(t_max, int) and 0 <= t_max < num_steps):
+        raise ValueError(f"coordinator.t_max must be null (every step) or an integer in [0, {num_steps - 1}], "
+                         f"got {t_max!r}")
+    if cfg["train"]["only"] not in TRAIN_ONLY:
+        raise ValueError(f"train.only must be one of {TRAIN_ONLY}, got {cfg['train']['only']!r}")
+    if cfg["train"]["only"] == "coordinator" and not cfg["coordinator"]["enabled"]:
+        raise ValueError("train.only='coordinator' needs coordinator.enabled=true")
     if cfg["diffusion"]["prediction"] not in PREDICTIONS:
         raise ValueError(f"diffusion.prediction must be one of {PREDICTIONS}, got {cfg['diffusion']['prediction']!r}")
     return cfg
@@ -112,7 +137,23 @@ def denoiser_config(cfg: dict) -> DenoiserConfig:
 
 
 def coordinator_config(cfg: dict) -> CoordinatorConfig:
-    return CoordinatorConfig.from_dict({k: v for k, v in cfg["coordinator"].items() if k != "enabled"})
+    return CoordinatorConfig.from_dict({k: v for k, v in cfg["coordinator"].items()
+                                        if k not in COORDINATOR_TRAINING_KEYS})
+
+
+def architecture(cfg: dict) -> dict:
+    """The sections a checkpoint's weights depend on (model, coordinator network, diffusion, data),
+    without the coordinator's training settings (``enabled``, ``t_max``), which may change on resume
+    or when fine-tuning from a checkpoint."""
+    cfg = merge_config(cfg)
+    return {"model": cfg["model"], "coordinator": coordinator_config(cfg).to_dict(),
+            "diffusion": cfg["diffusion"], "data": cfg["data"]}
+
+
+def coordinator_t_limit(cfg: dict) -> int:
+    """Largest diffusion step the coordinator trains at (``coordinator.t_max``, or ``T - 1`` when null)."""
+    t_max = cfg["coordinator"]["t_max"]
+    return int(cfg["diffusion"]["num_steps"]) - 1 if t_max is None else int(t_max)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -181,13 +222,18 @@ class Trainer:
         torch.manual_seed(tc["seed"])                      # identical initial weights on every rank
         self.denoiser = Denoiser(denoiser_config(cfg)).to(device)
         self.coordinator_enabled = bool(cfg["coordinator"]["enabled"])
+        self.train_denoiser = tc["only"] == "all"
+        self.init_from: dict | None = None     # {"path", "step"} of the --init-from checkpoint
         self.coordinator = Coordinator(coordinator_config(cfg)).to(device)
         self.ema = copy.deepcopy(self.denoiser).eval() if tc["ema_decay"] > 0 else None
         self.den_train, self.coord_train = self.denoiser, self.coordinator
+        if not self.train_denoiser:
+            self.denoiser.requires_grad_(False)
         if world_size > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
             ids = [device.index] if device.type == "cuda" else None
-            self.den_train = DDP(self.denoiser, device_ids=ids)
+            if self.train_denoiser:
+                self.den_train = DDP(self.denoiser, device_ids=ids)
             if self.coordinator_enabled:
                 self.coord_train = DDP(self.coordinator, device_ids=ids)
         self.opt = torch.optim.AdamW(self.denoiser.parameters(), lr=tc["lr"], weight_decay=tc["weight_decay"])
@@ -237,7 +283,7 @@ class Trainer:
     def coordinator_batch(self, rng: np.random.Generator, gen: torch.Generator, n: int, sampler=None) -> dict:
         b = (sampler or self.data.coordinator).sample(n, rng)
         x0 = _features(self.data.normalizer, b["window"])
-        t = torch.randint(0, self.schedule.num_steps, (n,), generator=gen)
+        t = torch.randint(0, coordinator_t_limit(self.cfg) + 1, (n,), generator=gen)
         clean = torch.rand(n, generator=gen) < self.cfg["train"]["coordinator_clean_fraction"]
         t = torch.where(clean, torch.zeros_like(t), t)
         noise = torch.randn(x0.shape, generator=gen)
@@ -282,21 +328,23 @@ class Trainer:
         torch.manual_seed(_step_seed(tc["seed"], self.rank, s, 2))      # dropout inside the networks
         n = max(tc["batch_size"] // self.world_size, 1)
         factor = self.lr_factor(s)
-        for g in self.opt.param_groups:
-            g["lr"] = tc["lr"] * factor
-        self.den_train.train()
-        loss = self.denoiser_loss(self.den_train, self.denoiser_batch(rng, gen, n, tc["cfg_dropout"]))
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if tc["grad_clip"] > 0:
-            torch.nn.utils.clip_grad_norm_(self.denoiser.parameters(), tc["grad_clip"])
-        self.opt.step()
-        if self.ema is not None:
-            with torch.no_grad():
-                d = min(tc["ema_decay"], (1 + s) / (10 + s))
-                for pe, p in zip(self.ema.parameters(), self.denoiser.parameters()):
-                    pe.lerp_(p, 1 - d)
-        out = {"step": s + 1, "loss": float(loss.detach()), "lr": tc["lr"] * factor}
+        out = {"step": s + 1}
+        if self.train_denoiser:
+            for g in self.opt.param_groups:
+                g["lr"] = tc["lr"] * factor
+            self.den_train.train()
+            loss = self.denoiser_loss(self.den_train, self.denoiser_batch(rng, gen, n, tc["cfg_dropout"]))
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if tc["grad_clip"] > 0:
+                torch.nn.utils.clip_grad_norm_(self.denoiser.parameters(), tc["grad_clip"])
+            self.opt.step()
+            if self.ema is not None:
+                with torch.no_grad():
+                    d = min(tc["ema_decay"], (1 + s) / (10 + s))
+                    for pe, p in zip(self.ema.parameters(), self.denoiser.parameters()):
+                        pe.lerp_(p, 1 - d)
+            out.update(loss=float(loss.detach()), lr=tc["lr"] * factor)
         if self.coordinator_enabled:
             for g in self.coord_opt.param_groups:
                 g["lr"] = tc["coordinator_lr"] * factor
@@ -308,7 +356,7 @@ class Trainer:
             if tc["grad_clip"] > 0:
                 torch.nn.utils.clip_grad_norm_(self.coordinator.parameters(), tc["grad_clip"])
             self.coord_opt.step()
-            out.update(coord_loss=float(closs.detach()), coord_acc=float(acc))
+            out.update(coord_loss=float(closs.detach()), coord_acc=float(acc), coord_lr=tc["coordinator_lr"] * factor)
         self.step_count += 1
         return out
 
@@ -319,8 +367,10 @@ class Trainer:
             n = tc["val_size"]
             rng = np.random.default_rng([tc["seed"], 7919])
             gen = torch.Generator().manual_seed(tc["seed"] + 7919)
-            den = self.denoiser_batch(rng, gen, n, dropout=0.0, sampler=self.data.triplets_val)
-            den["t"] = torch.linspace(0, self.schedule.num_steps - 1, n).round().long()   # every noise level
+            den = None
+            if self.train_denoiser:            # a frozen denoiser's validation loss cannot change
+                den = self.denoiser_batch(rng, gen, n, dropout=0.0, sampler=self.data.triplets_val)
+                den["t"] = torch.linspace(0, self.schedule.num_steps - 1, n).round().long()   # every noise level
             coord = self.coordinator_batch(rng, gen, n, sampler=self.data.coordinator_val)
             coord["t"] = torch.zeros_like(coord["t"])                       # clean windows, as the sampler asks
             self._val_cache = {"denoiser": den, "coordinator": coord}
@@ -329,11 +379,12 @@ class Trainer:
     @torch.no_grad()
     def validate(self) -> dict:
         """Validation: x0-space MSE (clamped x0 estimate, frames 2-15) of the raw and EMA denoisers over
-        all noise levels, and the coordinator's loss and accuracy on clean held-out windows."""
+        all noise levels (skipped with ``train.only = "coordinator"``), and the coordinator's loss and
+        accuracy on clean held-out windows (``t = 0``, as the sampler queries it)."""
         batches = self._validation_batches()
         out = {}
         for name, net in [("val_x0_mse", self.denoiser), ("val_x0_mse_ema", self.ema)]:
-            if net is None:
+            if net is None or batches["denoiser"] is None:
                 continue
             net.eval()
             _, _, x0_hat, x0 = self.denoiser_outputs(net, batches["denoiser"])
@@ -358,6 +409,7 @@ class Trainer:
             "coordinator_optimizer": self.coord_opt.state_dict(),
             "rng": {"scheme": "per-step generators seeded by (seed, rank, step)", "seed": self.cfg["train"]["seed"]},
             "history": self.history,
+            "init_from": self.init_from,
         }
 
     def load_state(self, ck: dict) -> None:
@@ -371,6 +423,20 @@ class Trainer:
         self.minutes_before = float(ck.get("elapsed_minutes", 0.0))
         self.run_start = time.monotonic()
         self.history = list(ck.get("history", []))
+        self.init_from = ck.get("init_from")
+
+    def load_init(self, ck: dict, path: Path | str, coordinator: bool = True) -> None:
+        """Start from another run's weights (``--init-from``): denoiser (optimised + EMA), its optimiser
+        state and (``coordinator=True``) the coordinator; the coordinator's optimiser, the step count and
+        the history start afresh. The caller checks that the architectures match (:func:`architecture`)."""
+        self.denoiser.load_state_dict(ck["denoiser_train"])
+        if self.ema is not None:
+            self.ema.load_state_dict(ck["denoiser"])
+        self.opt.load_state_dict(ck["optimizer"])
+        if coordinator:
+            self.coordinator.load_state_dict(ck["coordinator"])
+        self.init_from = {"path": str(path), "step": int(ck["step"]),
+                          "elapsed_minutes": float(ck.get("elapsed_minutes", 0.0))}
 
 
 def save_checkpoint(state: dict, out_dir: Path) -> Path:
@@ -468,12 +534,28 @@ def _distributed() -> tuple[int, int]:
 
 def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool = False,
           data: TrainingData | None = None, embed: Callable[[list[str]], np.ndarray] | None = None,
-          stop_after_steps: int | None = None, log: Callable[[str], None] = print) -> dict:
+          stop_after_steps: int | None = None, init_from: Path | str | None = None,
+          log: Callable[[str], None] = print) -> dict:
     """Train per ``cfg`` (a merged config) into ``out_dir``; returns the final state dict.
 
     ``data`` / ``embed`` default to the real samplers and the shipped text encoder.
-    ``stop_after_steps`` ends this run early (checkpoint saved), like an interruption."""
+    ``stop_after_steps`` ends this run early (checkpoint saved), like an interruption.
+    ``init_from``: a checkpoint (same architecture) whose denoiser, coordinator and normaliser the run
+    starts from (see :meth:`Trainer.load_init`); with ``train.only = "coordinator"`` this fine-tunes the
+    coordinator and writes the denoiser unchanged. ``resume`` from ``out_dir/last.pt`` takes precedence."""
     out_dir = Path(out_dir)
+    init_ck = None
+    if init_from is not None and not (resume and (out_dir / "last.pt").is_file()):
+        init_ck = load_checkpoint(init_from)
+        theirs, ours = architecture(init_ck["config"]), architecture(cfg)
+        fresh_coordinator = theirs["coordinator"] != ours["coordinator"]
+        theirs.pop("coordinator"), ours.pop("coordinator")
+        if theirs != ours or (fresh_coordinator and cfg["train"]["only"] != "coordinator"):
+            raise SystemExit(f"--init-from {init_from} has a different model/coordinator/diffusion/data config "
+                             "than this run (a different coordinator network is allowed only with "
+                             "--set train.only=coordinator); leave out --config to use the checkpoint's own config")
+        if data is not None:
+            data = dataclasses.replace(data, normalizer=Normalizer.from_dict(init_ck["normalizer"]))
     rank, world_size = _distributed()
     tc = cfg["train"]
     if world_size > 1:
@@ -488,7 +570,13 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
         torch.cuda.set_device(dev)
     if tc["threads"]:
         torch.set_num_threads(int(tc["threads"]))
-    data = data or real_training_data(cfg)
+    if data is None:
+        data = real_training_data(cfg)
+        if init_ck is not None:
+            data.normalizer = Normalizer.from_dict(init_ck["normalizer"])
+    if embed is None and tc["only"] == "coordinator":
+        def embed(texts):
+            raise RuntimeError("train.only='coordinator' does not embed instructions")
     if embed is None:
         from .text_cache import InstructionEmbeddings
         embed = InstructionEmbeddings.shipped(threads=max(int(tc["threads"] or 1), 1))
@@ -497,14 +585,18 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
     if resume and ck_path.is_file():
         ck = load_checkpoint(ck_path)
         # the train section (time limits, logging) and the sampler defaults may change on resume
-        frozen = ("model", "coordinator", "diffusion", "data")
-        if any(ck["config"].get(k) != cfg[k] for k in frozen):
+        if architecture(ck["config"]) != architecture(cfg):
             raise SystemExit(f"{ck_path} was trained with a different model/data config; use another --out "
                              "or the checkpoint's own config")
         trainer.load_state(ck)
         log(f"resumed from {ck_path} at step {trainer.step_count}")
-    elif resume:
+    elif resume and init_ck is None:
         log(f"--resume: no {ck_path} yet, starting from scratch")
+    if trainer.step_count == 0 and init_ck is not None:
+        trainer.load_init(init_ck, init_from, coordinator=not fresh_coordinator)
+        log(f"initialised from {init_from} (step {init_ck['step']}); training "
+            f"{'only the coordinator' if tc['only'] == 'coordinator' else 'both networks'}"
+            f"{' (a new coordinator network, from scratch)' if fresh_coordinator else ''}")
     if rank == 0:
         log(f"denoiser {count_parameters(trainer.denoiser) / 1e6:.2f} M params, coordinator "
             f"{count_parameters(trainer.coordinator) / 1e6:.2f} M ({'on' if trainer.coordinator_enabled else 'off'}), "
@@ -554,8 +646,8 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
                     log_file.flush()
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{metrics['loss']:.4f}", **({"c_acc": f"{metrics['coord_acc']:.2f}"}
-                                                                  if "coord_acc" in metrics else {}))
+                bar.set_postfix(**({"loss": f"{metrics['loss']:.4f}"} if "loss" in metrics else {}),
+                                **({"c_acc": f"{metrics['coord_acc']:.2f}"} if "coord_acc" in metrics else {}))
             want_stop = 0
             if tc["max_minutes"] and trainer.minutes() >= tc["max_minutes"]:
                 want_stop, reason = 1, f"wall-clock limit {tc['max_minutes']} min"
@@ -603,7 +695,12 @@ def main(argv: list[str] | None = None, *, data: TrainingData | None = None,
          embed: Callable[[list[str]], np.ndarray] | None = None) -> dict:
     """The command line; returns the final training state (see :func:`save_checkpoint`)."""
     ap = argparse.ArgumentParser(prog="python -m models.train", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--config", required=True, help="JSON config (sections model, coordinator, diffusion, data, train, sampler)")
+    ap.add_argument("--config", default=None,
+                    help="JSON config (sections model, coordinator, diffusion, data, train, sampler); "
+                         "optional with --init-from (default: that checkpoint's config)")
+    ap.add_argument("--init-from", default=None, metavar="CHECKPOINT",
+                    help="start from this last.pt (denoiser, coordinator, normaliser); with "
+                         "--set train.only=coordinator only the coordinator trains (fine-tuning)")
     ap.add_argument("--out", default=None, help="output folder (default checkpoints/<config name>)")
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--resume", action="store_true", help="continue from OUT/last.pt if it exists")
@@ -613,8 +710,13 @@ def main(argv: list[str] | None = None, *, data: TrainingData | None = None,
                     help="override one config value, e.g. --set diffusion.prediction='\"eps\"' "
                          "--set coordinator.enabled=false (repeatable)")
     args = ap.parse_args(argv)
-    with open(args.config) as f:
-        raw = json.load(f)
+    if args.config is None and args.init_from is None:
+        ap.error("give --config (or --init-from CHECKPOINT to reuse that checkpoint's config)")
+    if args.config is not None:
+        with open(args.config) as f:
+            raw = json.load(f)
+    else:
+        raw = copy.deepcopy(load_checkpoint(args.init_from)["config"])
     for item in args.set:
         key, sep, value = item.partition("=")
         section, dot, name = key.partition(".")
@@ -630,8 +732,16 @@ def main(argv: list[str] | None = None, *, data: TrainingData | None = None,
         cfg["train"]["threads"] = args.threads
     if args.max_minutes is not None:
         cfg["train"]["max_minutes"] = args.max_minutes
-    out = Path(args.out) if args.out else REPO / "checkpoints" / Path(args.config).stem
-    state = train(cfg, out, device=args.device, resume=args.resume, data=data, embed=embed)
+    if args.out:
+        out = Path(args.out)
+    elif args.config:
+        out = REPO / "checkpoints" / Path(args.config).stem
+    else:
+        ap.error("--init-from needs --out (a new folder: the source checkpoint is never overwritten)")
+    if args.init_from and Path(args.init_from).resolve() == (out / "last.pt").resolve():
+        ap.error("--out must differ from the --init-from checkpoint's folder")
+    state = train(cfg, out, device=args.device, resume=args.resume, data=data, embed=embed,
+                  init_from=args.init_from)
     if int(os.environ.get("WORLD_SIZE", 1)) > 1:
         import torch.distributed as dist
         dist.destroy_process_group()

@@ -134,6 +134,7 @@ def generate(nets: Networks, test: TestSet, *, run: int, coordinator_strength: f
                                  seed=1000 * run + i, steps=steps, guidance=guidance,
                                  coordinator_strength=coordinator_strength if cfn else 0.0,
                                  coordinator_steps=coordinator_steps, prediction=nets.prediction,
+                                 coordinator_t_max=nets.sampler_defaults.get("coordinator_t_max"),
                                  schedule=nets.schedule)
             return canonicalize(out)[0]
         return go

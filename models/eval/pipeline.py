@@ -89,6 +89,7 @@ def load_networks(checkpoint: Path, label: str, threads: int = 2) -> Networks:
                     normalizer=m.normalizer, schedule=m.schedule, prediction=m.prediction,
                     sampler_defaults=dict(m.config.get("sampler", {})) | {
                         "step": m.step, "checkpoint": str(checkpoint),
+                        "coordinator_t_max": m.config["coordinator"].get("t_max"),
                         "fixed_pairs_only": bool(m.config["data"].get("fixed_pairs_only", False))})
 
 

@@ -333,7 +333,8 @@ class Editor:
         diffusion = dict(const["diffusion"])
         self.prediction = str(diffusion.pop("prediction", "x0"))
         self.schedule = NoiseSchedule.from_dict(diffusion)
-        self.defaults = {"steps": 25, "guidance": 2.0, "coordinator_strength": 0.0, "coordinator_steps": 5}
+        self.defaults = {"steps": 25, "guidance": 2.0, "coordinator_strength": 0.0, "coordinator_steps": 5,
+                         "coordinator_t_max": None}   # None: the coordinator's training noise levels are unknown
         self.defaults.update({k: v for k, v in manifest.sampler_defaults.items() if v is not None})
         self._denoiser_inputs = [i.name for i in self.denoiser.get_inputs()]
         self._coord_batch = None
@@ -433,7 +434,8 @@ class Editor:
                 model_kp, embedding, self.denoise_fn,
                 self.coordinator_grad_fn if (self.coordinator is not None and strength != 0.0) else None,
                 self.normalizer, edit_frames=mask, seed=int(seed), steps=steps, guidance=guidance,
-                coordinator_strength=strength, coordinator_steps=coord_steps, progress=on_step,
+                coordinator_strength=strength, coordinator_steps=coord_steps,
+                coordinator_t_max=self.defaults["coordinator_t_max"], progress=on_step,
                 cancel=is_cancelled, prediction=self.prediction, schedule=self.schedule)
             stats.stages["sampler_s"] = time.perf_counter() - t2
             stats.windows_sampled = stats.denoiser_calls // max(steps, 1)

@@ -21,7 +21,9 @@ Per window (16 frames at :data:`~.axes.MODEL_FPS`, 2 clean context frames, see :
    call (cond + uncond), classifier-free guidance ``pred = cond + guidance * (cond - uncond)`` (so guidance 0
    is the plain conditional model; the reference's ``eps_u + 3 (eps_c - eps_u)`` is guidance 2), x0 estimate
    clamped to ``[-1, 1]``; in the final ``coordinator_steps`` steps ``x0 += coordinator_strength * grad`` of the
-   natural probability (clamped again); context written back; DDIM update;
+   natural probability (clamped again), but only at steps ``t <= coordinator_t_max`` (the noise levels the
+   coordinator was trained at, ``coordinator.t_max`` of the training config; ``None``: every step);
+   context written back; DDIM update;
 3. decode, map back to world with the context's frame, keep the 14 new frames.
 
 Temporal edits: with ``edit_frames`` only the windows whose new frames touch the mask are sampled
@@ -139,7 +141,7 @@ def sample_window(original_window: np.ndarray, context: np.ndarray, text_embeddi
                   progress_value: float, denoise_fn: DenoiseFn, coordinator_grad_fn: CoordinatorGradFn | None,
                   normalizer: Normalizer, schedule: NoiseSchedule, rng: np.random.Generator, *,
                   steps: int, guidance: float, coordinator_strength: float, coordinator_steps: int,
-                  prediction: str, before_step: Callable[[], None] | None = None,
+                  prediction: str, coordinator_t_max: int | None = None, before_step: Callable[[], None] | None = None,
                   after_step: Callable[[], None] | None = None) -> np.ndarray:
     """Generate one window. ``original_window (16,28,3)`` and ``context (2,28,3)`` are world keypoints
     (metres, Y-up); returns the generated window ``(16,28,3)`` in world space (frames 0-1 = context)."""
@@ -165,7 +167,8 @@ def sample_window(original_window: np.ndarray, context: np.ndarray, text_embeddi
                          dtype=np.float64)
         pred = out[0] + guidance * (out[0] - out[1])
         x0 = np.clip(schedule.x0_from_prediction(x, t, pred, prediction), -1.0, 1.0)
-        if coordinator_grad_fn is not None and coordinator_strength != 0.0 and i >= len(timesteps) - coordinator_steps:
+        if (coordinator_grad_fn is not None and coordinator_strength != 0.0 and i >= len(timesteps) - coordinator_steps
+                and (coordinator_t_max is None or t <= coordinator_t_max)):
             x0[:CONTEXT] = ctx_feat
             _, grad = coordinator_grad_fn(x0[None].astype(np.float32), np.zeros(1, np.float32))
             grad = np.asarray(grad, dtype=np.float64).reshape(WINDOW, FEATURES)
@@ -187,12 +190,15 @@ def edit_keypoints(original: np.ndarray, text_embedding: np.ndarray, denoise_fn:
                    steps: int = DEFAULT_SAMPLING_STEPS, guidance: float = DEFAULT_GUIDANCE,
                    coordinator_strength: float = DEFAULT_COORDINATOR_STRENGTH,
                    coordinator_steps: int = DEFAULT_COORDINATOR_STEPS,
+                   coordinator_t_max: int | None = None,
                    progress: Callable[[int, int], None] | None = None, cancel=None,
                    prediction: str = DEFAULT_PREDICTION, schedule: NoiseSchedule | None = None) -> np.ndarray:
     """Edit a keypoint sequence with the text instruction embedded as ``text_embedding (384,)``.
 
     ``original``: ``(F, 28, 3)`` world keypoints (metres, Y-up) at the model rate, ``F >= 16``.
     ``edit_frames``: optional bool mask ``(F,)`` of the frames to edit (``None``: all).
+    ``coordinator_t_max``: coordinator guidance only at diffusion steps ``t <= coordinator_t_max`` (the
+    steps it was trained at; the weights manifest's ``sampler_defaults``); ``None``: no limit.
     ``progress(done_steps, total_steps)`` is called after every denoising step; ``cancel`` (a callable
     returning bool, or an object with ``is_set()``) is checked before every step and raises
     :class:`Cancelled`. Deterministic for ``seed``. Returns the edited ``(F, 28, 3)`` world keypoints.
@@ -228,7 +234,7 @@ def edit_keypoints(original: np.ndarray, text_embedding: np.ndarray, denoise_fn:
                                denoise_fn, coordinator_grad_fn, normalizer, schedule, rng, steps=steps,
                                guidance=guidance, coordinator_strength=coordinator_strength,
                                coordinator_steps=coordinator_steps, prediction=prediction,
-                               before_step=before_step, after_step=after_step)
+                               coordinator_t_max=coordinator_t_max, before_step=before_step, after_step=after_step)
         generated[s + CONTEXT:s + WINDOW] = window[CONTEXT:]
 
     generated = generated[:num_frames]
