@@ -20,7 +20,12 @@ BCE loss. ``train.only = "coordinator"`` skips the denoiser update (its weights 
 Coordinator fine-tuning from an existing run (its config, denoiser, coordinator and normaliser)::
 
     python -m models.train --init-from checkpoints/shipped/last.pt --out checkpoints/shipped_coord \
-        --set train.only=coordinator --set coordinator.t_max=20 --max-minutes 12 --threads 2
+        --set train.only=coordinator --set coordinator.t_max=20 --set coordinator.velocity_features=true \
+        --set train.coordinator_lr=1e-4 --set train.max_steps=100000 --max-minutes 12 --threads 2
+
+(a different coordinator network, here one with velocity inputs, starts from scratch; the same one
+continues from the checkpoint's coordinator). On real windows (8 min, 1 thread, 512 held-out clean
+windows): positions only 63 % accuracy, with velocity features 75 % (chance 50 %).
 
 Determinism and resume: the data and noise of step ``s`` on rank ``r`` are drawn from generators seeded
 by ``(seed, r, s)``, so a run resumed from ``OUT/last.pt`` (weights, optimiser and EMA states, step,
