@@ -13,7 +13,8 @@ Subcommands (``--help`` on each)::
     export-usd INPUT.blend -o OUT.usda [--object NAME] [--action NAME]
     import-bvh IN.bvh -o OUT.blend
     demo --out DIR [--seconds S] [--instruction TEXT] [--steps N] [--weights DIR]
-    bench [--seconds 10] [--fps 30] [--steps N] [--weights DIR]
+    bench [--seconds 10] [--fps 30] [--steps N] [--weights DIR] [--reference-checkpoint PATH]
+          [--reference-windows N] [--no-reference]
 
 Inputs: ``.blend`` (the named or only SMPL-X armature and its assigned or named action), ``.bvh``
 (a BVH on the SMPL-X tree, e.g. written by this tool, reads back directly; a Bandai-Namco-style
@@ -158,6 +159,13 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--instruction", default="raise the left arm higher")
     p.add_argument("--repeats", type=int, default=1, help="timed edits (the fastest is reported)")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default 2)")
+    p.add_argument("--reference-checkpoint", default="auto", metavar="PATH",
+                   help="torch last.pt for the reference-loop row (torch eager, 100 DDPM steps, unbatched CFG); "
+                        "default: checkpoints/shipped_coord/last.pt if it and torch exist, else the row is skipped")
+    p.add_argument("--no-reference", action="store_true", help="skip the reference-loop row")
+    p.add_argument("--reference-windows", type=int, default=2, metavar="N",
+                   help="time only the first N windows of the reference loop and extrapolate per window "
+                        "(default 2: the full 10 s clip takes minutes in torch eager; 0 = all windows)")
     _add_sampler_options(p)
     return parser
 
@@ -553,7 +561,9 @@ def cmd_bench(args) -> int:
     from .bench import format_report, run_bench
     report = run_bench(seconds=args.seconds, fps=args.fps, instruction=args.instruction, seed=args.seed,
                        steps=args.steps, guidance=args.guidance, coordinator_strength=args.coordinator,
-                       weights=args.weights, repeats=args.repeats, threads=args.threads)
+                       weights=args.weights, repeats=args.repeats, threads=args.threads,
+                       reference_checkpoint=None if args.no_reference else args.reference_checkpoint,
+                       reference_windows=args.reference_windows)
     print(format_report(report))
     print(json.dumps(report["summary"], sort_keys=True))
     return 0

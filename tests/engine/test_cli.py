@@ -185,10 +185,24 @@ def test_batch_all_ok_and_bad_json(inputs, tmp_path, tiny_weights, capsys):
 
 # ---------------------------------------------------------------------------------- bench
 def test_bench_last_line_is_json(tiny_weights, capsys):
-    assert run(["bench", "--seconds", "3", "--weights", tiny_weights, "--steps", "2"]) == 0
-    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert run(["bench", "--seconds", "3", "--weights", tiny_weights, "--steps", "2", "--no-reference"]) == 0
+    out = capsys.readouterr().out
+    last = out.strip().splitlines()[-1]
     summary = json.loads(last)
-    for key in ("e2e_s", "fit_s", "peak_mb", "sampler_s", "denoiser_calls"):
+    for key in ("e2e_s", "fit_s", "peak_mb", "sampler_s", "denoiser_calls", "reference_s", "speedup",
+                "reference_skipped", "reference_extrapolated"):
         assert key in summary
+    assert summary["reference_s"] is None and summary["speedup"] is None
+    assert "reference loop: skipped" in out and summary["reference_skipped"]
     assert summary["clip_frames"] == 91 and summary["denoiser_calls"] == summary["windows"] * 2 > 0
     assert 0 < summary["fit_s"] < summary["e2e_s"]
+
+
+def test_bench_reference_row_skipped_without_checkpoint(tiny_weights, tmp_path, capsys):
+    missing = tmp_path / "nope.pt"
+    assert run(["bench", "--seconds", "3", "--weights", tiny_weights, "--steps", "2",
+                "--reference-checkpoint", str(missing)]) == 0
+    out = capsys.readouterr().out
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["reference_s"] is None and summary["speedup"] is None
+    assert str(missing) in summary["reference_skipped"] and "reference loop: skipped" in out
