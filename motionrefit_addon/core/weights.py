@@ -198,6 +198,9 @@ def open_session(path: Path | str, *, threads: int = 1):
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.log_severity_level = 3
+    # Worker threads that spin while idle steal the cores Blender (and the other thread) need;
+    # measured here: 19 ms -> 7.4 ms per denoiser call with 2 threads on a busy machine.
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises several private exception types
