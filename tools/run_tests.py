@@ -8,9 +8,10 @@ Usage: python tools/run_tests.py [pytest args...]
 import os
 import sys
 
-import pytest
+if __name__ == "__main__":  # spawned multiprocessing workers re-import this file: never rerun pytest there
+    import pytest
 
-rc = int(pytest.main(sys.argv[1:]))
-sys.stdout.flush()
-sys.stderr.flush()
-os._exit(rc)
+    rc = int(pytest.main(sys.argv[1:]))
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
