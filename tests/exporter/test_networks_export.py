@@ -38,7 +38,11 @@ def test_manifest_after_network_export(exported):
     assert m.model_version == "step-7"
     assert m.constants["normalizer"] == {"lo": [-1.0, -0.1, -1.0], "hi": [1.0, 1.9, 1.0]}
     assert m.constants["diffusion"] == ck["config"]["diffusion"]
-    assert m.sampler_defaults == ck["config"]["sampler"]
+    # the sampler section, plus the noise limit the coordinator was trained at (coordinator.t_max)
+    defaults = dict(m.sampler_defaults)
+    t_max = defaults.pop("coordinator_t_max", None)
+    assert defaults == ck["config"]["sampler"]
+    assert t_max is None or 0 <= t_max < ck["config"]["diffusion"]["num_steps"]
     assert m.export["text_encoder"]["variant"]          # the text export info survived the merge
     assert not list(folder.glob("*.new"))
 
