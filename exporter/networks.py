@@ -23,7 +23,6 @@ gradient's largest magnitude.
 from __future__ import annotations
 
 import os
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -33,7 +32,7 @@ import numpy as np
 from motionrefit_addon.core.diffusion import NoiseSchedule
 from motionrefit_addon.core.weights import open_session
 
-from .text_encoder import strip_metadata
+from .text_encoder import median_ms, strip_metadata
 
 DENOISER_FILE = "denoiser.onnx"
 COORDINATOR_FILE = "coordinator.onnx"
@@ -181,16 +180,6 @@ class NetworkParity:
                 f"  {self.latency_ms:7.2f} ms  {'PASS' if self.ok else 'FAIL'}  {self.note}")
 
 
-def _latency_ms(fn, repeats: int = 20) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1000.0 * float(np.median(times))
-
-
 def denoiser_parity(denoiser, onnx_path: Path, schedule: NoiseSchedule, *, name: str = "denoiser",
                     atol: float = DENOISER_ATOL, text: np.ndarray | None = None) -> NetworkParity:
     """Max abs difference ONNX vs torch over random (batch 1, 2, 5) and real-like (batch 2, 8) inputs;
@@ -208,7 +197,7 @@ def denoiser_parity(denoiser, onnx_path: Path, schedule: NoiseSchedule, *, name:
             worst = max(worst, float(np.abs(got - ref).max()))
             scale = max(scale, float(np.abs(ref).max()))
     feeds = dict(zip(DENOISER_INPUTS, cases[-2]))
-    latency = _latency_ms(lambda: sess.run(["prediction"], feeds))
+    latency = median_ms(lambda: sess.run(["prediction"], feeds))
     return NetworkParity(name, Path(onnx_path).stat().st_size, worst, worst / max(scale, 1e-12), latency, worst <= atol)
 
 
@@ -231,7 +220,7 @@ def coordinator_parity(coordinator, onnx_path: Path, schedule: NoiseSchedule, *,
         s, g = sess.run(["score", "grad"], {"x": x, "t": t})
         score_err = max(score_err, float(np.abs(s - s_ref).max()))
         grad_rel = max(grad_rel, float(np.abs(g - g_ref).max() / max(np.abs(g_ref).max(), 1e-30)))
-    latency = _latency_ms(lambda: sess.run(["score", "grad"], {"x": xs[0], "t": ts[0]}))
+    latency = median_ms(lambda: sess.run(["score", "grad"], {"x": xs[0], "t": ts[0]}))
     ok = score_err <= SCORE_ATOL and grad_rel <= GRAD_RTOL
     return NetworkParity(name, Path(onnx_path).stat().st_size, score_err, grad_rel, latency, ok,
                          "max abs = score, rel = grad")

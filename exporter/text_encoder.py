@@ -299,7 +299,8 @@ class TextParity:
                 f"  tokens {'=' if self.tokens_match else 'DIFFER'}  {'PASS' if self.ok else 'FAIL'}")
 
 
-def _median_ms(fn, repeats: int) -> float:
+def median_ms(fn, repeats: int = 20) -> float:
+    """Median wall time of ``fn()`` in milliseconds over ``repeats`` calls, after one warm-up call."""
     fn()
     times = []
     for _ in range(repeats):
@@ -329,8 +330,8 @@ def text_parity(onnx_path: Path, tokenizer_path: Path, variant: str = "", *, ref
         min_cosine=float(cos[:n].min()),
         mean_cosine=float(cos[:n].mean()),
         blank_min_cosine=float(cos[n:].min()),
-        latency_ms_1=_median_ms(lambda: enc.embed(short), repeats) if repeats > 0 else float("nan"),
-        latency_ms_50=(_median_ms(lambda: enc.embed(list(PARITY_INSTRUCTIONS)), max(3, repeats // 4))
+        latency_ms_1=median_ms(lambda: enc.embed(short), repeats) if repeats > 0 else float("nan"),
+        latency_ms_50=(median_ms(lambda: enc.embed(list(PARITY_INSTRUCTIONS)), max(3, repeats // 4))
                        if repeats > 0 else float("nan")),
         tokens_match=ours_ids == ref_ids,
     )
