@@ -384,7 +384,7 @@ class Trainer:
     @torch.no_grad()
     def validate(self) -> dict:
         """Validation: x0-space MSE (clamped x0 estimate, frames 2-15) of the raw and EMA denoisers over
-        all noise levels (skipped with ``train.only = "coordinator"``), and the coordinator's loss and
+        all noise levels, and the same estimates' mean keypoint error in centimetres (``val_x0_cm*``) (skipped with ``train.only = "coordinator"``), and the coordinator's loss and
         accuracy on clean held-out windows (``t = 0``, as the sampler queries it)."""
         batches = self._validation_batches()
         out = {}
@@ -393,7 +393,12 @@ class Trainer:
                 continue
             net.eval()
             _, _, x0_hat, x0 = self.denoiser_outputs(net, batches["denoiser"])
-            out[name] = float(F.mse_loss(x0_hat.clamp(-1, 1)[:, CONTEXT:], x0[:, CONTEXT:]))
+            x0_hat = x0_hat.clamp(-1, 1)[:, CONTEXT:]
+            out[name] = float(F.mse_loss(x0_hat, x0[:, CONTEXT:]))
+            # the same estimate in metres (mean keypoint distance, cm): comparable across normalisers
+            dec = self.data.normalizer.decode
+            err = np.linalg.norm(dec(x0_hat.cpu().numpy()) - dec(x0[:, CONTEXT:].cpu().numpy()), axis=-1)
+            out[name.replace("x0_mse", "x0_cm")] = float(100.0 * err.mean())
         if self.coordinator_enabled:
             self.coordinator.eval()
             loss, acc = self.coordinator_loss(self.coordinator, batches["coordinator"])

@@ -62,7 +62,9 @@ def cmd_check_masks(args) -> int:
 def cmd_normalizer(args) -> int:
     from .normalizer import NORMALIZER_PATH, fit_normalizer
     norm = fit_normalizer()
-    print(f"wrote {NORMALIZER_PATH}: lo {norm.lo} hi {norm.hi}")
+    mpu = norm.metres_per_unit()
+    print(f"wrote {NORMALIZER_PATH}: {norm.kind}, {len(norm.lo)} ranges; 1 feature unit = "
+          f"{100 * mpu.min():.1f}-{100 * mpu.max():.1f} cm (pelvis {100 * mpu[:3].max():.0f} cm)")
     return 0
 
 

@@ -3,7 +3,8 @@ windows and store it as ``models/data/normalizer.json``.
 
 The statistics cover every natural training window (stride 2 at the model rate, canonical) plus a
 fixed-seed draw of training triplets (edited and original windows), so edits that leave the
-natural range (arms raised higher, deeper crouches) still map inside [-1, 1].
+natural range (arms raised higher, deeper crouches) still map inside [-1, 1]. The layout is the
+pelvis-relative one (``root_relative=True``) with one range per channel.
 """
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from motionrefit_addon.core.normalize import Normalizer
+from motionrefit_addon.core.normalize import FEATURES, MARGIN, Normalizer
+from motionrefit_addon.core.skeleton import NUM_KEYPOINTS
 from motionrefit_addon.core.windows import WINDOW
 
 from .corpus import Corpus
@@ -33,21 +35,29 @@ def natural_windows(corpus: Corpus, stride: int = 2) -> np.ndarray:
 
 
 def fit_normalizer(corpus: Corpus | None = None, triplets: int = 20000, seed: int = 0,
-                   path: Path | None = NORMALIZER_PATH, margin: float = 0.05) -> Normalizer:
+                   path: Path | None = NORMALIZER_PATH, margin: float = MARGIN,
+                   root_relative: bool = True) -> Normalizer:
     """Fit on the training split (or ``corpus``) and write ``path`` (unless ``None``)."""
     corpus = corpus if corpus is not None else Corpus.load(split_ids("train"))
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
-    nat = natural_windows(corpus).reshape(-1, 3)
-    lo, hi = np.minimum(lo, nat.min(0)), np.maximum(hi, nat.max(0))
+    shape = (FEATURES,) if root_relative else (3,)
+    lo, hi = np.full(shape, np.inf), np.full(shape, -np.inf)
+
+    def update(windows: np.ndarray) -> None:
+        nonlocal lo, hi
+        x = Normalizer.to_layout(windows, root_relative).reshape(-1, *shape)
+        lo, hi = np.minimum(lo, x.min(0)), np.maximum(hi, x.max(0))
+
+    update(natural_windows(corpus))
     sampler = TripletSampler(corpus, split="train")
     rng = np.random.default_rng(seed)
     for start in range(0, triplets, 1000):
         b = sampler.sample(min(1000, triplets - start), rng)
         for key in ("edited", "original"):
-            pts = b[key].reshape(-1, 3).astype(np.float64)
-            lo, hi = np.minimum(lo, pts.min(0)), np.maximum(hi, pts.max(0))
-    norm = Normalizer.fit(np.stack([lo, hi])[None], margin=margin)  # min/max of the two extreme points
+            update(b[key])
+    # the two extreme "points" in the layout, back to keypoints, so Normalizer.fit applies the one margin rule
+    extremes = Normalizer.from_layout(np.stack([lo, hi]).reshape(2, -1, 3) if root_relative
+                                      else np.stack([lo, hi])[:, None, :].repeat(NUM_KEYPOINTS, 1), root_relative)
+    norm = Normalizer.fit(extremes[None], margin=margin, root_relative=root_relative)
     if path is not None:
         Path(path).write_text(json.dumps({**norm.to_dict(), "margin": margin, "natural_windows_stride": 2,
                                           "triplets": triplets, "seed": seed, "split": "train",

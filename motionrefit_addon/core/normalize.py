@@ -1,9 +1,20 @@
 """Normalisation of canonical keypoint windows to network features, and back.
 
-Features are ``(..., 84)`` float32, joint-major (keypoint ``j`` is channels ``3j..3j+2``),
-each axis min/max-scaled to ``[-1, 1]`` with statistics shared by all joints and frames
-(the reference method's scheme). The statistics are computed once from training windows
-and shipped in the weights manifest.
+Features are ``(..., 84)`` float32, joint-major (keypoint ``j`` is channels ``3j..3j+2``), in ``[-1, 1]``
+over the training data. Two layouts, told apart by ``root_relative``:
+
+``root_relative=True`` (``kind: "root_relative_minmax"``, what the shipped model uses)
+    keypoint 0 (the pelvis) stays in the canonical window frame; keypoints 1..27 are taken relative to
+    the pelvis of the same frame. Each of the 84 channels is min/max-scaled on its own. A per-axis
+    scale shared by all joints (below) is dominated by the root travelling up to 10 m in a fast
+    window, so a centimetre of hand motion was only 0.002 feature units; relative to the pelvis each
+    channel spans about a metre or less, so the same centimetre is 0.01-0.05 units.
+``root_relative=False`` (``kind: "minmax"``, the reference method's scheme; old manifests with only
+    ``lo``/``hi`` of length 3)
+    absolute canonical positions, each axis min/max-scaled with statistics shared by all joints.
+
+The statistics are computed once from training windows (``models/data/normalizer.py``) and shipped in
+the weights manifest, so training and the add-on use the same numbers.
 """
 from __future__ import annotations
 
@@ -14,36 +25,88 @@ import numpy as np
 from .skeleton import NUM_KEYPOINTS
 
 FEATURES = NUM_KEYPOINTS * 3  # 84
+KINDS = {"minmax": False, "root_relative_minmax": True}
+#: each range is widened by this fraction on both sides. The sampler clamps x0 estimates to [-1, 1], so
+#: the margin is the headroom for characters with longer limbs than the training skeleton and for
+#: classifier-free guidance pushing past the data (5 % clamped a guided "raise the arm" at the data's
+#: own maximum; 20 % leaves a 1.3 m reach 25 cm of room).
+MARGIN = 0.2
 
 
 @dataclass(frozen=True)
 class Normalizer:
-    lo: tuple[float, float, float]
-    hi: tuple[float, float, float]
+    lo: tuple[float, ...]   # 3 (shared per axis) or 84 (per channel) values, in the layout's units (metres)
+    hi: tuple[float, ...]
+    root_relative: bool = False
+
+    def __post_init__(self):
+        lo, hi = np.asarray(self.lo, dtype=np.float64), np.asarray(self.hi, dtype=np.float64)
+        if lo.shape != hi.shape or lo.shape not in ((3,), (FEATURES,)):
+            raise ValueError(f"normaliser lo/hi must both have 3 or {FEATURES} values, got {lo.shape} and {hi.shape}")
+        if not np.all(hi > lo):
+            raise ValueError("normaliser hi must exceed lo in every channel")
+
+    @property
+    def kind(self) -> str:
+        return "root_relative_minmax" if self.root_relative else "minmax"
+
+    # --- the layout (metres -> metres), before scaling -------------------------------------------------
+    @staticmethod
+    def to_layout(kp: np.ndarray, root_relative: bool) -> np.ndarray:
+        """``(..., 28, 3)`` canonical keypoints -> the same shape in the layout (pelvis-relative when asked)."""
+        x = np.array(kp, dtype=np.float64)
+        if root_relative:
+            x[..., 1:, :] -= x[..., :1, :]
+        return x
+
+    @staticmethod
+    def from_layout(x: np.ndarray, root_relative: bool) -> np.ndarray:
+        kp = np.array(x, dtype=np.float64)
+        if root_relative:
+            kp[..., 1:, :] += kp[..., :1, :]
+        return kp
 
     @classmethod
-    def fit(cls, canonical_windows: np.ndarray, margin: float = 0.05) -> "Normalizer":
-        """Fit per-axis min/max to ``(..., 28, 3)`` canonical keypoints, widened by ``margin`` of the range."""
-        pts = np.asarray(canonical_windows, dtype=np.float64).reshape(-1, 3)
+    def fit(cls, canonical_windows: np.ndarray, margin: float = MARGIN, root_relative: bool = True) -> "Normalizer":
+        """Fit min/max to ``(..., 28, 3)`` canonical keypoints, widened by ``margin`` of the range: per channel
+        (84 values) when ``root_relative``, per axis (3 values) otherwise."""
+        x = cls.to_layout(canonical_windows, root_relative)
+        pts = x.reshape(-1, FEATURES) if root_relative else x.reshape(-1, 3)
         lo, hi = pts.min(0), pts.max(0)
-        pad = (hi - lo) * margin
-        return cls(tuple(map(float, lo - pad)), tuple(map(float, hi + pad)))
+        pad = np.maximum((hi - lo) * margin, 1e-3)
+        return cls(tuple(map(float, lo - pad)), tuple(map(float, hi + pad)), root_relative)
 
     @classmethod
     def from_dict(cls, d: dict) -> "Normalizer":
-        return cls(tuple(map(float, d["lo"])), tuple(map(float, d["hi"])))
+        kind = d.get("kind", "minmax")
+        if kind not in KINDS:
+            raise ValueError(f"unknown normaliser kind {kind!r} (known: {', '.join(KINDS)}); "
+                             "the weights were made by a newer MotionReFit: update the add-on")
+        return cls(tuple(map(float, d["lo"])), tuple(map(float, d["hi"])), KINDS[kind])
 
     def to_dict(self) -> dict:
-        return {"lo": list(self.lo), "hi": list(self.hi)}
+        return {"kind": self.kind, "lo": list(self.lo), "hi": list(self.hi)}
+
+    def _scale(self) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = np.asarray(self.lo), np.asarray(self.hi)
+        if lo.shape == (3,):
+            lo, hi = np.tile(lo, NUM_KEYPOINTS), np.tile(hi, NUM_KEYPOINTS)
+        return lo, hi
 
     def encode(self, kp: np.ndarray) -> np.ndarray:
         """``(..., 28, 3)`` canonical keypoints (metres) -> ``(..., 84)`` float32 features."""
-        lo, hi = np.asarray(self.lo), np.asarray(self.hi)
-        x = -1.0 + 2.0 * (np.asarray(kp, dtype=np.float64) - lo) / (hi - lo)
-        return x.reshape(x.shape[:-2] + (FEATURES,)).astype(np.float32)
+        x = self.to_layout(kp, self.root_relative)
+        x = x.reshape(x.shape[:-2] + (FEATURES,))
+        lo, hi = self._scale()
+        return (-1.0 + 2.0 * (x - lo) / (hi - lo)).astype(np.float32)
 
     def decode(self, x: np.ndarray) -> np.ndarray:
         """``(..., 84)`` features -> ``(..., 28, 3)`` canonical keypoints (float64, metres)."""
-        lo, hi = np.asarray(self.lo), np.asarray(self.hi)
-        x = np.asarray(x, dtype=np.float64).reshape(np.shape(x)[:-1] + (NUM_KEYPOINTS, 3))
-        return lo + (x + 1.0) * 0.5 * (hi - lo)
+        lo, hi = self._scale()
+        y = lo + (np.asarray(x, dtype=np.float64) + 1.0) * 0.5 * (hi - lo)
+        return self.from_layout(y.reshape(y.shape[:-1] + (NUM_KEYPOINTS, 3)), self.root_relative)
+
+    def metres_per_unit(self) -> np.ndarray:
+        """``(84,)`` metres per feature unit of each channel (half the channel's range)."""
+        lo, hi = self._scale()
+        return (hi - lo) / 2.0

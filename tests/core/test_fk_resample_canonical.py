@@ -6,7 +6,7 @@ from motionrefit_addon.core import quaternion as Q
 from motionrefit_addon.core.canonical import canonicalize, heading, window_frame, yaw_matrix
 from motionrefit_addon.core.clip import Clip
 from motionrefit_addon.core.fk import forward_kinematics_arrays, joint_positions, keypoints
-from motionrefit_addon.core.normalize import FEATURES, Normalizer
+from motionrefit_addon.core.normalize import FEATURES, MARGIN, Normalizer
 from motionrefit_addon.core.resample import (resample_clip, resample_keypoints, resample_rotations,
                                              resampled_length)
 from motionrefit_addon.core.skeleton import JOINT_INDEX, KEYPOINT_JOINTS, neutral_skeleton
@@ -108,21 +108,54 @@ def test_heading_of_rest_pose_faces_plus_z():
     assert np.isclose(heading(turned), np.pi / 2)
 
 
-def test_normalizer_round_trip_and_range():
+@pytest.mark.parametrize("root_relative", [True, False])
+def test_normalizer_round_trip_and_range(root_relative):
     rng = np.random.default_rng(0)
     windows = rng.normal(size=(50, 16, 28, 3))
-    norm = Normalizer.fit(windows)
+    norm = Normalizer.fit(windows, root_relative=root_relative)
+    assert len(norm.lo) == (FEATURES if root_relative else 3)
     x = norm.encode(windows)
     assert x.shape == (50, 16, FEATURES) and x.dtype == np.float32
-    assert x.min() >= -1 and x.max() <= 1 and x.min() < -0.8 and x.max() > 0.8
+    # the data fills [-1, 1] up to the margin on each side
+    edge = 1.0 / (1.0 + 2.0 * MARGIN)
+    assert x.min() >= -edge - 1e-6 and x.max() <= edge + 1e-6 and x.min() < -0.9 * edge and x.max() > 0.9 * edge
     assert np.allclose(norm.decode(x), windows, atol=1e-5)
     again = Normalizer.from_dict(norm.to_dict())
-    assert again == norm
+    assert again == norm and again.kind == ("root_relative_minmax" if root_relative else "minmax")
     # channel layout is joint-major: keypoint j occupies channels 3j..3j+2
     one = np.zeros((28, 3))
     one[5] = [10.0, 10.0, 10.0]
     enc = norm.encode(one)
     assert np.argmax(enc) in (15, 16, 17)
+
+
+def test_root_relative_features_follow_the_pelvis_and_resolve_limbs_finer():
+    """Moving the whole body changes only the pelvis channels; with a root that travels metres in a
+    window a hand centimetre is several times more feature units than with per-axis shared ranges."""
+    rng = np.random.default_rng(1)
+    windows = rng.normal(scale=0.15, size=(40, 16, 28, 3))
+    windows[..., 2] += np.linspace(0.0, 8.0, 16)[:, None]            # a dash: 8 m along +z per window
+    rel, shared = Normalizer.fit(windows), Normalizer.fit(windows, root_relative=False)
+    moved = windows.copy()
+    moved[..., :] += [0.1, 0.0, 0.2]
+    d = rel.encode(moved) - rel.encode(windows)
+    assert np.abs(d[..., :3]).max() > 1e-3 and np.abs(d[..., 3:]).max() < 1e-5
+    hand = windows.copy()
+    hand[..., 21, 2] += 0.01                                        # a centimetre forward
+    gain = lambda n: np.abs(n.encode(hand) - n.encode(windows)).max()   # noqa: E731
+    assert gain(rel) > 4 * gain(shared)
+
+
+def test_normalizer_reads_legacy_manifests_and_rejects_unknown_kinds():
+    old = Normalizer.from_dict({"lo": [-1.0, -0.1, -1.0], "hi": [1.0, 2.0, 1.0]})
+    assert not old.root_relative and old.kind == "minmax"
+    assert np.allclose(old.encode(np.zeros((28, 3)))[:3], [0.0, -1.0 + 0.2 / 2.1, 0.0])
+    with pytest.raises(ValueError, match="unknown normaliser kind"):
+        Normalizer.from_dict({"kind": "zscore", "lo": [0.0] * 3, "hi": [1.0] * 3})
+    with pytest.raises(ValueError, match="3 or 84"):
+        Normalizer((0.0, 0.0), (1.0, 1.0))
+    with pytest.raises(ValueError, match="exceed"):
+        Normalizer((0.0, 0.0, 0.0), (1.0, 0.0, 1.0))
 
 
 def test_windows_arithmetic():
