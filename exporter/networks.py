@@ -30,6 +30,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from motionrefit_addon.core.diffusion import NoiseSchedule
+from motionrefit_addon.core.normalize import Normalizer
 from motionrefit_addon.core.weights import open_session
 
 from .text_encoder import median_ms, strip_metadata
@@ -274,12 +275,13 @@ def manifest_fields(ck: dict, ck_path: Path) -> dict[str, Any]:
     coordinator_t_max = {} if t_max is None else {"coordinator_t_max": int(t_max)}
     return {
         "model_version": f"step-{int(ck.get('step', 0))}",
-        "constants": {"normalizer": {"lo": list(map(float, ck["normalizer"]["lo"])),
-                                     "hi": list(map(float, ck["normalizer"]["hi"]))},
+        # through Normalizer, the one definition: keeps its kind (layout) along with the ranges
+        "constants": {"normalizer": Normalizer.from_dict(ck["normalizer"]).to_dict(),
                       "diffusion": diffusion},
         "sampler_defaults": {k: sampler[k] for k in ("steps", "guidance", "coordinator_strength", "coordinator_steps")
                              if k in sampler} | coordinator_t_max,
-        "checkpoint": {"path": _display_path(ck_path), "sha256": sha256_of(ck_path), "step": int(ck.get("step", 0))},
+        "checkpoint": {"path": _display_path(ck_path), "sha256": sha256_of(ck_path), "step": int(ck.get("step", 0)),
+                       "fixed_pairs_only": bool((cfg.get("data") or {}).get("fixed_pairs_only", False))},
     }
 
 

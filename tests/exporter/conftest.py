@@ -9,6 +9,9 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 SHIPPED = REPO / "motionrefit_addon" / "weights"
+#: the tiny checkpoint's normaliser: the pelvis-relative layout with one range per channel, as shipped
+TINY_NORMALIZER = {"kind": "root_relative_minmax", "lo": [-1.0 - 0.01 * i for i in range(84)],
+                   "hi": [1.0 + 0.02 * i for i in range(84)]}
 
 
 @pytest.fixture(scope="session")
@@ -27,7 +30,7 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
             p.add_(0.1 * torch.randn_like(p))
     out = tmp_path_factory.mktemp("tiny-checkpoint")
     save_checkpoint({"config": cfg, "denoiser": den.state_dict(), "coordinator": coord.state_dict(),
-                     "normalizer": {"lo": [-1.0, -0.1, -1.0], "hi": [1.0, 1.9, 1.0]}, "step": 7}, out)
+                     "normalizer": TINY_NORMALIZER, "step": 7}, out)
     return out
 
 
