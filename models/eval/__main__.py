@@ -1,12 +1,17 @@
 """``python -m models.eval``: Table 1 of the paper on our test split, written to ``docs/results.md``.
 
-    python -m models.eval [--checkpoints checkpoints] [--runs 10] [--cases 64] [--threads 2]
+    python -m models.eval [--weights motionrefit_addon/weights] [--no-mcm-weights models/eval/weights/no_mcm]
+                          [--checkpoints DIR] [--runs 10] [--cases 64] [--threads 2]
                           [--ablations] [--retrain-evaluator] [--evaluator-only]
 
 * the retrieval evaluator is loaded from ``models/eval/weights/evaluator.pt`` (retrained
   deterministically when missing or with ``--retrain-evaluator``);
-* ``--checkpoints DIR``: ``DIR/*/last.pt`` from ``models.train``; the checkpoint trained with
-  ``data.fixed_pairs_only`` is the "w/o MotionCutMix" row, the other one the full model;
+* by default the models are the exported ONNX weights, run by the add-on's own engine: the shipped
+  ``motionrefit_addon/weights`` (full model) and ``models/eval/weights/no_mcm`` (the same recipe trained
+  with ``data.fixed_pairs_only``, the "w/o MotionCutMix" row), so a fresh clone reproduces the table;
+* ``--checkpoints DIR``: evaluate ``DIR/*/last.pt`` from ``models.train`` (torch) instead; the checkpoint
+  trained with ``data.fixed_pairs_only`` is the "w/o MotionCutMix" row, the other one the full model
+  (``--speed`` needs it: the reference-style loop runs the torch checkpoint);
 * rows without a checkpoint are reported as "not trained".
 """
 from __future__ import annotations
@@ -19,14 +24,19 @@ from pathlib import Path
 
 import numpy as np
 
-from .pipeline import (EVALUATOR_PATH, REPO, TASK_TITLES, choose_coordinator_strength, evaluate_task,
-                       find_checkpoints, load_networks,
+from .pipeline import (EVALUATOR_PATH, NO_MCM_WEIGHTS, REPO, SHIPPED_WEIGHTS, TASK_TITLES,
+                       choose_coordinator_strength, evaluate_task, find_checkpoints, find_weights,
+                       load_networks, load_weights_networks,
                        load_or_train_evaluator, load_test_sets, markdown_table, to_jsonable)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m models.eval", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--checkpoints", type=Path, default=REPO / "checkpoints")
+    ap.add_argument("--weights", type=Path, default=SHIPPED_WEIGHTS, help="exported full model (ONNX + manifest)")
+    ap.add_argument("--no-mcm-weights", type=Path, default=NO_MCM_WEIGHTS,
+                    help="exported model trained without MotionCutMix")
+    ap.add_argument("--checkpoints", type=Path, default=None,
+                    help="evaluate models.train checkpoints DIR/*/last.pt (torch) instead of exported weights")
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--cases", type=int, default=64, help="test cases per task (multiple of 32)")
     ap.add_argument("--threads", type=int, default=2)
@@ -53,9 +63,10 @@ def main(argv=None) -> int:
     if args.speed_only:
         from .report import rerender
         from .speed import compare
-        ckpts = find_checkpoints(args.checkpoints)
+        ckpts = find_checkpoints(args.checkpoints or REPO / "checkpoints")
         if "full" not in ckpts:
-            raise SystemExit(f"no full-model checkpoint under {args.checkpoints}/*/last.pt")
+            raise SystemExit(f"no full-model checkpoint under {args.checkpoints or REPO / 'checkpoints'}/*/last.pt "
+                             "(the speed comparison runs the torch checkpoint): pass --checkpoints DIR")
         speed = compare(ckpts["full"], threads=args.threads)
         print(json.dumps(speed))
         rerender(args.out.with_suffix(".json"), args.out, speed)
@@ -71,9 +82,15 @@ def main(argv=None) -> int:
         write_report(args.out, ev_meta, {}, {}, vars(args), {})
         return 0
 
-    ckpts = find_checkpoints(args.checkpoints)
-    print(f"checkpoints: {ckpts or 'none'}")
-    nets = {k: load_networks(p, k, args.threads) for k, p in ckpts.items()}
+    if args.checkpoints is not None:
+        ckpts = find_checkpoints(args.checkpoints)
+        print(f"checkpoints: {ckpts or 'none'}")
+        nets = {k: load_networks(p, k, args.threads) for k, p in ckpts.items()}
+    else:
+        ckpts = {}
+        found = find_weights(args.weights, args.no_mcm_weights)
+        print(f"exported weights: {found or 'none'}")
+        nets = {k: load_weights_networks(p, k, args.threads) for k, p in found.items()}
     strength = args.coordinator_strength
     strength_choice = None
     base = nets.get("full")
@@ -106,6 +123,8 @@ def main(argv=None) -> int:
         from .report import run_ablations
         ablations = run_ablations(evaluator, tests["body_part"], nets["full"], REPO / "docs" / "figures")
     speed = None
+    if args.speed and "full" not in ckpts:
+        print("--speed skipped: it needs --checkpoints DIR (the reference-style loop runs the torch checkpoint)")
     if args.speed and "full" in ckpts:
         from .speed import compare
         speed = compare(ckpts["full"], threads=args.threads)
@@ -114,6 +133,9 @@ def main(argv=None) -> int:
                 "coordinator_strength_full": strength,
                 "coordinator_strength_validation": strength_choice,
                 "checkpoints_found": {k: str(v) for k, v in ckpts.items()},
+                "models": {k: {key: n.sampler_defaults.get(key) for key in ("weights", "checkpoint", "model_version",
+                                                                          "step", "fixed_pairs_only")
+                               if n.sampler_defaults.get(key) is not None} for k, n in nets.items()},
                 "sampler": {k: n.sampler_defaults for k, n in nets.items()},
                 "command": "python -m models.eval " + " ".join(sys.argv[1:] if argv is None else argv)}
     from .report import write_report

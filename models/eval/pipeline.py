@@ -93,6 +93,42 @@ def load_networks(checkpoint: Path, label: str, threads: int = 2) -> Networks:
                         "fixed_pairs_only": bool(m.config["data"].get("fixed_pairs_only", False))})
 
 
+SHIPPED_WEIGHTS = REPO / "motionrefit_addon" / "weights"
+NO_MCM_WEIGHTS = Path(__file__).resolve().parent / "weights" / "no_mcm"
+
+
+def load_weights_networks(folder: Path, label: str, threads: int = 2) -> Networks:
+    """An exported weights folder (``manifest.json`` + ONNX, as ``python -m exporter`` writes it) as the
+    sampler's functions, through the add-on's own :class:`~motionrefit_addon.core.engine.Editor` (the
+    text encoder is not needed: the evaluation embeds instructions once, with the shipped encoder)."""
+    from motionrefit_addon.core.engine import Editor
+    from motionrefit_addon.core.weights import load_manifest
+
+    ed = Editor(load_manifest(folder, required=("denoiser",)), threads=threads, text=False)
+    ck = dict(ed.manifest.export.get("checkpoint") or {})
+    return Networks(label=label, denoise_fn=ed.denoise_fn,
+                    coordinator_grad_fn=ed.coordinator_grad_fn if ed.coordinator is not None else None,
+                    normalizer=ed.normalizer, schedule=ed.schedule, prediction=ed.prediction,
+                    sampler_defaults={k: ed.defaults[k] for k in ("steps", "guidance", "coordinator_strength",
+                                                                   "coordinator_steps")} | {
+                        "step": ck.get("step"), "weights": _display(folder),
+                        "model_version": ed.model_version,
+                        "coordinator_t_max": ed.defaults.get("coordinator_t_max"),
+                        "fixed_pairs_only": bool(ck.get("fixed_pairs_only", False))})
+
+
+def find_weights(full: Path = SHIPPED_WEIGHTS, no_mcm: Path = NO_MCM_WEIGHTS) -> dict[str, Path]:
+    """``{"full": folder, "no_mcm": folder}`` for the exported weights folders that exist."""
+    return {k: p for k, p in (("full", full), ("no_mcm", no_mcm)) if (p / "manifest.json").is_file()}
+
+
+def _display(path: Path) -> str:
+    try:
+        return Path(path).resolve().relative_to(REPO).as_posix()
+    except ValueError:
+        return str(path)
+
+
 def find_checkpoints(folder: Path) -> dict[str, Path]:
     """``{"full": path, "no_mcm": path}`` among ``folder/*/last.pt`` (and ``folder/last.pt``), told apart by the
     checkpoint config's ``data.fixed_pairs_only``; the newest (highest step) of each kind wins."""

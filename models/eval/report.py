@@ -140,8 +140,18 @@ def write_report(path: Path, evaluator_meta: dict, tables: dict, raw: dict, sett
             lines += ["Coordinator strength of the full row, chosen on **validation** body-part cases (1 run, lowest"
                       " E2T AvgR): " + ", ".join(f"{k}: E2T AvgR {v['E2T AvgR']:.2f} / R@1 {v['E2T R@1']:.1f} / FID {v['FID']:.2f}"
                                                   for k, v in val.items()), ""]
-        lines += ["Settings: " + f"coordinator strength of the full row {settings.get('coordinator_strength_full')};"
-                  f" checkpoints {settings.get('checkpoints_found')}; sampler {settings.get('sampler')}", ""]
+        lines += ["Models and sampler settings:", ""]
+        for key, title in (("full", "full"), ("no_mcm", "w/o MotionCutMix")):
+            model = (settings.get("models") or {}).get(key)
+            sampler = (settings.get("sampler") or {}).get(key) or {}
+            if not model:
+                continue
+            where = model.get("weights") or model.get("checkpoint")
+            knobs = ", ".join(f"{k} {sampler[k]}" for k in ("steps", "guidance", "coordinator_steps",
+                                                             "coordinator_t_max") if sampler.get(k) is not None)
+            lines.append(f"* {title}: `{where}` (model_version {model.get('model_version', '-')}, "
+                         f"training step {model.get('step', '-')}); DDIM {knobs}")
+        lines += [f"* coordinator strength of the full row: {settings.get('coordinator_strength_full')}", ""]
     if ablations:
         lines += ["## Sampler ablations (affordable without retraining)", "",
                   "![coordinator strength](figures/ablation_coordinator_strength.png)", "",

@@ -305,10 +305,12 @@ class Editor:
     ``weights``: a weights folder (``manifest.json`` + files; default: the add-on's shipped
     ``weights/``) or a loaded :class:`core.weights.Manifest`. Sessions use ``threads`` intra-op
     threads (bounded; inter-op 1). Raises :class:`WeightsUnavailableError` if the weights are
-    missing, altered (sha256), without a trained denoiser, or fail to load.
+    missing, altered (sha256), without a trained denoiser, or fail to load. ``text=False`` skips the
+    text encoder (callers that bring their own embeddings and call the network functions directly).
     """
 
-    def __init__(self, weights: str | Path | Any | None = None, *, threads: int = DEFAULT_THREADS):
+    def __init__(self, weights: str | Path | Any | None = None, *, threads: int = DEFAULT_THREADS,
+                 text: bool = True):
         from . import weights as W
         from .diffusion import NoiseSchedule
         from .normalize import Normalizer
@@ -321,7 +323,7 @@ class Editor:
                     f"the weights in {manifest.folder} have no trained denoiser yet (model_version "
                     f"{manifest.model_version!r}): export one with `python -m exporter all --checkpoints DIR "
                     f"--out motionrefit_addon/weights` or install a release of the extension that ships it")
-            self.text_encoder = TextEncoder.from_manifest(manifest, threads=threads)
+            self.text_encoder = TextEncoder.from_manifest(manifest, threads=threads) if text else None
             self.denoiser = W.open_session(manifest.path("denoiser"), threads=threads)
             self.coordinator = (W.open_session(manifest.path("coordinator"), threads=threads)
                                 if manifest.has("coordinator") else None)
@@ -354,6 +356,8 @@ class Editor:
         """``(384,)`` float32 embedding of the (stripped) instruction, cached per text."""
         text = check_instruction(instruction)
         if text not in self._text_cache:
+            if self.text_encoder is None:
+                raise WeightsUnavailableError("this Editor was opened without its text encoder (text=False)")
             self._text_cache[text] = self.text_encoder.embed([text])[0]
         return self._text_cache[text]
 

@@ -119,10 +119,12 @@ def _require(cond: bool, manifest_path: Path, detail: str) -> None:
         raise WeightsError(manifest_path, "is an invalid manifest", detail)
 
 
-def load_manifest(folder: Path | str | None = None, *, verify: bool = True) -> Manifest:
+def load_manifest(folder: Path | str | None = None, *, verify: bool = True,
+                  required: tuple[str, ...] = REQUIRED_ROLES) -> Manifest:
     """Read ``folder/manifest.json`` (default: the add-on's ``weights/``) and verify its files.
 
-    With ``verify`` every file's size and sha256 must match the manifest. Raises
+    With ``verify`` every file's size and sha256 must match the manifest; ``required``: the roles that
+    must be listed (the evaluation's ablation folders ship a denoiser without a text encoder). Raises
     :class:`WeightsError` naming the offending file.
     """
     folder = Path(folder) if folder is not None else DEFAULT_FOLDER
@@ -138,7 +140,7 @@ def load_manifest(folder: Path | str | None = None, *, verify: bool = True) -> M
     _require(version == FORMAT_VERSION, mpath, f"format_version is {version!r}, this add-on reads {FORMAT_VERSION}")
     files = data.get("files")
     _require(isinstance(files, dict), mpath, "'files' is not an object")
-    for role in REQUIRED_ROLES:
+    for role in required:
         _require(role in files, mpath, f"required role {role!r} is absent from 'files'")
     constants = data.get("constants")
     _require(isinstance(constants, dict), mpath, "'constants' is not an object")

@@ -36,7 +36,10 @@ def test_manifest_after_network_export(exported):
     m = load_manifest(folder)
     assert set(m.files) == {"text_encoder", "tokenizer", "denoiser", "coordinator"}
     assert m.model_version == "step-7"
-    assert m.constants["normalizer"] == {"lo": [-1.0, -0.1, -1.0], "hi": [1.0, 1.9, 1.0]}
+    # the normaliser travels whole, its layout (kind) included: dropping the kind decodes wrongly
+    from tests.exporter.conftest import TINY_NORMALIZER
+    assert m.constants["normalizer"] == TINY_NORMALIZER
+    assert m.export["checkpoint"]["fixed_pairs_only"] is False
     assert m.constants["diffusion"] == ck["config"]["diffusion"]
     # the sampler section, plus the noise limit the coordinator was trained at (coordinator.t_max)
     defaults = dict(m.sampler_defaults)
@@ -136,3 +139,30 @@ def test_check_command(exported, tiny_checkpoint, tmp_path, capsys):
     assert run_checks(tmp_path / "w2", latency=False)
     out = capsys.readouterr().out
     assert any(line.startswith("denoiser") and "SKIP" in line and "sha256 differs" in line for line in out.splitlines())
+
+
+def test_a_denoiser_only_folder_serves_the_evaluation(tiny_checkpoint, tmp_path):
+    """The ablation weights the evaluation ships (``models/eval/weights/no_mcm``) hold a denoiser and a
+    manifest only: they load as the sampler's functions through the add-on's Editor, equal to torch, with
+    the checkpoint's normaliser and training recipe; the add-on's own loader still insists on a text encoder."""
+    from models.eval.pipeline import find_weights, load_weights_networks
+    from motionrefit_addon.core.normalize import Normalizer
+    from motionrefit_addon.core.weights import WeightsError
+    from tests.exporter.conftest import TINY_NORMALIZER
+
+    folder = tmp_path / "no_mcm"
+    assert main(["denoiser", "--checkpoints", str(tiny_checkpoint), "--out", str(folder)]) == 0
+    assert sorted(p.name for p in folder.iterdir()) == ["denoiser.onnx", "manifest.json"]
+    with pytest.raises(WeightsError, match="text_encoder"):
+        load_manifest(folder)
+    nets = load_weights_networks(folder, "no_mcm", threads=1)
+    assert nets.normalizer == Normalizer.from_dict(TINY_NORMALIZER) and nets.normalizer.root_relative
+    assert nets.coordinator_grad_fn is None and nets.prediction == "x0"
+    assert nets.sampler_defaults["step"] == 7 and nets.sampler_defaults["fixed_pairs_only"] is False
+    ck, _ = networks.load_checkpoint(tiny_checkpoint)
+    den, _ = networks.build_networks(ck)
+    arrays = networks.real_like_denoiser_inputs(2, 2, NoiseSchedule())
+    with torch.no_grad():
+        ref = den(*[torch.from_numpy(a) for a in arrays]).numpy()
+    assert np.abs(nets.denoise_fn(*arrays) - ref).max() <= 1e-4
+    assert find_weights(tmp_path / "absent", folder) == {"no_mcm": folder}
