@@ -149,7 +149,8 @@ def generate(nets: Networks, test: TestSet, *, run: int, coordinator_strength: f
 def score(evaluator, test: TestSet, edited: np.ndarray, rng: np.random.Generator,
           embeddings: dict | None = None) -> dict[str, float]:
     """Table-1 metrics of one run: E2S / E2T retrieval (galleries of 32), FID (targets vs edited), diversity
-    (300 pairs) on evaluator latents, foot score at the model rate (h = 1/10 s)."""
+    (300 pairs) on evaluator latents, foot score at the model rate (h = 1/10 s), and the mean keypoint
+    distance in centimetres to the target (``Err cm``) and from the source (``Moved cm``)."""
     emb = embeddings if embeddings is not None else {}
     if "source" not in emb:
         emb["source"] = evaluator.embed_motions(test.original)
@@ -163,6 +164,9 @@ def score(evaluator, test: TestSet, edited: np.ndarray, rng: np.random.Generator
     out["FID"] = M.frechet_distance(emb["target"], z_gen)
     out["Diversity"] = M.diversity(z_gen, rng)
     out["FS"] = float(np.mean([M.foot_score(w, MODEL_FPS) for w in edited]))
+    # in plain units: mean keypoint distance (cm) to the target edit and from the source, same windows
+    out["Err cm"] = float(100.0 * np.linalg.norm(edited - test.target, axis=-1).mean())
+    out["Moved cm"] = float(100.0 * np.linalg.norm(edited - test.original, axis=-1).mean())
     return out
 
 

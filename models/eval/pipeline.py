@@ -243,7 +243,8 @@ def evaluate_task(evaluator, test: TestSet, nets: dict[str, Networks], *, runs: 
     return rows
 
 
-COLUMNS = ("FID", "Diversity", "FS", "E2T R@1", "E2T R@2", "E2T R@3", "E2T AvgR", "E2S R@1", "E2S R@2", "E2S R@3", "E2S AvgR")
+COLUMNS = ("FID", "Diversity", "FS", "E2T R@1", "E2T R@2", "E2T R@3", "E2T AvgR", "E2S R@1", "E2S R@2", "E2S R@3",
+           "E2S AvgR", "Err cm", "Moved cm")
 
 
 def markdown_table(rows: list[RowResult]) -> str:
@@ -256,7 +257,8 @@ def markdown_table(rows: list[RowResult]) -> str:
         cells = []
         for c in COLUMNS:
             m, ci = r.summary[c]
-            cells.append(f"{m:.2f} ± {ci:.2f}" if ("R@" in c or "Diversity" in c) else f"{m:.3f} ± {ci:.3f}")
+            cells.append(f"{m:.2f} ± {ci:.2f}" if ("R@" in c or "Diversity" in c) else
+                         f"{m:.1f} ± {ci:.1f}" if c.endswith("cm") else f"{m:.3f} ± {ci:.3f}")
         lines.append(f"| {METHOD_TITLES[r.method]} | " + " | ".join(cells) + f" | {r.seconds:.0f} s |")
     return head + "\n".join(lines) + "\n"
 

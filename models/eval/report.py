@@ -116,7 +116,10 @@ def write_report(path: Path, evaluator_meta: dict, tables: dict, raw: dict, sett
             " pairs (capped at the number of cases) of edit latents; FS = DIMOS foot score at the model rate"
             " (**h = 1/10 s**, Y-up, 0.075 m/s, 0.05 m); E2T / E2S = edited-to-target / edited-to-source"
             " retrieval, galleries of 32 (MotionFix batches protocol, seed 0), ties averaged."
-            " E2S AvgR is judged by closeness to the real-data row (an edit that copies its source gets 1).",
+            " E2S AvgR is judged by closeness to the real-data row (an edit that copies its source gets 1)."
+            " Err cm / Moved cm = mean keypoint distance of the edit to the target / from the source (canonical"
+            " windows, all 28 keypoints and 16 frames); the real-data row's Moved cm is how far the targets are"
+            " from their sources.",
             "",
         ]
         lines += [

@@ -63,6 +63,10 @@ def test_task_table_end_to_end(tmp_path, real_windows):
     assert by["no_mcm"].status == "not trained"
     real = by["real"].summary
     assert real["E2T R@1"] == (100.0, 0.0) and real["E2T AvgR"] == (1.0, 0.0) and real["FID"][0] == pytest.approx(0.0, abs=1e-6)
+    # the plain-units columns: the targets are 0 cm from themselves and as far from the sources as measured here
+    gap = 100.0 * np.linalg.norm(test.target - test.original, axis=-1).mean()
+    assert real["Err cm"][0] == pytest.approx(0.0, abs=1e-9) and real["Moved cm"][0] == pytest.approx(gap)
+    assert by["full"].summary["Err cm"][0] > 0.5
     for m in ("mdm_bp", "no_coord", "full"):
         assert by[m].status == "ok" and by[m].settings["steps"] == 4
         assert 1.0 <= by[m].summary["E2T AvgR"][0] <= 32.0 and 0.0 <= by[m].summary["FS"][0] <= 1.0
