@@ -14,10 +14,19 @@ import sys
 import time
 from pathlib import Path
 
-#: The torch checkpoint the shipped ONNX weights were exported from (the reference row's default).
-DEFAULT_REFERENCE_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "shipped_coord" / "last.pt"
-#: ``reference_checkpoint="auto"``: use :data:`DEFAULT_REFERENCE_CHECKPOINT` if torch and it are there.
+REPO = Path(__file__).resolve().parents[1]
+#: ``reference_checkpoint="auto"``: the torch checkpoint the weights were exported from (the manifest's
+#: ``export.checkpoint.path``, relative to the repository), if torch and that file are there.
 AUTO = "auto"
+
+
+def exported_from(manifest) -> Path | None:
+    """The checkpoint a weights folder was exported from, as its manifest records it (``None``: not recorded)."""
+    rel = (manifest.export.get("checkpoint") or {}).get("path")
+    if not rel:
+        return None
+    p = Path(rel)
+    return p if p.is_absolute() else REPO / p
 
 
 def peak_rss_mb() -> float:
@@ -36,8 +45,8 @@ def run_bench(*, seconds: float = 10.0, fps: float = 30.0, instruction: str = "r
 
     ``reference_checkpoint``: also time the reference-style loop (torch eager, 100 DDPM steps,
     unbatched classifier-free guidance; :mod:`models.eval.reference_loop`) on the same clip, text
-    embedding and seed: ``"auto"`` (default) uses :data:`DEFAULT_REFERENCE_CHECKPOINT` when torch and
-    that file exist, a path uses that file, ``None`` skips the row. ``reference_windows=N`` times only
+    embedding and seed: ``"auto"`` (default) uses the checkpoint the weights were exported from
+    (:func:`exported_from`) when torch and that file exist, a path uses that file, ``None`` skips the row. ``reference_windows=N`` times only
     the first N windows and extrapolates per window to the whole clip (flagged as extrapolated).
     ``speedup`` = reference sampler seconds / add-on ``sampler_s`` (like for like);
     ``speedup_e2e`` = reference sampler seconds / add-on ``e2e_s`` (the whole add-on edit)."""
@@ -77,6 +86,8 @@ def run_bench(*, seconds: float = 10.0, fps: float = 30.0, instruction: str = "r
             ("text embedding", st.get("text_s", 0.0)), ("sampler (ONNX)", st.get("sampler_s", 0.0)),
             ("detail restoration", st.get("detail_s", 0.0)), ("foot contacts", st.get("contacts_s", 0.0)),
             ("rotation fit", st.get("fit_s", 0.0)), ("end to end", e2e)]
+    if reference_checkpoint == AUTO:
+        reference_checkpoint = exported_from(editor.manifest) or Path("(not recorded in the manifest)")
     ref = _reference(clip, editor.embed(instruction), reference_checkpoint, reference_windows,
                      threads=threads, seed=seed)
     summary.update(ref)
@@ -96,7 +107,7 @@ def _reference(clip, text_embedding, checkpoint, windows, *, threads: int, seed:
     if checkpoint is None or str(checkpoint).lower() in ("none", "off", ""):
         out["reference_skipped"] = "reference row turned off (--no-reference)"
         return out
-    path = DEFAULT_REFERENCE_CHECKPOINT if checkpoint == AUTO else Path(checkpoint)
+    path = Path(checkpoint)
     if importlib.util.find_spec("torch") is None:
         out["reference_skipped"] = "torch is not installed (the reference loop runs in torch eager)"
         return out

@@ -161,7 +161,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default 2)")
     p.add_argument("--reference-checkpoint", default="auto", metavar="PATH",
                    help="torch last.pt for the reference-loop row (torch eager, 100 DDPM steps, unbatched CFG); "
-                        "default: checkpoints/shipped_coord/last.pt if it and torch exist, else the row is skipped")
+                        "default: the checkpoint the weights were exported from (their manifest's export.checkpoint.path) "
+                        "if it and torch exist, else the row is skipped")
     p.add_argument("--no-reference", action="store_true", help="skip the reference-loop row")
     p.add_argument("--reference-windows", type=int, default=2, metavar="N",
                    help="time only the first N windows of the reference loop and extrapolate per window "

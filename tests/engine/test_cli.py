@@ -206,3 +206,15 @@ def test_bench_reference_row_skipped_without_checkpoint(tiny_weights, tmp_path, 
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["reference_s"] is None and summary["speedup"] is None
     assert str(missing) in summary["reference_skipped"] and "reference loop: skipped" in out
+
+
+def test_bench_reference_default_is_the_checkpoint_the_weights_came_from():
+    from types import SimpleNamespace
+
+    from motionrefit_addon.bench import REPO, exported_from
+
+    rel = SimpleNamespace(export={"checkpoint": {"path": "checkpoints/shipped/last.pt"}})
+    assert exported_from(rel) == REPO / "checkpoints" / "shipped" / "last.pt"
+    absolute = SimpleNamespace(export={"checkpoint": {"path": "/data/run7/last.pt"}})
+    assert str(exported_from(absolute)) == "/data/run7/last.pt"
+    assert exported_from(SimpleNamespace(export={})) is None
