@@ -62,6 +62,13 @@ def run_checks(weights: Path, checkpoints: Path | None = None, *, latency: bool 
         else:
             ck, _ = networks.load_checkpoint(ck_path)
             den, coord = networks.build_networks(ck)
+            # the constants the add-on decodes with must be the checkpoint's (normaliser layout included)
+            want = networks.manifest_fields(ck, ck_path)["constants"]
+            same = all(manifest.constants.get(k) == v for k, v in want.items())
+            rows.append(("constants", "PASS" if same else "FAIL",
+                         "normaliser and diffusion schedule equal the checkpoint's" if same else
+                         "the manifest's normaliser/diffusion differ from the checkpoint's: re-export"))
+            failed |= not same
             diffusion = {k: v for k, v in (manifest.constants.get("diffusion") or {}).items() if k != "prediction"}
             schedule = NoiseSchedule.from_dict(diffusion)
             if manifest.has("denoiser"):

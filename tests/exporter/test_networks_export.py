@@ -121,8 +121,15 @@ def test_check_command(exported, tiny_checkpoint, tmp_path, capsys):
     folder, _ = exported
     assert main(["check", "--weights", str(folder), "--checkpoints", str(tiny_checkpoint)]) == 0
     out = capsys.readouterr().out
-    for role in ("manifest", "text_encoder", "denoiser", "coordinator"):
+    for role in ("manifest", "text_encoder", "constants", "denoiser", "coordinator"):
         assert any(line.startswith(role) and " PASS " in line for line in out.splitlines()), out
+    # A manifest whose normaliser lost its layout (kind) fails the constants row.
+    manifest = json.loads((folder / "manifest.json").read_text())
+    del manifest["constants"]["normalizer"]["kind"]
+    shutil.copytree(folder, tmp_path / "w0")
+    (tmp_path / "w0" / "manifest.json").write_text(json.dumps(manifest))
+    assert not run_checks(tmp_path / "w0", tiny_checkpoint, latency=False)
+    assert any(line.startswith("constants") and "FAIL" in line for line in capsys.readouterr().out.splitlines())
     # A tampered copy fails at the manifest row.
     work = tmp_path / "w"
     shutil.copytree(folder, work)
