@@ -8,7 +8,7 @@
 Subcommands (``--help`` on each)::
 
     edit INPUT --instruction TEXT -o OUTPUT [--frames A:B] [--seed N] [--steps N] [--guidance W]
-         [--coordinator L] [--object NAME] [--action NAME] [--in-place] [--no-clean-feet] [--weights DIR]
+         [--coordinator L] [--object NAME] [--action NAME] [--in-place] [--no-clean-feet] [--keep-root-path] [--weights DIR]
     batch JOBS.json [--weights DIR]
     export-usd INPUT.blend -o OUT.usda [--object NAME] [--action NAME]
     import-bvh IN.bvh -o OUT.blend
@@ -43,7 +43,7 @@ OUTPUT_SUFFIXES = (".blend", ".usd", ".usda", ".usdc", ".bvh", ".npz")
 #: Frame number of the first frame of a .bvh/.npz input (as Blender's importers place it).
 FIRST_FILE_FRAME = 1
 JOB_KEYS = {"input", "instruction", "output", "frames", "seed", "steps", "guidance", "coordinator",
-            "object", "action", "in_place", "clean_feet"}
+            "object", "action", "in_place", "clean_feet", "keep_root_path"}
 
 
 class UsageError(Exception):
@@ -117,13 +117,15 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--action", default=None, help="action to edit (default: the armature's assigned action)")
     p.add_argument("--in-place", action="store_true", help="write the new action into the input .blend itself")
     p.add_argument("--no-clean-feet", action="store_true", help="skip the foot-contact cleanup")
+    p.add_argument("--keep-root-path", action="store_true",
+                   help="keep the original's path over the ground (the edit still sets pelvis height, facing and body)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress output")
     _add_sampler_options(p)
 
     p = sub.add_parser("batch", help="run a JSON list of edit jobs",
                        description="Run every job of JOBS.json (a list of objects with input, instruction, output "
                                    "and optional frames, seed, steps, guidance, coordinator, object, action, in_place, "
-                                   "clean_feet; or {\"defaults\": {...}, \"jobs\": [...]}). Paths are relative to the "
+                                   "clean_feet, keep_root_path; or {\"defaults\": {...}, \"jobs\": [...]}). Paths are relative to the "
                                    "JSON file. A failing job is reported and the others still run.")
     p.add_argument("jobs", help="the JSON job file")
     p.add_argument("--weights", default=None, metavar="DIR", help="weights folder (default: the shipped weights)")
@@ -294,6 +296,7 @@ class Job:
     action: str | None = None
     in_place: bool = False
     clean_feet: bool = True
+    keep_root_path: bool = False
 
 
 @dataclass
@@ -307,7 +310,7 @@ class JobResult:
 
 def make_job(input: str | Path, instruction: str, output: str | Path | None, *, frames=None, seed=0, steps=None,
              guidance=None, coordinator=None, object=None, action=None, in_place=False, clean_feet=True,
-             base: Path | None = None) -> Job:
+             keep_root_path=False, base: Path | None = None) -> Job:
     """Validate one job's arguments (raises :class:`UsageError`)."""
     def resolve(p):
         p = Path(os.path.expanduser(str(p)))
@@ -338,7 +341,7 @@ def make_job(input: str | Path, instruction: str, output: str | Path | None, *, 
         raise UsageError("--object/--action only apply to .blend inputs")
     return Job(src, instruction, dst, parse_frames(frames), int(seed), None if steps is None else int(steps),
                None if guidance is None else float(guidance), None if coordinator is None else float(coordinator),
-               object, action, bool(in_place), bool(clean_feet))
+               object, action, bool(in_place), bool(clean_feet), bool(keep_root_path))
 
 
 def _progress_printer(label: str, quiet: bool):
@@ -364,7 +367,8 @@ def run_job(job: Job, weights=None, quiet: bool = False) -> JobResult:
         editor = engine.get_editor(weights)
         edited = editor.edit(loaded.clip, job.instruction, job.frames, seed=job.seed, steps=job.steps,
                              guidance=job.guidance, coordinator_strength=job.coordinator,
-                             progress=_progress_printer(job.input.name, quiet), clean_feet=job.clean_feet)
+                             progress=_progress_printer(job.input.name, quiet), clean_feet=job.clean_feet,
+                             keep_root_path=job.keep_root_path)
         out = write_output(loaded, edited, job.output, job.instruction)
         stats = editor.stats.as_dict()
         return JobResult(job, True, time.perf_counter() - t0,
@@ -402,7 +406,8 @@ def _input_or_open_file(value: str | None) -> str:
 def cmd_edit(args) -> int:
     job = make_job(_input_or_open_file(args.input), args.instruction, args.output, frames=args.frames, seed=args.seed,
                    steps=args.steps, guidance=args.guidance, coordinator=args.coordinator, object=args.object,
-                   action=args.action, in_place=args.in_place, clean_feet=not args.no_clean_feet)
+                   action=args.action, in_place=args.in_place, clean_feet=not args.no_clean_feet,
+                   keep_root_path=args.keep_root_path)
     result = run_job(job, args.weights, args.quiet)
     if not result.ok:
         print(f"error: {result.message}", file=sys.stderr)
@@ -448,7 +453,8 @@ def cmd_batch(args) -> int:
                            seed=spec.get("seed", 0), steps=spec.get("steps"), guidance=spec.get("guidance"),
                            coordinator=spec.get("coordinator"), object=spec.get("object"),
                            action=spec.get("action"), in_place=spec.get("in_place", False),
-                           clean_feet=spec.get("clean_feet", True), base=base)
+                           clean_feet=spec.get("clean_feet", True), keep_root_path=spec.get("keep_root_path", False),
+                           base=base)
         except (UsageError, TypeError, ValueError) as exc:
             results.append(JobResult(None, False, 0.0, _one_line(exc)))
             if not args.quiet:

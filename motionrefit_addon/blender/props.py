@@ -51,15 +51,20 @@ class MOTIONREFIT_PG_settings(bpy.types.PropertyGroup):
     coordinator_strength: FloatProperty(
         name="Coordinator", default=1.0, min=0.0, soft_max=10.0,
         description="Strength of the body-coordinator guidance that keeps the motion natural (0 turns it off)")
+    keep_root_path: BoolProperty(
+        name="Keep Root Path", default=False,
+        description="The character keeps the original's path over the ground (the edit still sets pelvis "
+                    "height, facing and the body); for arm or upper-body edits of a clip already placed in a shot")
 
 
 def sampler_arguments(settings: MOTIONREFIT_PG_settings) -> dict:
     """Keyword arguments for ``core.engine.edit``: ``seed``, ``steps``, ``guidance``,
-    ``coordinator_strength`` (``None`` = the model's default)."""
+    ``coordinator_strength`` (``None`` = the model's default), ``keep_root_path``."""
     custom = bool(settings.use_custom_sampler)
     return {"seed": int(settings.seed), "steps": QUALITY_STEPS[settings.quality],
             "guidance": float(settings.guidance) if custom else None,
-            "coordinator_strength": float(settings.coordinator_strength) if custom else None}
+            "coordinator_strength": float(settings.coordinator_strength) if custom else None,
+            "keep_root_path": bool(settings.keep_root_path)}
 
 
 def frames_argument(settings: MOTIONREFIT_PG_settings) -> tuple[int, int] | None:

@@ -45,6 +45,7 @@ class MOTIONREFIT_PT_edit(bpy.types.Panel):
         col = layout.column()
         col.prop(settings, "seed")
         col.prop(settings, "quality")
+        col.prop(settings, "keep_root_path")
         col.prop(settings, "use_custom_sampler")
         sub = col.column(align=True)
         sub.enabled = settings.use_custom_sampler

@@ -29,7 +29,7 @@ from typing import Any, Callable
 import numpy as np
 
 from . import quaternion as Q
-from .axes import MODEL_FPS
+from .axes import MODEL_FPS, UP_AXIS
 from .canonical import heading, yaw_matrix
 from .clip import Clip
 from .contacts import ContactSettings, clean_foot_contacts
@@ -141,6 +141,17 @@ def _heading_turn(original_model: np.ndarray, edited_model: np.ndarray) -> np.nd
     """``(L,)`` radians the edited body is turned about +Y relative to the original, per frame."""
     turn = heading(edited_model) - heading(original_model)
     return np.unwrap((turn + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+def hold_root_path(original_model: np.ndarray, edited_model: np.ndarray) -> np.ndarray:
+    """Edited keypoints ``(F, 28, 3)`` shifted frame by frame along the ground so that the pelvis follows
+    the original's ground path (model-space x and z); the pelvis height, the heading and the whole body
+    relative to the pelvis stay the edit's. For edits that should not change where the character goes
+    (an arm, the upper body) on clips already laid out in a shot."""
+    edited = np.asarray(edited_model, dtype=np.float64)
+    shift = np.asarray(original_model, dtype=np.float64)[:, 0, :] - edited[:, 0, :]
+    shift[:, UP_AXIS] = 0.0
+    return edited + shift[:, None, :]
 
 
 def detail_weights(original_model: np.ndarray, edited_model: np.ndarray, sigma: float = DETAIL_SIGMA_M) -> np.ndarray:
@@ -390,7 +401,7 @@ class Editor:
     def edit(self, clip: Clip, instruction: str, frames=None, *, seed: int = 0, steps: int | None = None,
              guidance: float | None = None, coordinator_strength: float | None = None,
              coordinator_steps: int | None = None, progress: ProgressFn | None = None, cancel=None,
-             clean_feet: bool = True) -> Clip:
+             clean_feet: bool = True, keep_root_path: bool = False) -> Clip:
         """Edit ``clip`` by ``instruction``; see :func:`edit`."""
         from .sampler import edit_keypoints
 
@@ -448,11 +459,13 @@ class Editor:
             checkpoint()
             report(0.9, "fitting")
             result = self.reconstruct(clip, model_kp, edited_model, indices, clean_feet=clean_feet,
-                                      full_keypoints=full, stats=stats, checkpoint=checkpoint)
+                                      full_keypoints=full, stats=stats, checkpoint=checkpoint,
+                                      keep_root_path=keep_root_path)
             stats.stages["total_s"] = time.perf_counter() - t0
         meta = dict(clip.meta)
         meta.update({"instruction": text, "seed": int(seed), "steps": steps, "guidance": guidance,
                      "coordinator_strength": strength, "model_version": self.model_version,
+                     "keep_root_path": bool(keep_root_path),
                      "frames": None if frames is None else [int(frames[0]), int(frames[1])]})
         report(1.0, "done")
         return result.with_(meta=meta)
@@ -462,11 +475,11 @@ class Editor:
                     indices: tuple[int, int] | None, *, clean_feet: bool = True,
                     full_keypoints: np.ndarray | None = None, stats: EditStats | None = None,
                     checkpoint: Callable[[], None] | None = None, fit_iterations: int | None = None,
-                    restore_detail: bool = True) -> Clip:
+                    restore_detail: bool = True, keep_root_path: bool = False) -> Clip:
         """Model-rate edited keypoints -> a Clip at the clip's own rate and skeleton.
 
-        Detail restoration (:func:`restore_full_rate`), foot-contact cleanup (inside the edited
-        range), :func:`core.fit.fit_rotations` onto ``clip.skeleton`` with ``clip`` as reference
+        Detail restoration (:func:`restore_full_rate`), with ``keep_root_path`` the original's ground
+        path (:func:`hold_root_path`, at the clip's rate), foot-contact cleanup (inside the edited range), :func:`core.fit.fit_rotations` onto ``clip.skeleton`` with ``clip`` as reference
         (fingers/jaw kept), then :func:`splice_temporal`. ``original_model``/``edited_model`` are
         ``(L, 28, 3)`` at :data:`MODEL_FPS` with ``L = model_rate_length(clip)``. ``restore_detail=False``
         skips the detail restoration (plain upsampling; for measurements)."""
@@ -482,6 +495,8 @@ class Editor:
         weight = seam_weights(clip.num_frames, clip.fps, indices)
         if indices is not None:  # outside: the original exactly; seams: cross-faded in keypoint space
             target = full + weight[:, None, None] * (target - full)
+        if keep_root_path:
+            target = hold_root_path(full, target)
         stats.stages["detail_s"] = time.perf_counter() - t0
         if clean_feet:
             t1 = time.perf_counter()
@@ -529,7 +544,8 @@ def clear_editors() -> None:
 
 def edit(clip: Clip, instruction: str, frames=None, *, seed: int = 0, steps: int | None = None,
          guidance: float | None = None, coordinator_strength: float | None = None,
-         progress: ProgressFn | None = None, cancel=None, weights=None, clean_feet: bool = True) -> Clip:
+         progress: ProgressFn | None = None, cancel=None, weights=None, clean_feet: bool = True,
+         keep_root_path: bool = False) -> Clip:
     """Edit ``clip`` (any fps, any SMPL-X-tree skeleton) by a text ``instruction``; returns a new Clip.
 
     * ``frames``: ``(first, last)`` inclusive, in the clip's own frame numbers (``clip.start_frame``
@@ -542,6 +558,9 @@ def edit(clip: Clip, instruction: str, frames=None, *, seed: int = 0, steps: int
       between stages) and raises :class:`Cancelled`.
     * ``weights``: weights folder / Manifest / :class:`Editor` (default: the shipped weights).
     * ``clean_feet``: pin planted feet of the result (default on).
+    * ``keep_root_path``: the pelvis keeps the original's ground path (:func:`hold_root_path`); the edit
+      still sets its height, heading and the body around it (default off: the model may change where
+      the character goes, e.g. a slower "old man" walk).
 
     The result has the input's fps, skeleton and start_frame; ``meta`` records the instruction,
     seed and settings. Errors: :class:`InstructionError`, :class:`ClipTooShortError`,
@@ -554,4 +573,4 @@ def edit(clip: Clip, instruction: str, frames=None, *, seed: int = 0, steps: int
     editor = get_editor(weights)
     return editor.edit(clip, instruction, frames, seed=seed, steps=steps, guidance=guidance,
                        coordinator_strength=coordinator_strength, progress=progress, cancel=cancel,
-                       clean_feet=clean_feet)
+                       clean_feet=clean_feet, keep_root_path=keep_root_path)

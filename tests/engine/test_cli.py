@@ -97,6 +97,21 @@ def test_edit_temporal_via_cli_keeps_outside(inputs, tmp_path, tiny_weights):
     assert np.abs(pe[50:70] - ps[50:70]).max() > 1e-3
 
 
+def test_keep_root_path_flag_and_batch_key(inputs, tmp_path, tiny_weights):
+    """``--keep-root-path`` (and the batch key) keeps the pelvis on the source's ground path."""
+    src = read_npz(inputs / "walk.npz")
+    pelvis = lambda c: joint_positions(c)[:, 0][:, [0, 2]]   # noqa: E731  (Y-up model space)
+    out = tmp_path / "held.npz"
+    assert run(["edit", inputs / "walk.npz", "-i", "raise the left arm", "-o", out, "--weights", tiny_weights,
+                "--keep-root-path", "--no-clean-feet", "-q"]) == 0
+    assert np.abs(pelvis(read_npz(out)) - pelvis(src)).max() < 0.01
+    jobs = tmp_path / "jobs.json"
+    jobs.write_text(json.dumps([{"input": str(inputs / "walk.npz"), "instruction": "raise the left arm",
+                                 "output": "b.npz", "keep_root_path": True, "clean_feet": False}]))
+    assert run(["batch", jobs, "--weights", tiny_weights, "-q"]) == 0
+    assert np.abs(pelvis(read_npz(tmp_path / "b.npz")) - pelvis(src)).max() < 0.01
+
+
 @pytest.mark.parametrize("suffix", [".bvh", ".usda"])
 def test_edit_bvh_input(inputs, tmp_path, tiny_weights, suffix):
     out = tmp_path / f"edited{suffix}"

@@ -53,6 +53,28 @@ def test_edit_end_to_end(editor, walk6):
     assert editor.stats.denoiser_calls == editor.stats.windows_sampled * steps > 0
 
 
+def test_hold_root_path_moves_only_along_the_ground():
+    rng = np.random.default_rng(3)
+    original, edited = rng.normal(size=(2, 20, 28, 3))
+    held = engine.hold_root_path(original, edited)
+    np.testing.assert_allclose(held[:, 0, [0, 2]], original[:, 0, [0, 2]], atol=1e-12)   # the ground path
+    np.testing.assert_allclose(held[:, 0, 1], edited[:, 0, 1], atol=1e-12)              # the edit's height
+    np.testing.assert_allclose(held - held[:, :1], edited - edited[:, :1], atol=1e-12)  # the body as edited
+
+
+def test_keep_root_path_follows_the_original_over_the_ground(editor, walk6):
+    """Random tiny weights wander off anywhere; with keep_root_path the pelvis keeps the walk's ground path
+    (to the fit's and detail restoration's precision), and the body is still the edit."""
+    free = editor.edit(walk6, "raise the left arm higher", seed=4, clean_feet=False)
+    held = editor.edit(walk6, "raise the left arm higher", seed=4, clean_feet=False, keep_root_path=True)
+    pelvis = lambda c: joint_positions(c)[:, JOINT_INDEX["pelvis"]]   # noqa: E731
+    off = lambda c: np.linalg.norm((pelvis(c) - pelvis(walk6))[:, [0, 2]], axis=-1)   # noqa: E731 (Y-up model space)
+    assert off(free).max() > 0.05
+    assert off(held).max() < 0.01
+    assert held.meta["keep_root_path"] is True and free.meta["keep_root_path"] is False
+    assert not np.allclose(held.rotations, walk6.rotations)
+
+
 def test_edit_is_deterministic_per_seed(editor, walk6):
     a = editor.edit(walk6, "wave", seed=3)
     b = editor.edit(walk6, "wave", seed=3)
