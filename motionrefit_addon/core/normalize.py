@@ -8,7 +8,9 @@ over the training data. Two layouts, told apart by ``root_relative``:
     the pelvis of the same frame. Each of the 84 channels is min/max-scaled on its own. A per-axis
     scale shared by all joints (below) is dominated by the root travelling up to 10 m in a fast
     window, so a centimetre of hand motion was only 0.002 feature units; relative to the pelvis each
-    channel spans about a metre or less, so the same centimetre is 0.01-0.05 units.
+    channel spans about a metre or less, so the same centimetre is 0.01 (wrists) to 0.16 (hips) units.
+    The pelvis channels keep the wide range (about 6 m per unit along z), and they are 3 of the 84 in
+    the loss.
 ``root_relative=False`` (``kind: "minmax"``, the reference method's scheme; old manifests with only
     ``lo``/``hi`` of length 3)
     absolute canonical positions, each axis min/max-scaled with statistics shared by all joints.
