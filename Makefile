@@ -33,9 +33,9 @@ test-core: venv
 demo: venv
 	$(PY) -m motionrefit_addon demo --out demo_output
 
-## make bench: the speed benchmark (prints a table; last line is JSON).
+## make bench: the speed benchmark (prints a table; last line is JSON); the torch reference loop runs on every window.
 bench: venv
-	$(PY) -m motionrefit_addon bench
+	$(PY) -m motionrefit_addon bench --reference-windows 0
 
 ## make extension: the installable extension zip for this platform -> dist/
 extension: venv
