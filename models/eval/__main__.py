@@ -4,6 +4,8 @@
                           [--checkpoints DIR] [--runs 10] [--cases 64] [--threads 2]
                           [--ablations] [--retrain-evaluator] [--evaluator-only]
 
+* on a fresh clone the Bandai Namco corpus is first prepared from ``../shared`` (as ``python -m
+  models.data prepare`` does, a few minutes, once);
 * the retrieval evaluator is loaded from ``models/eval/weights/evaluator.pt`` (retrained
   deterministically when missing or with ``--retrain-evaluator``);
 * by default the models are the exported ONNX weights, run by the add-on's own engine: the shipped
@@ -73,6 +75,12 @@ def main(argv=None) -> int:
         return 0
     from models.text_cache import InstructionEmbeddings
 
+    from models.data.corpus import CORPUS_DIR, INDEX_NAME, prepare
+
+    if not (CORPUS_DIR / INDEX_NAME).exists():   # a fresh clone: the test split comes from ../shared
+        print(f"no prepared corpus in {CORPUS_DIR}: preparing it once from the shared Bandai Namco archives "
+              "(python -m models.data prepare)")
+        print(prepare(processes=max(1, args.threads)).summary())
     embed = InstructionEmbeddings.shipped(threads=args.threads)
     t0 = time.time()
     evaluator, ev_meta = load_or_train_evaluator(embed, retrain=args.retrain_evaluator, threads=args.threads)
