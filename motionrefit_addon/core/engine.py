@@ -143,13 +143,13 @@ def _heading_turn(original_model: np.ndarray, edited_model: np.ndarray) -> np.nd
     return np.unwrap((turn + np.pi) % (2.0 * np.pi) - np.pi)
 
 
-def hold_root_path(original_model: np.ndarray, edited_model: np.ndarray) -> np.ndarray:
-    """Edited keypoints ``(F, 28, 3)`` shifted frame by frame along the ground so that the pelvis follows
-    the original's ground path (model-space x and z); the pelvis height, the heading and the whole body
-    relative to the pelvis stay the edit's. For edits that should not change where the character goes
-    (an arm, the upper body) on clips already laid out in a shot."""
-    edited = np.asarray(edited_model, dtype=np.float64)
-    shift = np.asarray(original_model, dtype=np.float64)[:, 0, :] - edited[:, 0, :]
+def hold_root_path(original: np.ndarray, edited: np.ndarray) -> np.ndarray:
+    """Edited keypoints ``(F, 28, 3)`` (any rate, frame-aligned with ``original``) shifted frame by frame
+    along the ground so that the pelvis follows the original's ground path (model-space x and z); the
+    pelvis height, the heading and the whole body relative to the pelvis stay the edit's. For edits that
+    should not change where the character goes (an arm, the upper body) on clips already laid out in a shot."""
+    edited = np.asarray(edited, dtype=np.float64)
+    shift = np.asarray(original, dtype=np.float64)[:, 0, :] - edited[:, 0, :]
     shift[:, UP_AXIS] = 0.0
     return edited + shift[:, None, :]
 
