@@ -81,6 +81,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
                                          # "wall": over max(step/max_steps, minutes/max_minutes)
         "grad_clip": 1.0,
         "cfg_dropout": 0.1,
+        "pelvis_loss_weight": 1.0,       # weight of the 3 pelvis channels in the denoiser MSE (the other 81: 1)
         "ema_decay": 0.999,              # 0 disables the EMA copy of the denoiser
         "coordinator_clean_fraction": 0.5,
         "max_steps": 20000,
@@ -314,8 +315,16 @@ class Trainer:
         return pred, target, x0_hat, bt["x0"]
 
     def denoiser_loss(self, net, batch: dict) -> torch.Tensor:
+        """MSE over the non-context frames; ``train.pelvis_loss_weight`` scales the pelvis channels (0-2),
+        normalised so that the mean weight is 1 (weight 1 is the plain MSE)."""
         pred, target, _, _ = self.denoiser_outputs(net, batch)
-        return F.mse_loss(pred[:, CONTEXT:], target[:, CONTEXT:])
+        err = (pred[:, CONTEXT:] - target[:, CONTEXT:]) ** 2
+        w = float(self.cfg["train"]["pelvis_loss_weight"])
+        if w == 1.0:
+            return err.mean()
+        weight = torch.ones(err.shape[-1], device=err.device)
+        weight[:3] = w
+        return (err * (weight / weight.mean())).mean()
 
     def coordinator_loss(self, net, batch: dict):
         bt = {k: v.to(self.device) for k, v in batch.items()}

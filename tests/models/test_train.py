@@ -182,3 +182,23 @@ def test_ddp_two_gloo_ranks_stay_in_sync(tmp_path):
     digests = {(tmp_path / "out" / f"rank{r}.sha").read_text() for r in (0, 1)}
     assert len(digests) == 1                                   # both ranks hold the same weights
     assert T.load_checkpoint(tmp_path / "out" / "last.pt")["step"] == 4
+
+
+def test_pelvis_loss_weight_reweights_only_the_pelvis_channels(data):
+    """``train.pelvis_loss_weight`` scales the 3 pelvis channels of the MSE (mean weight kept at 1): weight 1
+    is the plain MSE, and a batch whose only error is on the pelvis scores exactly w / mean(w) of it."""
+    trainer = T.Trainer(tiny(), data, synthetic_embed, torch.device("cpu"))
+    batch = trainer.denoiser_batch(np.random.default_rng(0), torch.Generator().manual_seed(0), 8, dropout=0.0)
+    net = trainer.denoiser
+    plain = float(trainer.denoiser_loss(net, batch))
+    _, target, _, _ = trainer.denoiser_outputs(net, batch)
+    assert plain == pytest.approx(float(torch.nn.functional.mse_loss(
+        trainer.denoiser_outputs(net, batch)[0][:, 2:], target[:, 2:])), rel=1e-6)
+    weighted = T.Trainer(tiny(pelvis_loss_weight=10.0), data, synthetic_embed, torch.device("cpu"))
+    weighted.denoiser.load_state_dict(net.state_dict())
+    pred, target, _, _ = weighted.denoiser_outputs(weighted.denoiser, batch)
+    err = ((pred - target)[:, 2:] ** 2).mean(dim=(0, 1))
+    mean_w = (10.0 * 3 + 81) / 84
+    expect = float((10.0 * err[:3].sum() + err[3:].sum()) / 84 / mean_w)
+    assert float(weighted.denoiser_loss(weighted.denoiser, batch)) == pytest.approx(expect, rel=1e-5)
+    assert expect != pytest.approx(plain, rel=1e-3)
