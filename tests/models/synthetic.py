@@ -9,6 +9,8 @@ legs, swinging wide and held up.
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from motionrefit_addon.core.canonical import canonicalize
@@ -17,6 +19,8 @@ from motionrefit_addon.core import quaternion as Q
 from motionrefit_addon.core.skeleton import JOINT_INDEX, KEYPOINT_JOINTS, neutral_skeleton
 
 FPS = 10.0
+#: the tiny training config the model tests train with
+TINY_CONFIG = Path(__file__).resolve().parents[2] / "models" / "configs" / "tiny.json"
 INSTRUCTIONS = ("raise the left arm", "walk faster", "swing the arms more", "crouch while walking")
 _SKEL = neutral_skeleton()
 _J = JOINT_INDEX
@@ -126,3 +130,7 @@ def synthetic_training_data():
     normalizer = Normalizer.fit(np.concatenate([batch["edited"], batch["original"]]))
     return TrainingData(SyntheticTripletSampler(), SyntheticTripletSampler(), SyntheticCoordinatorSampler(),
                         SyntheticCoordinatorSampler(), normalizer)
+
+
+def quiet(_msg) -> None:
+    """A ``log`` callback for ``models.train.train`` that prints nothing."""

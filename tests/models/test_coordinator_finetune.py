@@ -1,8 +1,6 @@
 """Coordinator at low noise: ``coordinator.t_max`` (training noise levels and the sampler's guidance gate),
 coordinator-only fine-tuning from a checkpoint (``--init-from`` + ``train.only=coordinator``) and the
 optional velocity input features."""
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -11,19 +9,7 @@ pytestmark = pytest.mark.torch
 
 from models import train as T  # noqa: E402
 from models.networks import Coordinator, CoordinatorConfig, numpy_coordinator_grad_fn  # noqa: E402
-from tests.models.synthetic import synthetic_embed, synthetic_training_data  # noqa: E402
-
-REPO = Path(__file__).resolve().parents[2]
-TINY = REPO / "models" / "configs" / "tiny.json"
-
-
-def quiet(_msg):
-    pass
-
-
-@pytest.fixture(scope="module")
-def data():
-    return synthetic_training_data()
+from tests.models.synthetic import TINY_CONFIG as TINY, quiet, synthetic_embed  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -13,25 +13,15 @@ pytestmark = pytest.mark.torch
 
 from models import train as T  # noqa: E402
 from models.text_cache import InstructionEmbeddings  # noqa: E402
-from tests.models.synthetic import synthetic_embed, synthetic_training_data  # noqa: E402
+from tests.models.synthetic import TINY_CONFIG as TINY, quiet, synthetic_embed  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
-TINY = REPO / "models" / "configs" / "tiny.json"
 
 
 def tiny(**train):
     cfg = T.load_config(TINY)
     cfg["train"].update(train)
     return cfg
-
-
-def quiet(_msg):
-    pass
-
-
-@pytest.fixture(scope="module")
-def data():
-    return synthetic_training_data()
 
 
 @pytest.fixture(scope="module")
