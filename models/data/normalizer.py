@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 from motionrefit_addon.core.normalize import FEATURES, MARGIN, Normalizer
-from motionrefit_addon.core.skeleton import NUM_KEYPOINTS
 from motionrefit_addon.core.windows import WINDOW
 
 from .corpus import Corpus
@@ -54,10 +53,7 @@ def fit_normalizer(corpus: Corpus | None = None, triplets: int = 20000, seed: in
         b = sampler.sample(min(1000, triplets - start), rng)
         for key in ("edited", "original"):
             update(b[key])
-    # the two extreme "points" in the layout, back to keypoints, so Normalizer.fit applies the one margin rule
-    extremes = Normalizer.from_layout(np.stack([lo, hi]).reshape(2, -1, 3) if root_relative
-                                      else np.stack([lo, hi])[:, None, :].repeat(NUM_KEYPOINTS, 1), root_relative)
-    norm = Normalizer.fit(extremes[None], margin=margin, root_relative=root_relative)
+    norm = Normalizer.from_range(lo, hi, margin=margin, root_relative=root_relative)
     if path is not None:
         Path(path).write_text(json.dumps({**norm.to_dict(), "margin": margin, "natural_windows_stride": 2,
                                           "triplets": triplets, "seed": seed, "split": "train",

@@ -74,7 +74,13 @@ class Normalizer:
         (84 values) when ``root_relative``, per axis (3 values) otherwise."""
         x = cls.to_layout(canonical_windows, root_relative)
         pts = x.reshape(-1, FEATURES) if root_relative else x.reshape(-1, 3)
-        lo, hi = pts.min(0), pts.max(0)
+        return cls.from_range(pts.min(0), pts.max(0), margin=margin, root_relative=root_relative)
+
+    @classmethod
+    def from_range(cls, lo, hi, margin: float = MARGIN, root_relative: bool = True) -> "Normalizer":
+        """From the data's min/max in the layout (84 values, or 3 when not ``root_relative``), widened by
+        ``margin`` of each range on both sides."""
+        lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
         pad = np.maximum((hi - lo) * margin, 1e-3)
         return cls(tuple(map(float, lo - pad)), tuple(map(float, hi + pad)), root_relative)
 
