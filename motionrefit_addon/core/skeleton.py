@@ -52,6 +52,36 @@ EVAL24 = tuple(range(22)) + (24, 26)
 #: Parent of each keypoint *within the 28-vector* (eyes hang off head, knuckles off wrists).
 KEYPOINT_PARENTS: tuple[int, ...] = tuple(PARENTS[j] for j in range(22)) + (15, 15, 20, 20, 21, 21)
 
+def _mirror_index(names) -> tuple[int, ...]:
+    """For each name, the index of its left/right counterpart (itself for centre joints)."""
+    names = list(names)
+
+    def other(n: str) -> str:
+        for a, b in (("left_", "right_"), ("right_", "left_")):
+            if n.startswith(a):
+                return b + n[len(a):]
+        return n
+
+    return tuple(names.index(other(n)) for n in names)
+
+
+#: the keypoint that plays each keypoint's role in the mirror image (x -> -x): left <-> right
+KEYPOINT_MIRROR: tuple[int, ...] = _mirror_index(KEYPOINT_NAMES)
+
+#: the body parts an edit can change, as model v2's part head predicts them from the instruction (and the
+#: add-on's automatic body-part lock reads them): keypoint indices of each part; "root" is the pelvis's path
+_HAND = ("index", "middle", "pinky", "ring", "thumb")
+EDIT_PARTS: dict[str, tuple[int, ...]] = {
+    "left_arm": tuple(i for i, n in enumerate(KEYPOINT_NAMES) if n.startswith("left_") and
+                      (n[5:] in ("collar", "shoulder", "elbow", "wrist") or n[5:].startswith(_HAND))),
+    "right_arm": tuple(i for i, n in enumerate(KEYPOINT_NAMES) if n.startswith("right_") and
+                       (n[6:] in ("collar", "shoulder", "elbow", "wrist") or n[6:].startswith(_HAND))),
+    "legs": tuple(i for i, n in enumerate(KEYPOINT_NAMES) if n.split("_")[-1] in ("hip", "knee", "ankle", "foot")),
+    "head_torso": tuple(i for i, n in enumerate(KEYPOINT_NAMES) if n.startswith(("spine", "neck", "head", "jaw"))
+                        or "eye" in n),
+    "root": (0,),
+}
+
 #: Alternative bone names accepted when reading user rigs (Meshcapade naming).
 NAME_ALIASES: dict[str, tuple[str, ...]] = {
     "left_eye_smplhf": ("left_eye",),
