@@ -7,7 +7,8 @@ Commands:
 * ``splits``: write ``models/data/splits.json`` (by take, stratified; see ``splits.py``).
 * ``stats [--markdown]``: clips, hours and frames per content and style, per split.
 * ``check-masks``: motion-energy check of ``annotations/masks.json`` against the clips.
-* ``normalizer``: fit ``models/data/normalizer.json`` over training windows.
+* ``normalizer``: fit ``models/data/normalizer.json`` over training windows (``--velocity``: model v2's
+  ``normalizer_v2.json``, the same ranges with the pelvis's ground-plane channels as per-frame velocities).
 * ``sheet --out docs/figures/triplets.png``: stick-figure sheet of a few triplets.
 * ``bench``: triplet-sampler throughput (windows/s) on one core.
 """
@@ -60,10 +61,13 @@ def cmd_check_masks(args) -> int:
 
 
 def cmd_normalizer(args) -> int:
-    from .normalizer import NORMALIZER_PATH, fit_normalizer
-    norm = fit_normalizer()
+    from .normalizer import NORMALIZER_PATH, NORMALIZER_V2_PATH, fit_normalizer, fit_velocity_normalizer
+    if args.velocity:
+        norm, path = fit_velocity_normalizer(), NORMALIZER_V2_PATH
+    else:
+        norm, path = fit_normalizer(), NORMALIZER_PATH
     mpu = norm.metres_per_unit()
-    print(f"wrote {NORMALIZER_PATH}: {norm.kind}, {len(norm.lo)} ranges; 1 feature unit = "
+    print(f"wrote {path}: {norm.kind}, {len(norm.lo)} ranges; 1 feature unit = "
           f"{100 * mpu.min():.1f}-{100 * mpu.max():.1f} cm (pelvis {100 * mpu[:3].max():.0f} cm)")
     return 0
 
@@ -97,7 +101,9 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("check-masks", help="motion-energy check of the content masks")
     p.add_argument("--verbose", action="store_true")
     p.set_defaults(func=cmd_check_masks)
-    p = sub.add_parser("normalizer", help="fit models/data/normalizer.json")
+    p = sub.add_parser("normalizer", help="fit models/data/normalizer.json (--velocity: normalizer_v2.json)")
+    p.add_argument("--velocity", action="store_true",
+                   help="model v2: normalizer.json's ranges with the pelvis's ground channels as velocities")
     p.set_defaults(func=cmd_normalizer)
     p = sub.add_parser("sheet", help="stick-figure sheet of triplets")
     p.add_argument("--out", default="docs/figures/triplets.png")

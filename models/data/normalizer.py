@@ -21,6 +21,8 @@ from .splits import split_ids
 from .triplets import TripletSampler, canonicalize_windows
 
 NORMALIZER_PATH = Path(__file__).resolve().parent / "normalizer.json"
+#: model v2's normaliser: ``normalizer.json``'s ranges, with the pelvis's ground-plane channels as velocities
+NORMALIZER_V2_PATH = Path(__file__).resolve().parent / "normalizer_v2.json"
 
 
 def natural_windows(corpus: Corpus, stride: int = 2) -> np.ndarray:
@@ -58,6 +60,32 @@ def fit_normalizer(corpus: Corpus | None = None, triplets: int = 20000, seed: in
         Path(path).write_text(json.dumps({**norm.to_dict(), "margin": margin, "natural_windows_stride": 2,
                                           "triplets": triplets, "seed": seed, "split": "train",
                                           "clips": len(corpus)}, indent=1) + "\n")
+    return norm
+
+
+def fit_velocity_normalizer(base: Normalizer | None = None, corpus: Corpus | None = None,
+                            path: Path | None = NORMALIZER_V2_PATH, margin: float = MARGIN) -> Normalizer:
+    """The ``root_velocity_minmax`` normaliser of model v2: ``base``'s ranges (default: the committed
+    ``normalizer.json``) for the 82 channels whose meaning is unchanged, so a network trained with
+    ``base`` can be warm-started, and the pelvis's ground-plane channels refitted as per-frame
+    displacements over every natural training window (stride 2), widened by ``margin``. Faster edits than
+    the corpus's fastest frame are clamped at sampling (the range ends near 6 m/s)."""
+    base = base or load_normalizer()
+    if not base.root_relative or len(base.lo) != FEATURES:
+        raise ValueError("the base normaliser must be pelvis-relative with one range per channel")
+    corpus = corpus if corpus is not None else Corpus.load(split_ids("train"))
+    windows = natural_windows(corpus)
+    vel = Normalizer.to_layout(windows, True, True)[..., 1:, 0, :].reshape(-1, 3)
+    lo, hi = np.array(base.lo), np.array(base.hi)
+    for ch in (0, 2):
+        a, b = float(vel[:, ch].min()), float(vel[:, ch].max())
+        pad = max((b - a) * margin, 1e-3)
+        lo[ch], hi[ch] = a - pad, b + pad
+    norm = Normalizer(tuple(map(float, lo)), tuple(map(float, hi)), True, True)
+    if path is not None:
+        Path(path).write_text(json.dumps({**norm.to_dict(), "margin": margin, "natural_windows_stride": 2,
+                                          "split": "train", "clips": len(corpus),
+                                          "base": "normalizer.json (channels 1 and 3-83 unchanged)"}, indent=1) + "\n")
     return norm
 
 

@@ -22,10 +22,28 @@ dataset-2 (wave-/raise-up- left/right/both, same style, DTW-aligned).
 
 Windows are ``WINDOW`` = 16 frames at ``MODEL_FPS`` = 10 from the model-rate corpus; outputs are
 canonical keypoints, each window canonicalised by its own first frame (core canonical rule).
+
+Model v2's augmentations (all off by default, so the first models' triplets are unchanged):
+
+* ``source_context_prob``: that share of non-temporal triplets starts from the *original's* first two
+  frames and ramps the edit in over ``ramp_frames`` frames after them (progress 0), as the sampler's first
+  window does (it has only the source's frames as context). Without it every training context already
+  carries the edit, and the model learns to continue its context instead of reading the instruction.
+* ``speed_prob``: that share of body-part and adjustment sources plays at a random speed in
+  ``speed_range`` (log-uniform), so slow walks are as common as the corpus's brisk ones; the edit's own
+  motion (the target part, the adjustment) is not time-scaled. Style pairs and speed adjustments keep their
+  takes' own timing (speed is what they are about).
+* ``mirror_prob``: that share of triplets is mirrored (x -> -x, left and right keypoints swapped, and the
+  words "left"/"right" swapped in the instruction), so every sided phrasing is seen for both sides.
+
+Every triplet also carries ``parts`` (n, 5): which of :data:`~motionrefit_addon.core.skeleton.EDIT_PARTS`
+the edit changed (:func:`changed_parts`: local joint rotations, the root's path), the target of model v2's
+part head.
 """
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,7 +51,8 @@ import numpy as np
 
 from motionrefit_addon.core import quaternion as Q
 from motionrefit_addon.core.canonical import heading, yaw_matrix
-from motionrefit_addon.core.windows import STRIDE, WINDOW, progress_indicators
+from motionrefit_addon.core.skeleton import EDIT_PARTS, KEYPOINT_MIRROR
+from motionrefit_addon.core.windows import CONTEXT, STRIDE, WINDOW, progress_indicators
 
 from . import adjust as A
 from .blend import blend_rotations, body_keypoints
@@ -52,6 +71,15 @@ PAIRED_GROUPS = (("wave-left-hand", "wave-right-hand", "wave-both-hands"),
                  ("raise-up-left-hand", "raise-up-right-hand", "raise-up-both-hands"))
 _FEET = [7, 8, 10, 11]  # ankles and feet in the 28-vector
 _Y = np.array([0.0, 1.0, 0.0])
+#: a part counts as changed by the edit (the part head's labels) when one of its joints' local rotation differs
+#: from the original's by more than this on average over the window (degrees); the root when its canonical
+#: path moves more than ``ROOT_THRESHOLD_M`` on average or the pelvis turns by more than the angle
+PART_THRESHOLD_DEG = 8.0
+ROOT_THRESHOLD_M = 0.05
+#: joints (of the 22-joint body) of each part: the keypoints of EDIT_PARTS that are joints
+PART_JOINTS = {name: [j for j in idx if j < 22] for name, idx in EDIT_PARTS.items()}
+_SIDE_WORDS = re.compile(r"(?<![A-Za-z])(leftwards|rightwards|left|right)(?![A-Za-z])", re.IGNORECASE)
+_SWAP = {"left": "right", "right": "left", "leftwards": "rightwards", "rightwards": "leftwards"}
 
 
 @dataclass(frozen=True)
@@ -69,6 +97,23 @@ class TripletConfig:
     fixed_pairs_only: bool = False                    # MotionCutMix off (ablation)
     keep_timing: bool = True                          # paired takes: DTW-aligned start, own speed
     seed: int = 0                                     # pairing of style takes (not the sampling rng)
+    source_context_prob: float = 0.0                  # v2: start from the original's frames, edit ramps in
+    ramp_frames: tuple[int, int] = (2, 6)             # v2: frames of that ramp after the context
+    speed_prob: float = 0.0                           # v2: time-scale the source of body-part/adjust edits
+    speed_range: tuple[float, float] = (0.6, 1.4)     # v2: its speed factors (log-uniform)
+    mirror_prob: float = 0.0                          # v2: mirror the triplet, swapping left/right words
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "TripletConfig":
+        d = dict(d or {})
+        known = set(cls.__dataclass_fields__)
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown triplet settings {sorted(unknown)}; known: {sorted(known)}")
+        for k in ("alpha_range", "temporal_windows", "ramp_frames", "speed_range"):
+            if k in d:
+                d[k] = tuple(d[k])
+        return cls(**d)
 
     def kind_probabilities(self) -> tuple[tuple[str, ...], np.ndarray]:
         ratios = {"body_part": 0.5, "style": 0.5} if self.fixed_pairs_only else dict(self.ratios)
@@ -114,6 +159,41 @@ def align_to_first_frame(rot: np.ndarray, root: np.ndarray, ref_rot: np.ndarray,
     ref_start = ref_root[:, :1] * np.array([1.0, 0.0, 1.0])
     out_root = np.matmul(root - start, yaw_matrix(delta).transpose(0, 2, 1)) + ref_start
     return out_rot, out_root
+
+
+def mirror_windows(kp: np.ndarray) -> np.ndarray:
+    """Mirror image of canonical keypoints ``(..., 28, 3)``: x negated, left and right keypoints swapped.
+    A canonical window stays canonical (pelvis at the origin, first frame facing +Z)."""
+    out = np.array(kp)[..., list(KEYPOINT_MIRROR), :]
+    out[..., 0] *= -1.0
+    return out
+
+
+def swap_sides(text: str) -> str:
+    """``text`` with the words left/right (and leftwards/rightwards) swapped, keeping their capitals."""
+    def repl(m):
+        word = m.group(0)
+        new = _SWAP[word.lower()]
+        return new.capitalize() if word[0].isupper() else new
+    return _SIDE_WORDS.sub(repl, text)
+
+
+def changed_parts(edit_rot: np.ndarray, orig_rot: np.ndarray, edited: np.ndarray, original: np.ndarray) -> np.ndarray:
+    """``(n, len(EDIT_PARTS))`` float32 0/1: the parts the edit changed. ``*_rot (n, 16, 22, 4)`` local joint
+    rotations, ``edited``/``original`` ``(n, 16, 28, 3)`` canonical keypoints. A limb or the torso counts when
+    one of its joints turns by more than :data:`PART_THRESHOLD_DEG` on average over the window (local
+    rotations: a bent spine does not mark the arms it carries); the root when its canonical path moves by
+    more than :data:`ROOT_THRESHOLD_M` on average or the pelvis turns by more than the angle."""
+    dot = np.abs(np.sum(edit_rot * orig_rot, axis=-1)).clip(0.0, 1.0)
+    angle = np.degrees(2.0 * np.arccos(dot)).mean(axis=1)          # (n, 22) mean over frames
+    out = np.zeros((len(edited), len(EDIT_PARTS)), np.float32)
+    for k, name in enumerate(EDIT_PARTS):
+        if name == "root":
+            path = np.linalg.norm(edited[..., 0, :] - original[..., 0, :], axis=-1).mean(-1)
+            out[:, k] = (path > ROOT_THRESHOLD_M) | (angle[:, 0] > PART_THRESHOLD_DEG)
+        else:
+            out[:, k] = angle[:, PART_JOINTS[name]].max(-1) > PART_THRESHOLD_DEG
+    return out
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:
@@ -212,6 +292,17 @@ class _WindowSource:
         c = self.corpus
         return (c.rotations[idx].astype(np.float64), c.root[idx].astype(np.float64),
                 c.keypoints[idx].astype(np.float64))
+
+    def gather_scaled(self, clips: np.ndarray, starts: np.ndarray, speed: np.ndarray):
+        """:meth:`gather`, with sample ``i`` played ``speed[i]`` times as fast from ``starts[i]`` (fractional
+        frames; keypoints by FK). Samples at speed 1 are gathered exactly."""
+        rot, root, kp = self.gather(clips, starts)
+        scaled = np.flatnonzero(speed != 1.0)
+        if len(scaled):
+            frames = starts[scaled, None] + speed[scaled, None] * self.frame_offsets
+            rot[scaled], root[scaled] = self.gather_fractional(clips[scaled], frames)
+            kp[scaled] = body_keypoints(self.skeleton, rot[scaled], root[scaled])
+        return rot, root, kp
 
     def gather_fractional(self, clips: np.ndarray, frames: np.ndarray):
         """Windows at fractional in-clip frames ``(m, W)`` (slerp rotations, lerp root)."""
@@ -370,15 +461,30 @@ class TripletSampler:
     def _empty_meta(self, m: int):
         return np.zeros(m, dtype=bool), np.ones((m, WINDOW))
 
+    def _speeds(self, m: int, rng: np.random.Generator) -> np.ndarray:
+        """Per-sample playback speed of a source window: 1, or with ``speed_prob`` log-uniform in ``speed_range``."""
+        speed = np.ones(m)
+        if self.config.speed_prob > 0:
+            on = rng.random(m) < self.config.speed_prob
+            lo, hi = self.config.speed_range
+            speed[on] = np.exp(rng.uniform(np.log(lo), np.log(hi), size=int(on.sum())))
+        return speed
+
+    def _source_windows(self, pool: np.ndarray, m: int, rng: np.random.Generator):
+        """``m`` source windows from ``pool`` at :meth:`_speeds`: (clips, starts, rot, root, kp)."""
+        speed = self._speeds(m, rng)
+        need = int(np.ceil(speed.max(initial=1.0) * (WINDOW - 1))) + 1
+        clips, starts = self.windows.random_windows(pool, m, rng, min_length=max(need, WINDOW))
+        return (clips, starts) + self.windows.gather_scaled(clips, starts, speed)
+
     def _body_part(self, m: int, rng: np.random.Generator) -> _Batch:
         if self.config.fixed_pairs_only:
             return self._arm_pairs(m, rng)
         W = self.windows
-        src_clip, src_start = W.random_windows(self.all_clips, m, rng)
+        src_clip, src_start, s_rot, s_root, s_kp = self._source_windows(self.all_clips, m, rng)
         contents = [self.annotated[int(i)] for i in rng.integers(len(self.annotated), size=m)]
         tgt_clip = np.array([self.by_content[c][int(rng.integers(len(self.by_content[c])))] for c in contents])
         tgt_start = np.floor(rng.random(m) * (self.corpus.lengths[tgt_clip] - WINDOW + 1)).astype(np.int64)
-        s_rot, s_root, s_kp = W.gather(src_clip, src_start)
         t_rot, t_root, _ = W.gather(tgt_clip, tgt_start)
         t_rot, t_root = align_to_first_frame(t_rot, t_root, s_rot, s_root)
         masks = [self.masks.for_content(c) for c in contents]
@@ -479,8 +585,7 @@ class TripletSampler:
                 e_rot, e_root = W.gather_fractional(clips, A.time_scale(starts, speed, WINDOW))
                 sides = [None] * k
             else:
-                clips, starts = W.random_windows(pool, k, rng)
-                o_rot, o_root, o_kp = W.gather(clips, starts)
+                clips, starts, o_rot, o_root, o_kp = self._source_windows(pool, k, rng)
                 if adj.sided:  # the hand the content names (lowering a raised hand), else either
                     named = [A.content_side(self.corpus.labels[c].content) for c in clips]
                     coin = rng.random(k) < 0.5
@@ -545,23 +650,57 @@ class TripletSampler:
                 parts.append(gen[kind](len(idx), rng))
                 order.append(idx)
         b = _Batch.place(parts, order)
+        progress = b.progress.copy()
+        if self.config.source_context_prob > 0:
+            self._ramp_in_from_source(b, progress, rng)
         edited = body_keypoints(self.corpus.skeleton, b.edit_rot, b.edit_root)
         if b.ground_fix.any():
             g = b.ground_fix
             dy = b.orig_kp[g][..., _FEET, 1].min(-1) - edited[g][..., _FEET, 1].min(-1)
             edited[g, ..., 1] += dy[..., None]
-        progress = b.progress + rng.uniform(-1, 1, size=n) * self.config.progress_jitter
+        progress = progress + rng.uniform(-1, 1, size=n) * self.config.progress_jitter
+        edited, original = canonicalize_windows(edited), canonicalize_windows(b.orig_kp)
+        instruction, detail = list(b.instruction), list(b.detail)
+        parts = changed_parts(b.edit_rot, b.orig_rot, edited, original)
+        if self.config.mirror_prob > 0:
+            mirrored = np.flatnonzero(rng.random(n) < self.config.mirror_prob)
+            edited[mirrored], original[mirrored] = mirror_windows(edited[mirrored]), mirror_windows(original[mirrored])
+            sides = [list(EDIT_PARTS).index("left_arm"), list(EDIT_PARTS).index("right_arm")]
+            parts[np.ix_(mirrored, sides)] = parts[np.ix_(mirrored, sides[::-1])]
+            for i in mirrored:
+                instruction[i], detail[i] = swap_sides(instruction[i]), swap_sides(detail[i]) + "|mirrored"
         return {
-            "edited": canonicalize_windows(edited).astype(np.float32),
-            "original": canonicalize_windows(b.orig_kp).astype(np.float32),
-            "instruction": b.instruction,
+            "edited": edited.astype(np.float32),
+            "original": original.astype(np.float32),
+            "instruction": instruction,
             "progress": np.clip(progress, 0.0, 0.99).astype(np.float32),
             "kind": b.kind,
-            "detail": b.detail,
+            "detail": detail,
             "source_id": b.source_id,
             "target_id": b.target_id,
             "edit_weight": b.weight.astype(np.float32),
+            "parts": parts,
         }
+
+    def _ramp_in_from_source(self, b: _Batch, progress: np.ndarray, rng: np.random.Generator) -> None:
+        """In place: a ``source_context_prob`` share of the non-temporal triplets of ``b`` keeps the
+        original's first ``CONTEXT`` frames and cross-fades the edit in over ``ramp_frames`` frames after
+        them (root velocity blended, see :func:`crossfade`); their progress becomes 0, the sampler's first
+        window's. Temporal triplets keep their own spans and progress."""
+        n = len(progress)
+        eligible = np.array([k != "temporal" for k in b.kind])
+        chosen = np.flatnonzero(eligible & (rng.random(n) < self.config.source_context_prob))
+        if not len(chosen):
+            return
+        lo, hi = self.config.ramp_frames
+        length = rng.integers(lo, hi + 1, size=len(chosen))[:, None]
+        ramp = _smoothstep((np.arange(WINDOW)[None, :] - (CONTEXT - 1)) / length)
+        rot, root = crossfade(b.orig_rot[chosen], b.orig_root[chosen], b.edit_rot[chosen], b.edit_root[chosen], ramp)
+        b.edit_rot[chosen], b.edit_root[chosen] = rot, root
+        b.weight[chosen] = b.weight[chosen] * ramp
+        progress[chosen] = 0.0
+        for i in chosen:
+            b.detail[i] = b.detail[i] + "|source_context"
 
 
 class CoordinatorSampler:
