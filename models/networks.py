@@ -10,6 +10,11 @@ Denoiser
     frame token  = (Linear(x_t) + Linear(original)) / 2  (+ a learned flag on the 2 clean context frames)
     condition    = MLP(sinusoid(t)) + Linear(text 384 -> d) + MLP(sinusoid(100 * progress))
     output       = Linear(d -> 84) of the 16 frame tokens (an x0 or eps prediction, see the diffusion config)
+    part head    = (``part_head``, model v2) MLP(Linear(text)) -> one logit per edit part
+                   (``motionrefit_addon.core.skeleton.EDIT_PARTS``): which parts the instruction changes.
+                   It reads the denoiser's own text projection, so its loss also teaches that projection to
+                   tell "left" from "right"; exported on its own (text -> probabilities) for the add-on's
+                   automatic body-part lock.
 Coordinator
     tokens = [MLP(sinusoid(t)) ; Linear(x) per frame] + learned positions
              (``velocity_features``: Linear([x, 10 * (x_f - x_{f-1})]) per frame)
@@ -25,11 +30,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from motionrefit_addon.core.skeleton import EDIT_PARTS
+
 WINDOW = 16          # frames per window (motionrefit_addon.core.windows.WINDOW)
 CONTEXT = 2          # clean context frames at the start of a window
 FEATURES = 84        # 28 keypoints x 3
 TEXT_DIM = 384       # MiniLM sentence embedding
 VELOCITY_SCALE = 10.0  # coordinator velocity features: per-frame feature deltas (std ~0.02) x 10 ~ positions' scale
+NUM_PARTS = len(EDIT_PARTS)
 
 
 def _from_dict(cls, d: dict | None):
@@ -48,6 +56,8 @@ class DenoiserConfig:
     n_heads: int = 4
     ff_mult: int = 4
     dropout: float = 0.0
+    #: model v2: an auxiliary head predicting the edited parts from the text (False: the first models' layout)
+    part_head: bool = False
 
     to_dict = asdict
 
@@ -166,8 +176,15 @@ class Denoiser(nn.Module):
         self.blocks = nn.ModuleList(Block(d, cfg.n_heads, cfg.ff_mult, cfg.dropout) for _ in range(cfg.n_layers))
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, FEATURES)
+        self.part_head = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, NUM_PARTS)) if cfg.part_head else None
         _init_weights(self)
         nn.init.normal_(self.pos, std=0.02)
+
+    def part_logits(self, text: torch.Tensor) -> torch.Tensor:
+        """``text (B,384)`` -> ``(B, NUM_PARTS)`` logits of the parts the instruction edits (``part_head`` only)."""
+        if self.part_head is None:
+            raise ValueError("this denoiser has no part head (DenoiserConfig.part_head is false)")
+        return self.part_head(self.text_proj(text))
 
     def forward(self, x_t: torch.Tensor, original: torch.Tensor, t: torch.Tensor, text: torch.Tensor,
                 progress: torch.Tensor) -> torch.Tensor:

@@ -67,7 +67,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     # at DDIM steps with t <= t_max (the sampler queries it in the final low-noise steps)
     "coordinator": {**CoordinatorConfig().to_dict(), "enabled": True, "t_max": None},
     "diffusion": {"num_steps": 100, "kind": "cosine", "prediction": "x0"},
-    "data": {"fixed_pairs_only": False, "normalizer": "models/data/normalizer.json"},
+    # triplets: models.data.triplets.TripletConfig overrides (model v2's augmentations: source_context_prob,
+    # speed_prob, mirror_prob, ...); {} = the first models' triplets
+    "data": {"fixed_pairs_only": False, "normalizer": "models/data/normalizer.json", "triplets": {}},
     "train": {
         "seed": 0,
         "batch_size": 128,               # global (split over DDP ranks)
@@ -82,6 +84,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "grad_clip": 1.0,
         "cfg_dropout": 0.1,
         "pelvis_loss_weight": 1.0,       # weight of the 3 pelvis channels in the denoiser MSE (the other 81: 1)
+        "part_loss_weight": 0.0,         # weight of the part head's BCE (model.part_head; 0 = no part loss)
+        "coordinator_every": 1,          # train the coordinator on every k-th step only (it ships off: spend less)
         "ema_decay": 0.999,              # 0 disables the EMA copy of the denoiser
         "coordinator_clean_fraction": 0.5,
         "max_steps": 20000,
@@ -192,7 +196,8 @@ def real_training_data(cfg: dict) -> TrainingData:
     from .data.corpus import Corpus
     from .data.splits import split_ids
 
-    triplet_cfg = TripletConfig(fixed_pairs_only=bool(cfg["data"]["fixed_pairs_only"]))
+    triplet_cfg = TripletConfig.from_dict({**cfg["data"].get("triplets", {}),
+                                           "fixed_pairs_only": bool(cfg["data"]["fixed_pairs_only"])})
     train_corpus, val_corpus = Corpus.load(split_ids("train")), Corpus.load(split_ids("val"))
     return TrainingData(
         triplets=TripletSampler(train_corpus, split="train", config=triplet_cfg),
@@ -250,6 +255,7 @@ class Trainer:
         self.run_start = time.monotonic()
         self.history: list[dict] = []
         self._val_cache: dict | None = None
+        self.warm_restart_at: int | None = None   # step of a compact-state resume (its warm-up restarts)
 
     # -- learning rate -------------------------------------------------------------------------
     def minutes(self) -> float:
@@ -261,6 +267,9 @@ class Trainer:
         tc = self.cfg["train"]
         if step < tc["warmup_steps"]:
             return (step + 1) / tc["warmup_steps"]
+        restart = 1.0      # after a compact-state resume (fresh optimiser moments) the warm-up is repeated
+        if self.warm_restart_at is not None and step - self.warm_restart_at < tc["warmup_steps"]:
+            restart = (step - self.warm_restart_at + 1) / tc["warmup_steps"]
         span = max(tc["max_steps"] - tc["warmup_steps"], 1)
         frac = (step - tc["warmup_steps"]) / span
         if tc["lr_clock"] == "wall" and tc["max_minutes"]:
@@ -269,7 +278,7 @@ class Trainer:
             raise ValueError(f"train.lr_clock must be 'steps' or 'wall', got {tc['lr_clock']!r}")
         frac = min(frac, 1.0)
         lo = tc["min_lr_fraction"]
-        return lo + (1 - lo) * 0.5 * (1 + math.cos(math.pi * frac))
+        return restart * (lo + (1 - lo) * 0.5 * (1 + math.cos(math.pi * frac)))
 
     # -- batches -------------------------------------------------------------------------------
     def denoiser_batch(self, rng: np.random.Generator, gen: torch.Generator, n: int, dropout: float,
@@ -284,7 +293,10 @@ class Trainer:
         t = torch.randint(0, self.schedule.num_steps, (n,), generator=gen)
         noise = torch.randn(x0.shape, generator=gen)
         progress = torch.from_numpy(np.asarray(b["progress"], dtype=np.float32))
-        return {"x0": x0, "original": orig, "text": text, "t": t, "noise": noise, "progress": progress}
+        out = {"x0": x0, "original": orig, "text": text, "t": t, "noise": noise, "progress": progress}
+        if "parts" in b:
+            out["parts"] = torch.from_numpy(np.asarray(b["parts"], dtype=np.float32))
+        return out
 
     def coordinator_batch(self, rng: np.random.Generator, gen: torch.Generator, n: int, sampler=None) -> dict:
         b = (sampler or self.data.coordinator).sample(n, rng)
@@ -316,15 +328,34 @@ class Trainer:
 
     def denoiser_loss(self, net, batch: dict) -> torch.Tensor:
         """MSE over the non-context frames; ``train.pelvis_loss_weight`` scales the pelvis channels (0-2),
-        normalised so that the mean weight is 1 (weight 1 is the plain MSE)."""
+        normalised so that the mean weight is 1 (weight 1 is the plain MSE); plus ``train.part_loss_weight``
+        times the part head's BCE (:meth:`part_loss`)."""
         pred, target, _, _ = self.denoiser_outputs(net, batch)
         err = (pred[:, CONTEXT:] - target[:, CONTEXT:]) ** 2
         w = float(self.cfg["train"]["pelvis_loss_weight"])
         if w == 1.0:
-            return err.mean()
-        weight = torch.ones(err.shape[-1], device=err.device)
-        weight[:3] = w
-        return (err * (weight / weight.mean())).mean()
+            loss = err.mean()
+        else:
+            weight = torch.ones(err.shape[-1], device=err.device)
+            weight[:3] = w
+            loss = (err * (weight / weight.mean())).mean()
+        pw = float(self.cfg["train"]["part_loss_weight"])
+        if pw > 0:
+            loss = loss + pw * self.part_loss(self.denoiser, batch)[0]
+        return loss
+
+    def part_loss(self, den: Denoiser, batch: dict):
+        """(BCE, accuracy) of the part head on the rows whose instruction was kept (not dropped for CFG)."""
+        text = batch["text"].to(self.device)
+        parts = batch["parts"].to(self.device)
+        kept = text.abs().sum(-1) > 0
+        if not bool(kept.any()):
+            zero = text.sum() * 0.0
+            return zero, zero
+        logits = den.part_logits(text[kept])
+        loss = F.binary_cross_entropy_with_logits(logits, parts[kept])
+        acc = ((logits > 0).float() == parts[kept]).float().mean()
+        return loss, acc
 
     def coordinator_loss(self, net, batch: dict):
         bt = {k: v.to(self.device) for k, v in batch.items()}
@@ -359,7 +390,7 @@ class Trainer:
                     for pe, p in zip(self.ema.parameters(), self.denoiser.parameters()):
                         pe.lerp_(p, 1 - d)
             out.update(loss=float(loss.detach()), lr=tc["lr"] * factor)
-        if self.coordinator_enabled:
+        if self.coordinator_enabled and s % max(int(tc["coordinator_every"]), 1) == 0:
             for g in self.coord_opt.param_groups:
                 g["lr"] = tc["coordinator_lr"] * factor
             nc = max(tc["coordinator_batch_size"] // self.world_size, 1)
@@ -402,12 +433,18 @@ class Trainer:
                 continue
             net.eval()
             _, _, x0_hat, x0 = self.denoiser_outputs(net, batches["denoiser"])
-            x0_hat = x0_hat.clamp(-1, 1)[:, CONTEXT:]
-            out[name] = float(F.mse_loss(x0_hat, x0[:, CONTEXT:]))
-            # the same estimate in metres (mean keypoint distance, cm): comparable across normalisers
+            x0_hat = torch.cat([x0[:, :CONTEXT], x0_hat.clamp(-1, 1)[:, CONTEXT:]], dim=1)
+            out[name] = float(F.mse_loss(x0_hat[:, CONTEXT:], x0[:, CONTEXT:]))
+            # the same estimate in metres (mean keypoint distance, cm): comparable across normalisers. Whole
+            # windows are decoded (a velocity layout integrates from frame 0), frames 2-15 compared
             dec = self.data.normalizer.decode
-            err = np.linalg.norm(dec(x0_hat.cpu().numpy()) - dec(x0[:, CONTEXT:].cpu().numpy()), axis=-1)
+            err = np.linalg.norm(dec(x0_hat.cpu().numpy()) - dec(x0.cpu().numpy()), axis=-1)[:, CONTEXT:]
             out[name.replace("x0_mse", "x0_cm")] = float(100.0 * err.mean())
+            # root: the pelvis's canonical path alone (cm)
+            out[name.replace("x0_mse", "root_cm")] = float(100.0 * err[..., 0].mean())
+            if net.part_head is not None and "parts" in batches["denoiser"]:
+                _, acc = self.part_loss(net, batches["denoiser"])
+                out[name.replace("x0_mse", "part_acc")] = float(acc)
         if self.coordinator_enabled:
             self.coordinator.eval()
             loss, acc = self.coordinator_loss(self.coordinator, batches["coordinator"])
@@ -457,6 +494,51 @@ class Trainer:
         self.init_from = {"path": str(path), "step": int(ck["step"]),
                           "elapsed_minutes": float(ck.get("elapsed_minutes", 0.0))}
 
+    def _load_denoiser_weights(self, weights: dict) -> None:
+        """Denoiser weights into the optimised and the EMA copy; only a part head may be missing (new)."""
+        missing, unexpected = self.denoiser.load_state_dict(weights, strict=False)
+        if unexpected or any(not k.startswith("part_head.") for k in missing):
+            raise SystemExit(f"the starting weights do not fit this denoiser (missing {missing}, unexpected "
+                             f"{unexpected}); check model.* in the config")
+        if self.ema is not None:
+            self.ema.load_state_dict(self.denoiser.state_dict())
+
+    def load_exported(self, folder: Path | str) -> None:
+        """Start from exported ONNX weights (``folder/denoiser.onnx``, e.g. the shipped ones): the denoiser's
+        parameters (:mod:`exporter.onnx_import`, parity-checked); a new part head, the coordinator, the
+        optimiser moments and the step count start afresh."""
+        from exporter.onnx_import import denoiser_state_from_onnx
+        from motionrefit_addon.core.weights import load_manifest
+
+        folder = Path(folder)
+        manifest = load_manifest(folder, required=("denoiser",))
+        base = {k: v for k, v in self.cfg["model"].items() if k != "part_head"}
+        weights = denoiser_state_from_onnx(manifest.files["denoiser"].path, DenoiserConfig.from_dict(base))
+        self._load_denoiser_weights(weights)
+        self.init_from = {"path": str(folder), "model_version": manifest.model_version}
+
+    def compact_state(self) -> dict:
+        """The small state training resumes from on another machine (:func:`save_compact_state`): the EMA
+        denoiser and the coordinator in float16, step, minutes, history; no optimiser moments (a resume
+        repeats the warm-up instead). About 2 bytes per parameter (7 MB for the 3.6 M-parameter denoiser)."""
+        half = {k: v.detach().to(torch.float16).cpu() for k, v in (self.ema or self.denoiser).state_dict().items()}
+        return {"format": COMPACT_FORMAT, "config": self.cfg, "denoiser": half,
+                "coordinator": {k: v.detach().to(torch.float16).cpu() for k, v in self.coordinator.state_dict().items()},
+                "normalizer": self.data.normalizer.to_dict(), "step": self.step_count,
+                "elapsed_minutes": self.minutes(), "history": self.history, "init_from": self.init_from}
+
+    def load_compact(self, ck: dict) -> None:
+        if ck.get("format") != COMPACT_FORMAT:
+            raise SystemExit(f"not a compact training state (format {ck.get('format')!r}, expected {COMPACT_FORMAT!r})")
+        self._load_denoiser_weights({k: v.float() for k, v in ck["denoiser"].items()})
+        self.coordinator.load_state_dict({k: v.float() for k, v in ck["coordinator"].items()})
+        self.step_count = int(ck["step"])
+        self.minutes_before = float(ck.get("elapsed_minutes", 0.0))
+        self.run_start = time.monotonic()
+        self.history = list(ck.get("history", []))
+        self.init_from = ck.get("init_from")
+        self.warm_restart_at = self.step_count
+
 
 def save_checkpoint(state: dict, out_dir: Path) -> Path:
     """Write ``out_dir/last.pt`` atomically.
@@ -476,6 +558,19 @@ def save_checkpoint(state: dict, out_dir: Path) -> Path:
 
 def load_checkpoint(path: Path | str) -> dict:
     return torch.load(path, map_location="cpu", weights_only=False)
+
+
+COMPACT_FORMAT = "motionrefit-compact-state-1"
+
+
+def save_compact_state(state: dict, path: Path | str) -> Path:
+    """Write :meth:`Trainer.compact_state` to ``path`` atomically (the file committed between sessions)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+    return path
 
 
 @dataclass
@@ -554,8 +649,16 @@ def _distributed() -> tuple[int, int]:
 def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool = False,
           data: TrainingData | None = None, embed: Callable[[list[str]], np.ndarray] | None = None,
           stop_after_steps: int | None = None, init_from: Path | str | None = None,
+          state_file: Path | str | None = None, init_weights: Path | str | None = None,
           log: Callable[[str], None] = print) -> dict:
     """Train per ``cfg`` (a merged config) into ``out_dir``; returns the final state dict.
+
+    Where the run starts, first that applies: ``resume`` and ``out_dir/last.pt`` exists (exact resume:
+    optimiser, EMA, step); ``state_file`` exists (the compact state another machine or session left, see
+    :meth:`Trainer.compact_state`: weights, step and history, optimiser afresh with a repeated warm-up);
+    ``init_from`` (a checkpoint); ``init_weights`` (an exported weights folder, e.g. the shipped one); else
+    from scratch. ``state_file`` is also rewritten at every checkpoint, so training accumulates across
+    sessions by committing that one file.
 
     ``data`` / ``embed`` default to the real samplers and the shipped text encoder.
     ``stop_after_steps`` ends this run early (checkpoint saved), like an interruption.
@@ -609,8 +712,20 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
                              "or the checkpoint's own config")
         trainer.load_state(ck)
         log(f"resumed from {ck_path} at step {trainer.step_count}")
-    elif resume and init_ck is None:
+    elif state_file is not None and Path(state_file).is_file():
+        ck = load_checkpoint(state_file)
+        if architecture(ck["config"]) != architecture(cfg):
+            raise SystemExit(f"{state_file} was trained with a different model/data config; use the config it "
+                             "records (torch.load(...)['config']) or another --state file")
+        trainer.load_compact(ck)
+        log(f"continued from the compact state {state_file} at step {trainer.step_count} "
+            f"({trainer.minutes_before:.0f} training minutes before; optimiser moments afresh, warm-up repeated)")
+    elif resume and init_ck is None and init_weights is None:
         log(f"--resume: no {ck_path} yet, starting from scratch")
+    if trainer.step_count == 0 and init_ck is None and init_weights is not None:
+        trainer.load_exported(init_weights)
+        log(f"initialised the denoiser from the exported weights {init_weights} "
+            f"(model_version {trainer.init_from['model_version']}); part head, coordinator and optimiser afresh")
     if trainer.step_count == 0 and init_ck is not None:
         trainer.load_init(init_ck, init_from, coordinator=not fresh_coordinator)
         log(f"initialised from {init_from} (step {init_ck['step']}); training "
@@ -637,6 +752,17 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
     if rank == 0 and tc["progress_bar"]:
         from tqdm import tqdm
         bar = tqdm(total=tc["max_steps"], initial=trainer.step_count, desc="train", dynamic_ncols=True, file=sys.stderr)
+    def save_all() -> None:
+        """The checkpoint (and compact state), loss plot and text-embedding table; rank 0 only."""
+        if rank != 0:
+            return
+        save_checkpoint(trainer.state(), out_dir)
+        if state_file is not None:
+            save_compact_state(trainer.compact_state(), state_file)
+        plot_history(trainer.history, out_dir / "loss.png")
+        if hasattr(embed, "save"):
+            embed.save()
+
     start = time.monotonic()
     steps_this_run = 0
     log_file = None
@@ -680,19 +806,11 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
                 dist.all_reduce(flag, op=dist.ReduceOp.MAX)
                 want_stop = int(flag.item())
             if want_stop or s % tc["checkpoint_every"] == 0:
-                if rank == 0:
-                    save_checkpoint(trainer.state(), out_dir)
-                    plot_history(trainer.history, out_dir / "loss.png")
-                    if hasattr(embed, "save"):
-                        embed.save()
+                save_all()
             if want_stop:
                 break
         else:
-            if rank == 0:
-                save_checkpoint(trainer.state(), out_dir)
-                plot_history(trainer.history, out_dir / "loss.png")
-                if hasattr(embed, "save"):
-                    embed.save()
+            save_all()
     finally:
         if bar is not None:
             bar.close()
@@ -723,6 +841,12 @@ def main(argv: list[str] | None = None, *, data: TrainingData | None = None,
     ap.add_argument("--out", default=None, help="output folder (default checkpoints/<config name>)")
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--resume", action="store_true", help="continue from OUT/last.pt if it exists")
+    ap.add_argument("--state", default=None, metavar="FILE",
+                    help="compact training state (float16 weights, step, history; ~7 MB): continue from it when "
+                         "OUT/last.pt is absent (another machine or session), rewrite it at every checkpoint")
+    ap.add_argument("--init-weights", default=None, metavar="DIR",
+                    help="start the denoiser from an exported weights folder (e.g. motionrefit_addon/weights) "
+                         "when there is nothing to resume from")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (overrides train.threads)")
     ap.add_argument("--max-minutes", type=float, default=None, help="override train.max_minutes")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=JSON",
@@ -760,7 +884,7 @@ def main(argv: list[str] | None = None, *, data: TrainingData | None = None,
     if args.init_from and Path(args.init_from).resolve() == (out / "last.pt").resolve():
         ap.error("--out must differ from the --init-from checkpoint's folder")
     state = train(cfg, out, device=args.device, resume=args.resume, data=data, embed=embed,
-                  init_from=args.init_from)
+                  init_from=args.init_from, state_file=args.state, init_weights=args.init_weights)
     if int(os.environ.get("WORLD_SIZE", 1)) > 1:
         import torch.distributed as dist
         dist.destroy_process_group()

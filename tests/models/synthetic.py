@@ -22,6 +22,10 @@ FPS = 10.0
 #: the tiny training config the model tests train with
 TINY_CONFIG = Path(__file__).resolve().parents[2] / "models" / "configs" / "tiny.json"
 INSTRUCTIONS = ("raise the left arm", "walk faster", "swing the arms more", "crouch while walking")
+#: the parts each synthetic instruction changes, in models.networks / core.skeleton EDIT_PARTS order
+#: (left_arm, right_arm, legs, head_torso, root): the part head's labels
+PARTS = {"raise the left arm": (1, 0, 0, 0, 0), "walk faster": (1, 1, 1, 0, 1),
+         "swing the arms more": (1, 1, 0, 0, 0), "crouch while walking": (0, 0, 1, 0, 1)}
 _SKEL = neutral_skeleton()
 _J = JOINT_INDEX
 
@@ -92,7 +96,8 @@ class SyntheticTripletSampler:
         instr = [INSTRUCTIONS[i] for i in rng.integers(len(INSTRUCTIONS), size=n)]
         return dict(edited=_canonical(motion_keypoints(_edit(p, instr))),
                     original=_canonical(motion_keypoints(p)), instruction=instr,
-                    progress=rng.uniform(0, 0.9, n), kind=["synthetic"] * n)
+                    progress=rng.uniform(0, 0.9, n), kind=["synthetic"] * n,
+                    parts=np.array([PARTS[t] for t in instr], np.float32))
 
 
 class SyntheticCoordinatorSampler:

@@ -192,3 +192,61 @@ def test_pelvis_loss_weight_reweights_only_the_pelvis_channels(data):
     expect = float((10.0 * err[:3].sum() + err[3:].sum()) / 84 / mean_w)
     assert float(weighted.denoiser_loss(weighted.denoiser, batch)) == pytest.approx(expect, rel=1e-5)
     assert expect != pytest.approx(plain, rel=1e-3)
+
+
+def test_part_head_learns_which_parts_an_instruction_edits(data, tmp_path):
+    cfg = tiny(max_steps=150, val_every=150, checkpoint_every=150, part_loss_weight=1.0)
+    cfg["model"]["part_head"] = True
+    before = T.Trainer(cfg, data, synthetic_embed, torch.device("cpu")).validate()
+    state = T.train(cfg, tmp_path, data=data, embed=synthetic_embed, log=quiet)
+    after = state["history"][-1]
+    assert after["val_part_acc"] >= 0.9 > before["val_part_acc"]
+    den = T.load_trained(tmp_path / "last.pt").denoiser
+    from tests.models.synthetic import PARTS
+    probs = torch.sigmoid(den.part_logits(torch.from_numpy(synthetic_embed(list(PARTS))))).detach().numpy()
+    np.testing.assert_array_equal(probs > 0.5, np.array(list(PARTS.values())) > 0)
+
+
+def test_compact_state_carries_training_to_another_machine(data, tmp_path):
+    """A run writes the small state file at each checkpoint; a run on a fresh output folder (another
+    machine, a later session) continues from it: same step, weights, history, and it keeps rewriting it."""
+    cfg = tiny(max_steps=6, checkpoint_every=3, val_every=3, log_every=1)
+    state_file = tmp_path / "state" / "v.pt"
+    first = T.train(cfg, tmp_path / "a", data=data, embed=synthetic_embed, state_file=state_file, log=quiet)
+    compact = T.load_checkpoint(state_file)
+    assert compact["format"] == T.COMPACT_FORMAT and compact["step"] == 6
+    assert all(v.dtype == torch.float16 for v in compact["denoiser"].values())
+    assert state_file.stat().st_size < 0.6 * (tmp_path / "a" / "last.pt").stat().st_size
+    messages = []
+    more = tiny(max_steps=9, checkpoint_every=3, val_every=3, log_every=1)
+    trainer = T.Trainer(more, data, synthetic_embed, torch.device("cpu"))
+    trainer.load_compact(compact)
+    for name, tensor in first["denoiser"].items():        # the EMA weights, to float16 precision
+        torch.testing.assert_close(trainer.denoiser.state_dict()[name], tensor.half().float())
+    restarted = trainer.lr_factor(6)
+    trainer.warm_restart_at = None
+    assert restarted == pytest.approx(trainer.lr_factor(6) / more["train"]["warmup_steps"])   # warm-up repeated
+    second = T.train(more, tmp_path / "b", data=data, embed=synthetic_embed, state_file=state_file,
+                     log=messages.append)
+    assert any("compact state" in m and "step 6" in m for m in messages)
+    assert second["step"] == 9 and T.load_checkpoint(state_file)["step"] == 9
+    assert [h["step"] for h in second["history"]][:len(first["history"])] == [h["step"] for h in first["history"]]
+    other = tiny(max_steps=12)
+    other["model"]["d_model"] = 16
+    with pytest.raises(SystemExit, match="different model"):
+        T.train(other, tmp_path / "c", data=data, embed=synthetic_embed, state_file=state_file, log=quiet)
+
+
+def test_training_starts_from_exported_weights(data, tmp_path):
+    """--init-weights: the denoiser starts as the exported ONNX graph computes (parity-checked import)."""
+    cfg = tiny(max_steps=3, checkpoint_every=3, val_every=3)
+    trained = T.train(cfg, tmp_path / "run", data=data, embed=synthetic_embed, log=quiet)
+    from exporter.__main__ import main as export_main
+    export_main(["denoiser", "--checkpoints", str(tmp_path / "run"), "--out", str(tmp_path / "w")])
+    cfg2 = tiny(max_steps=3)
+    cfg2["model"]["part_head"] = True          # a new head may be added on top of the exported network
+    trainer = T.Trainer(cfg2, data, synthetic_embed, torch.device("cpu"))
+    trainer.load_exported(tmp_path / "w")
+    for name, tensor in trained["denoiser"].items():
+        torch.testing.assert_close(trainer.denoiser.state_dict()[name], tensor, atol=1e-6, rtol=1e-6)
+    assert trainer.init_from["model_version"] == "step-3"
