@@ -14,6 +14,10 @@ Graphs (all float32):
   traced with ``make_fx`` (real tensors, batch 1: the sampler's batch; the add-on loops for more)
   and the traced GraphModule exported with dynamo (``onnx-export-notes.md`` §1).
 
+* ``part_head.onnx`` (model v2, when the denoiser has a part head): ``text (B,384)`` -> ``parts (B,5)``, the
+  probability that the instruction edits each of ``constants.edit_parts`` (left arm, right arm, legs, head
+  and torso, root), for the add-on's automatic body-part lock.
+
 Parity (checked before anything is written to the manifest): denoiser max abs difference
 <= :data:`DENOISER_ATOL` against torch on random and real-like inputs (noised smooth windows at
 every step range, unit text embeddings and the all-zero unconditional text), several batch sizes;
@@ -37,6 +41,8 @@ from .text_encoder import median_ms, strip_metadata
 
 DENOISER_FILE = "denoiser.onnx"
 COORDINATOR_FILE = "coordinator.onnx"
+PART_HEAD_FILE = "part_head.onnx"
+PART_ATOL = 1e-5
 DENOISER_INPUTS = ("x_t", "original", "t", "text", "progress")
 DENOISER_ATOL = 1e-4
 GRAD_RTOL = 1e-4
@@ -143,6 +149,56 @@ def export_coordinator(coordinator, path: Path) -> Path:
     _write(program.model_proto, Path(path),
            "MotionReFit coordinator guidance (x, t) -> (score = natural probability, grad = d sum(score)/dx), batch 1")
     return Path(path)
+
+
+class _PartProbabilities:
+    """``text -> sigmoid(part logits)`` of a denoiser with a part head, as a module to export."""
+
+    def __new__(cls, denoiser):
+        import torch
+
+        class PartProbabilities(torch.nn.Module):
+            def __init__(self, den):
+                super().__init__()
+                self.den = den
+
+            def forward(self, text):
+                return torch.sigmoid(self.den.part_logits(text))
+
+        return PartProbabilities(denoiser).eval()
+
+
+def export_part_head(denoiser, path: Path) -> Path:
+    """Write the part head (``text (B,384) -> parts (B,5)`` probabilities, dynamic batch) as ``path``."""
+    import torch
+
+    batch = torch.export.Dim("batch")
+    text = torch.randn(2, 384, generator=torch.Generator().manual_seed(0))
+    program = torch.onnx.export(_PartProbabilities(denoiser), (text,), None, input_names=["text"],
+                                output_names=["parts"], dynamic_shapes={"text": {0: batch}},
+                                dynamo=True, external_data=False, verbose=False)
+    model = program.model_proto
+    for vi in list(model.graph.input) + list(model.graph.output):
+        vi.type.tensor_type.shape.dim[0].dim_param = "batch"
+    _write(model, Path(path), "MotionReFit part head text -> probability that each edit part changes")
+    return Path(path)
+
+
+def part_head_parity(denoiser, onnx_path: Path) -> NetworkParity:
+    import torch
+
+    sess = open_session(onnx_path, threads=1)
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for b in (1, 4):
+        text = rng.standard_normal((b, 384)).astype(np.float32)
+        text /= np.linalg.norm(text, axis=1, keepdims=True)
+        with torch.no_grad():
+            ref = torch.sigmoid(denoiser.part_logits(torch.from_numpy(text))).numpy()
+        got = sess.run(["parts"], {"text": text})[0]
+        worst = max(worst, float(np.abs(got - ref).max()))
+    latency = median_ms(lambda: sess.run(["parts"], {"text": text[:1]}))
+    return NetworkParity("part_head", Path(onnx_path).stat().st_size, worst, worst, latency, worst <= PART_ATOL)
 
 
 # -- parity -----------------------------------------------------------------------------------
@@ -278,8 +334,8 @@ def manifest_fields(ck: dict, ck_path: Path) -> dict[str, Any]:
         # through Normalizer, the one definition: keeps its kind (layout) along with the ranges
         "constants": {"normalizer": Normalizer.from_dict(ck["normalizer"]).to_dict(),
                       "diffusion": diffusion},
-        "sampler_defaults": {k: sampler[k] for k in ("steps", "guidance", "coordinator_strength", "coordinator_steps")
-                             if k in sampler} | coordinator_t_max,
+        "sampler_defaults": {k: sampler[k] for k in ("steps", "guidance", "root_guidance", "coordinator_strength",
+                                                     "coordinator_steps") if k in sampler} | coordinator_t_max,
         "checkpoint": {"path": _display_path(ck_path), "sha256": sha256_of(ck_path), "step": int(ck.get("step", 0)),
                        "fixed_pairs_only": bool((cfg.get("data") or {}).get("fixed_pairs_only", False))},
     }
@@ -304,6 +360,17 @@ def export_from_checkpoint(checkpoints: Path, out: Path, which: Sequence[str]) -
         ok &= parity.ok
         roles["denoiser"] = DENOISER_FILE
         info["denoiser"] = {"variant": "fp32", "max_abs_vs_torch": float(f"{parity.max_abs:.2e}")}
+        if den.part_head is not None:
+            from motionrefit_addon.core.skeleton import EDIT_PARTS
+
+            path = export_part_head(den, out / (PART_HEAD_FILE + ".new"))
+            staged.append(path)
+            parity = part_head_parity(den, path)
+            print(parity.row())
+            ok &= parity.ok
+            roles["part_head"] = PART_HEAD_FILE
+            info["part_head"] = {"max_abs_vs_torch": float(f"{parity.max_abs:.2e}")}
+            fields["constants"]["edit_parts"] = list(EDIT_PARTS)
     if "coordinator" in which:
         path = export_coordinator(coord, out / (COORDINATOR_FILE + ".new"))
         staged.append(path)

@@ -13,7 +13,9 @@ The add-on's ``weights/`` folder holds ``manifest.json`` plus the files it names
                     ``x_t, original (B,16,84)``, ``t (B,)`` float32 step, ``text (B,384)``,
                     ``progress (B,)`` -> ``prediction (B,16,84)``) and ``coordinator`` (ONNX:
                     ``x (B,16,84)``, ``t (B,)`` -> ``score (B,)``, ``grad (B,16,84)`` =
-                    d sum(score)/dx). Required roles: :data:`REQUIRED_ROLES`.
+                    d sum(score)/dx), and for model v2 ``part_head`` (ONNX: ``text (B,384)`` ->
+                    ``parts (B,5)`` probabilities, in the order of ``constants.edit_parts``).
+                    Required roles: :data:`REQUIRED_ROLES`.
 ``constants``       ``fps`` (10, model frame rate), ``window`` (16), ``context`` (2),
                     ``keypoints`` (the 28 SMPL-X joint names in feature order),
                     ``feature_layout`` (``"joint-major xyz"``: keypoint ``j`` is channels
@@ -42,7 +44,7 @@ from typing import Any
 
 FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
-ROLES = ("text_encoder", "tokenizer", "denoiser", "coordinator")
+ROLES = ("text_encoder", "tokenizer", "denoiser", "coordinator", "part_head")
 REQUIRED_ROLES = ("text_encoder", "tokenizer")
 DEFAULT_FOLDER = Path(__file__).resolve().parents[1] / "weights"
 

@@ -173,3 +173,34 @@ def test_a_denoiser_only_folder_serves_the_evaluation(tiny_checkpoint, tmp_path)
         ref = den(*[torch.from_numpy(a) for a in arrays]).numpy()
     assert np.abs(nets.denoise_fn(*arrays) - ref).max() <= 1e-4
     assert find_weights(tmp_path / "absent", folder) == {"no_mcm": folder}
+
+
+def test_part_head_exports_with_the_denoiser(tmp_path):
+    """A model-v2 checkpoint (denoiser with a part head): part_head.onnx joins the denoiser, matches torch,
+    and the manifest lists the role and the parts' order."""
+    import json
+
+    torch = pytest.importorskip("torch")
+    from exporter.networks import export_from_checkpoint
+    from models.networks import Coordinator, Denoiser
+    from tests.exporter.conftest import TINY_NORMALIZER
+    from models.train import coordinator_config, denoiser_config, merge_config, save_checkpoint
+    from motionrefit_addon.core.skeleton import EDIT_PARTS
+
+    cfg = merge_config({"model": {"d_model": 32, "n_layers": 1, "n_heads": 2, "part_head": True},
+                        "coordinator": {"d_model": 16, "n_layers": 1, "n_heads": 2}})
+    torch.manual_seed(1)
+    den, coord = Denoiser(denoiser_config(cfg)), Coordinator(coordinator_config(cfg))
+    ck_dir = tmp_path / "ck"
+    save_checkpoint({"config": cfg, "denoiser": den.state_dict(), "coordinator": coord.state_dict(),
+                     "normalizer": TINY_NORMALIZER, "step": 3}, ck_dir)
+    out = tmp_path / "w"
+    assert export_from_checkpoint(ck_dir, out, ["denoiser"])
+    manifest = load_manifest(out, required=("denoiser", "part_head"))
+    assert json.loads((out / "manifest.json").read_text())["constants"]["edit_parts"] == list(EDIT_PARTS)
+    text = np.random.default_rng(0).standard_normal((3, 384)).astype(np.float32)
+    got = open_session(manifest.files["part_head"].path).run(["parts"], {"text": text})[0]
+    with torch.no_grad():
+        want = torch.sigmoid(den.eval().part_logits(torch.from_numpy(text))).numpy()
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    assert got.shape == (3, len(EDIT_PARTS))
