@@ -228,28 +228,39 @@ class Coordinator(nn.Module):
         return self.head(self.ln_f(h[:, 1:]).mean(dim=1))[:, 0]
 
 
-def coordinator_score_and_grad(coordinator: Coordinator, x: torch.Tensor, t: torch.Tensor):
-    """Natural probability ``sigmoid(logit) (B,)`` and its gradient with respect to ``x (B,16,84)``.
+#: what the exported coordinator's ``grad`` output differentiates: the natural probability (the first
+#: guidance rule) or the logit (model v2's rule, ``motionrefit_addon.core.guidance``; not saturated)
+GRADIENTS = ("probability", "logit")
+
+
+def coordinator_score_and_grad(coordinator: Coordinator, x: torch.Tensor, t: torch.Tensor, of: str = "probability"):
+    """Natural probability ``sigmoid(logit) (B,)`` and the gradient of the probability (``of="probability"``)
+    or of the logit (``of="logit"``) with respect to ``x (B,16,84)``.
 
     Written with ``torch.func.grad`` so that ``make_fx`` can trace it into a plain graph for ONNX
-    (the sampler's ``coordinator_grad_fn``). Windows are independent, so the gradient of the summed
-    probability is each window's own gradient."""
-    def total_probability(xx):
-        return torch.sigmoid(coordinator(xx, t)).sum()
+    (the sampler's ``coordinator_grad_fn``). Windows are independent, so the gradient of the sum is each
+    window's own gradient."""
+    if of not in GRADIENTS:
+        raise ValueError(f"coordinator gradient of {of!r}: use one of {GRADIENTS}")
 
-    grad = torch.func.grad(total_probability)(x)
+    def total(xx):
+        logit = coordinator(xx, t)
+        return (torch.sigmoid(logit) if of == "probability" else logit).sum()
+
+    grad = torch.func.grad(total)(x)
     return torch.sigmoid(coordinator(x, t)), grad
 
 
 class CoordinatorGuidance(nn.Module):
     """``forward(x, t) -> (probability (B,), grad (B,16,84))``: the module the exporter traces."""
 
-    def __init__(self, coordinator: Coordinator):
+    def __init__(self, coordinator: Coordinator, of: str = "probability"):
         super().__init__()
         self.coordinator = coordinator
+        self.of = of
 
     def forward(self, x: torch.Tensor, t: torch.Tensor):
-        return coordinator_score_and_grad(self.coordinator, x, t)
+        return coordinator_score_and_grad(self.coordinator, x, t, self.of)
 
 
 # -- numpy adapters: torch modules as the sampler's injected functions ------------------------------------

@@ -52,3 +52,15 @@ def test_coordinator_gradient_matches_finite_differences_and_traces_without_sdpa
     assert not any("scaled_dot_product" in op for op in ops)
     p2, g2 = graph(x, t)
     assert torch.allclose(g2, grad)
+
+
+def test_logit_gradient_is_the_probability_gradient_over_p_times_1_minus_p():
+    torch.manual_seed(0)
+    coord = Coordinator(CoordinatorConfig(d_model=16, n_layers=1, n_heads=2)).eval()
+    x, t = torch.randn(3, 16, 84), torch.tensor([0.0, 5.0, 20.0])
+    p, g_prob = coordinator_score_and_grad(coord, x, t)
+    p2, g_logit = coordinator_score_and_grad(coord, x, t, of="logit")
+    torch.testing.assert_close(p, p2)
+    torch.testing.assert_close(g_prob, g_logit * (p * (1 - p))[:, None, None], rtol=1e-4, atol=1e-7)
+    with pytest.raises(ValueError, match="logit"):
+        coordinator_score_and_grad(coord, x, t, of="score")
