@@ -198,12 +198,15 @@ def load_bvh_clip(path: str | Path):
     if "pelvis" in motion.names:
         clip = bvh_to_clip(motion)
     else:
-        from .io.bandai import load_bandai_clip
-        try:
-            clip = load_bandai_clip(path)
-        except (KeyError, ValueError, BvhError) as exc:
-            raise CliError(f"{path}: the BVH skeleton is neither the SMPL-X tree nor the Bandai-Namco one "
-                           f"({exc}); export it on an SMPL-X skeleton first") from exc
+        from .io.bandai import BANDAI_TO_SMPLX, bandai_motion_clip
+        missing = [n for names in BANDAI_TO_SMPLX.values() for n in names if n not in motion.names]
+        if missing:
+            shown = ", ".join(motion.names[:8]) + (", ..." if motion.num_joints > 8 else "")
+            raise BvhError(f"{path}: this BVH skeleton ({motion.num_joints} joints: {shown}) is neither the SMPL-X "
+                           f"tree (no 'pelvis' joint) nor the Bandai Namco one (no {', '.join(dict.fromkeys(missing[:4]))}"
+                           f"{', ...' if len(missing) > 4 else ''}): retarget it onto an SMPL-X armature in Blender "
+                           "and edit that .blend, or export it as a BVH with SMPL-X joint names")
+        clip = bandai_motion_clip(motion)
     # BVH stores the frame time with a few decimals (0.03333333 s): snap to the whole rate it means
     fps = round(clip.fps) if abs(clip.fps - round(clip.fps)) < 1e-3 * clip.fps else clip.fps
     return clip.with_(fps=float(fps), start_frame=FIRST_FILE_FRAME, meta={**clip.meta, "name": Path(path).stem})

@@ -46,7 +46,7 @@ from ..core.fit import fit_rotations
 from ..core.skeleton import JOINT_INDEX, KEYPOINT_JOINTS, NUM_KEYPOINTS, Skeleton, neutral_skeleton
 from .bvh import BvhError, BvhMotion, read_bvh
 
-__all__ = ["BANDAI_TO_SMPLX", "HAND_FRAME_OFFSET", "load_bandai_clip", "bandai_keypoints",
+__all__ = ["BANDAI_TO_SMPLX", "HAND_FRAME_OFFSET", "load_bandai_clip", "bandai_motion_clip", "bandai_keypoints",
            "bandai_labels", "head_frame_offset", "leg_length_ratio", "BANDAI_FPS"]
 
 BANDAI_FPS = 30.0
@@ -148,13 +148,23 @@ def bandai_labels(path: str | Path) -> dict:
     return {"content": content, "style": style, "dataset": dataset, "take": take, "source": str(path)}
 
 
-def load_bandai_clip(path: str | Path, skeleton: Skeleton | None = None) -> Clip:
-    """Load a Bandai Namco BVH as a :class:`Clip` on ``skeleton`` (neutral by default) at 30 fps,
-    model space (metres, Y-up), with labels in ``meta`` (see :func:`bandai_labels`)."""
+def bandai_motion_clip(motion: BvhMotion, skeleton: Skeleton | None = None) -> Clip:
+    """A :class:`Clip` on ``skeleton`` (neutral by default) from a parsed Bandai Namco BVH, whatever
+    the file is called (``meta`` holds only the source path). Raises :class:`BvhError` when the
+    skeleton lacks a Bandai joint or its rest pose is degenerate (e.g. zero-length leg bones)."""
     sk = skeleton or neutral_skeleton()
-    motion = read_bvh(path)
-    kp = bandai_keypoints(motion, sk)
-    ratio = leg_length_ratio(motion, sk)
+    missing = [n for names in BANDAI_TO_SMPLX.values() for n in names if n not in motion.names]
+    if missing:
+        raise BvhError(f"{motion.path}: not a Bandai Namco skeleton (no joint(s) {', '.join(dict.fromkeys(missing))})")
+    with np.errstate(all="ignore"):  # degenerate rest poses are reported below, not as warnings
+        kp = bandai_keypoints(motion, sk)
+        ratio = leg_length_ratio(motion, sk)
+    if not (np.isfinite(ratio) and ratio > 0):
+        raise BvhError(f"{motion.path}: the Bandai skeleton's leg bones (UpperLeg/LowerLeg/Foot OFFSETs) have zero "
+                       "length; the file's hierarchy is damaged: re-export it")
+    if not np.isfinite(kp).all():
+        raise BvhError(f"{motion.path}: the Bandai skeleton's rest pose is degenerate (the Neck or Shoulder "
+                       "OFFSETs are zero or parallel, so the head frame is undefined); re-export the file")
     if abs(ratio - 1.0) > 1e-6:
         # Scale the pelvis path: horizontally about the origin (stride), vertically about the
         # take's stance ankle height (median lower-ankle height), so the feet stay on the floor.
@@ -163,4 +173,12 @@ def load_bandai_clip(path: str | Path, skeleton: Skeleton | None = None) -> Clip
         pivot = np.array([0.0, float(np.median(ankles.min(axis=1))), 0.0])
         kp = kp + ((ratio - 1.0) * (kp[:, 0] - pivot))[:, None, :]
     clip = fit_rotations(kp, sk, fps=motion.fps if abs(motion.fps - BANDAI_FPS) > 1e-3 else BANDAI_FPS)
+    return clip.with_(meta={"source": motion.path})
+
+
+def load_bandai_clip(path: str | Path, skeleton: Skeleton | None = None) -> Clip:
+    """Load a Bandai Namco BVH as a :class:`Clip` on ``skeleton`` (neutral by default) at 30 fps,
+    model space (metres, Y-up), with labels in ``meta`` (see :func:`bandai_labels`; the file must
+    keep its dataset name -- :func:`bandai_motion_clip` reads a renamed one, without labels)."""
+    clip = bandai_motion_clip(read_bvh(path), skeleton)
     return clip.with_(meta=bandai_labels(path))

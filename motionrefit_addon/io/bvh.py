@@ -2,7 +2,10 @@
 
 Reading (:func:`read_bvh`) accepts any hierarchy: one or more ``ROOT`` s, ``JOINT`` s with 0, 3
 or 6 channels in any order (e.g. ``Xposition Yposition Zposition Zrotation Xrotation
-Yrotation``), and ``End Site`` s. Malformed files raise :class:`BvhError` naming the line.
+Yrotation``), and ``End Site`` s, nested to any depth (the hierarchy is parsed without recursion).
+Malformed files raise :class:`BvhError` naming the file, the line and the fix; so do values this
+add-on cannot use: a non-finite or out-of-range offset or channel value (``|v| >`` :data:`MAX_ABS_VALUE`),
+a frame time outside 1 ms..1 s (1 to 1000 fps), ``Frames: 0``, more than :data:`MAX_JOINTS` joints.
 
 Conventions (the usual BVH ones):
 
@@ -132,6 +135,10 @@ class BvhMotion:
             else:
                 glob[:, j] = glob[:, p] @ local_r[:, j]
                 pos[:, j] = pos[:, p] + np.einsum("fab,fb->fa", glob[:, p], local_t[:, j])
+        if not np.isfinite(pos).all():  # cannot happen within parse_bvh's limits; kept as a guard
+            f, j = (int(i) for i in np.argwhere(~np.isfinite(pos).all(axis=-1))[0])
+            raise BvhError(f"{self.path or '<string>'}: joint {self.names[j]!r} has a non-finite position in "
+                           f"frame {f} after forward kinematics; the offsets or position channels are too large")
         return pos, glob
 
     def rest_positions(self) -> np.ndarray:
@@ -190,13 +197,54 @@ class _Lines:
         raise BvhError(f"{self.source}: unexpected end of file while expecting {what}")
 
 
+#: Limits of what :func:`parse_bvh` accepts (a file outside them is refused with a BvhError that
+#: names the value): frame times of 1 to 1,000 fps, at most this many joints, |values| (offsets and
+#: channel values, file units or degrees) at most ``MAX_ABS_VALUE``, and at most ``MAX_JOINT_FRAMES``
+#: joints x frames (the forward kinematics holds a 3x3 matrix per joint and frame).
+MIN_FRAME_TIME = 1e-3
+MAX_FRAME_TIME = 1.0
+MAX_JOINTS = 1000
+MAX_ABS_VALUE = 1e6
+MAX_JOINT_FRAMES = 10_000_000
+
+
+def _show(tokens: list[str] | str, limit: int = 60) -> str:
+    text = tokens if isinstance(tokens, str) else " ".join(tokens)
+    return repr(text if len(text) <= limit else text[:limit] + "...")
+
+
 def _floats(stream: _Lines, tokens: list[str], count: int, what: str) -> np.ndarray:
     if len(tokens) != count:
-        raise stream.error(f"{what} needs {count} numbers, got {len(tokens)}: {' '.join(tokens)!r}")
+        raise stream.error(f"{what} needs {count} numbers, got {len(tokens)}: {_show(tokens)}")
     try:
-        return np.array([float(t) for t in tokens])
+        values = np.array([float(t) for t in tokens])
     except ValueError:
-        raise stream.error(f"{what} has a non-numeric value: {' '.join(tokens)!r}") from None
+        raise stream.error(f"{what} has a non-numeric value: {_show(tokens)}") from None
+    if not np.isfinite(values).all():
+        raise stream.error(f"{what} has a non-finite value (nan/inf): {_show(tokens)}; "
+                           "re-export the file with real numbers")
+    if np.abs(values).max() > MAX_ABS_VALUE:
+        raise stream.error(f"{what} value out of range: {_show(tokens)} (at most {MAX_ABS_VALUE:g} in "
+                           "magnitude); check the file's units or re-export it")
+    return values
+
+
+def _parse_channels(s: _Lines, t: list[str]) -> tuple[str, ...]:
+    if len(t) < 2:
+        raise s.error("CHANNELS needs a count")
+    try:
+        n = int(t[1])
+    except ValueError:
+        raise s.error(f"CHANNELS count is not an integer: {_show(t[1])}") from None
+    chans = tuple(t[2:])
+    if len(chans) != n:
+        raise s.error(f"CHANNELS says {n} channels but lists {len(chans)}")
+    for c in chans:
+        if c not in _ROT_CHANNELS and c not in _POS_CHANNELS:
+            raise s.error(f"unknown channel {_show(c)} (expected X/Y/Z position/rotation)")
+    if len(set(chans)) != len(chans):
+        raise s.error(f"repeated channel in {_show(list(chans))}")
+    return chans
 
 
 def parse_bvh(text: str, source: str = "<string>") -> BvhMotion:
@@ -204,17 +252,21 @@ def parse_bvh(text: str, source: str = "<string>") -> BvhMotion:
     s = _Lines(text, source)
     tokens = s.next_tokens("HIERARCHY")
     if tokens[0] != "HIERARCHY":
-        raise s.error(f"expected 'HIERARCHY', got {tokens[0]!r}")
+        raise s.error(f"expected 'HIERARCHY', got {_show(tokens[0])}")
     names: list[str] = []
+    index: dict[str, int] = {}
     parents: list[int] = []
     offsets: list[np.ndarray] = []
     channels: list[tuple[str, ...]] = []
     end_sites: list[np.ndarray | None] = []
 
-    def parse_joint(name: str, parent: int) -> None:
+    def open_joint(name: str, parent: int) -> int:
+        if name in index:
+            raise s.error(f"duplicate joint name {_show(name)}")
+        if len(names) >= MAX_JOINTS:
+            raise s.error(f"more than {MAX_JOINTS} joints: this is not a character skeleton this add-on can edit")
         j = len(names)
-        if name in names:
-            raise s.error(f"duplicate joint name {name!r}")
+        index[name] = j
         names.append(name)
         parents.append(parent)
         offsets.append(np.zeros(3))
@@ -222,83 +274,83 @@ def parse_bvh(text: str, source: str = "<string>") -> BvhMotion:
         end_sites.append(None)
         t = s.next_tokens("'{'")
         if t != ["{"]:
-            raise s.error(f"expected '{{' after joint {name!r}, got {' '.join(t)!r}")
-        seen_offset = False
-        while True:
-            t = s.next_tokens(f"the end of joint {name!r}")
-            key = t[0]
-            if key == "OFFSET":
-                offsets[j] = _floats(s, t[1:], 3, "OFFSET")
-                seen_offset = True
-            elif key == "CHANNELS":
-                if len(t) < 2:
-                    raise s.error("CHANNELS needs a count")
-                try:
-                    n = int(t[1])
-                except ValueError:
-                    raise s.error(f"CHANNELS count is not an integer: {t[1]!r}") from None
-                chans = tuple(t[2:])
-                if len(chans) != n:
-                    raise s.error(f"CHANNELS says {n} channels but lists {len(chans)}")
-                for c in chans:
-                    if c not in _ROT_CHANNELS and c not in _POS_CHANNELS:
-                        raise s.error(f"unknown channel {c!r} (expected X/Y/Z position/rotation)")
-                if len(set(chans)) != len(chans):
-                    raise s.error(f"repeated channel in {' '.join(chans)!r}")
-                channels[j] = chans
-            elif key == "JOINT":
-                if len(t) < 2:
-                    raise s.error("JOINT needs a name")
-                parse_joint(" ".join(t[1:]), j)
-            elif key == "End" and len(t) >= 2 and t[1] == "Site":
-                if s.next_tokens("'{'") != ["{"]:
-                    raise s.error("expected '{' after End Site")
-                t2 = s.next_tokens("End Site OFFSET")
-                if t2[0] != "OFFSET":
-                    raise s.error(f"expected OFFSET in End Site, got {t2[0]!r}")
-                end_sites[j] = _floats(s, t2[1:], 3, "OFFSET")
-                if s.next_tokens("'}'") != ["}"]:
-                    raise s.error("expected '}' closing End Site")
-            elif key == "}":
-                if not seen_offset:
-                    raise s.error(f"joint {name!r} has no OFFSET")
-                return
-            else:
-                raise s.error(f"unexpected {key!r} inside joint {name!r}")
+            raise s.error(f"expected '{{' after joint {_show(name)}, got {_show(t)}")
+        return j
 
+    # The hierarchy is walked with an explicit stack (no recursion: any nesting depth parses).
     while True:
         t = s.next_tokens("ROOT or MOTION")
         if t[0] == "ROOT":
             if len(t) < 2:
                 raise s.error("ROOT needs a name")
-            parse_joint(" ".join(t[1:]), -1)
+            stack = [(open_joint(" ".join(t[1:]), -1), False)]  # (joint, seen its OFFSET)
+            while stack:
+                j, seen_offset = stack[-1]
+                name = names[j]
+                t = s.next_tokens(f"the end of joint {_show(name)}")
+                key = t[0]
+                if key == "OFFSET":
+                    offsets[j] = _floats(s, t[1:], 3, "OFFSET")
+                    stack[-1] = (j, True)
+                elif key == "CHANNELS":
+                    channels[j] = _parse_channels(s, t)
+                elif key == "JOINT":
+                    if len(t) < 2:
+                        raise s.error("JOINT needs a name")
+                    stack.append((open_joint(" ".join(t[1:]), j), False))
+                elif key == "End" and len(t) >= 2 and t[1] == "Site":
+                    if s.next_tokens("'{'") != ["{"]:
+                        raise s.error("expected '{' after End Site")
+                    t2 = s.next_tokens("End Site OFFSET")
+                    if t2[0] != "OFFSET":
+                        raise s.error(f"expected OFFSET in End Site, got {_show(t2[0])}")
+                    end_sites[j] = _floats(s, t2[1:], 3, "End Site OFFSET")
+                    if s.next_tokens("'}'") != ["}"]:
+                        raise s.error("expected '}' closing End Site")
+                elif key == "}":
+                    if not seen_offset:
+                        raise s.error(f"joint {_show(name)} has no OFFSET")
+                    stack.pop()
+                else:
+                    raise s.error(f"unexpected {_show(key)} inside joint {_show(name)}")
         elif t[0] == "MOTION":
             break
         else:
-            raise s.error(f"expected 'ROOT' or 'MOTION', got {t[0]!r}")
+            raise s.error(f"expected 'ROOT' or 'MOTION', got {_show(t[0])}")
     if not names:
         raise s.error("no ROOT joint before MOTION")
 
     t = s.next_tokens("'Frames:'")
     frames_line = s.i
     if len(t) != 2 or t[0] != "Frames:":
-        raise s.error(f"expected 'Frames: <count>', got {' '.join(t)!r}")
+        raise s.error(f"expected 'Frames: <count>', got {_show(t)}")
     try:
         num_frames = int(t[1])
     except ValueError:
-        raise s.error(f"frame count is not an integer: {t[1]!r}") from None
+        raise s.error(f"frame count is not an integer: {_show(t[1])}") from None
+    if num_frames < 1:
+        raise s.error(f"'Frames: {num_frames}': the file has no motion (at least 1 frame is needed; "
+                      "re-export it with its animation)")
     t = s.next_tokens("'Frame Time:'")
     if len(t) != 3 or t[:2] != ["Frame", "Time:"]:
-        raise s.error(f"expected 'Frame Time: <seconds>', got {' '.join(t)!r}")
+        raise s.error(f"expected 'Frame Time: <seconds>', got {_show(t)}")
     try:
         frame_time = float(t[2])
     except ValueError:
-        raise s.error(f"frame time is not a number: {t[2]!r}") from None
-    if not frame_time > 0:
-        raise s.error(f"frame time must be positive, got {frame_time}")
+        raise s.error(f"frame time is not a number: {_show(t[2])}") from None
+    if not frame_time > 0 or not np.isfinite(frame_time):
+        raise s.error(f"frame time must be positive and finite, got {_show(t[2])} "
+                      "(seconds per frame, e.g. 0.0333333 for 30 fps)")
+    if not MIN_FRAME_TIME <= frame_time <= MAX_FRAME_TIME:
+        raise s.error(f"frame time {_show(t[2])} s means {1.0 / frame_time:.3g} fps; expected "
+                      f"{MIN_FRAME_TIME:g} to {MAX_FRAME_TIME:g} s per frame ({1 / MAX_FRAME_TIME:g} to "
+                      f"{1 / MIN_FRAME_TIME:g} fps), e.g. 0.0333333 for 30 fps: fix the 'Frame Time:' line")
 
     columns = np.cumsum([0] + [len(c) for c in channels])
     width = int(columns[-1])
+    if num_frames * len(names) > MAX_JOINT_FRAMES:
+        raise s.error(f"{num_frames} frames x {len(names)} joints is more than this reader handles "
+                      f"({MAX_JOINT_FRAMES:,} joint-frames): split the take into shorter files", line=frames_line)
     rows = []
     first_line = s.i
     for line_no in range(s.i, len(s.lines)):
@@ -308,33 +360,43 @@ def parse_bvh(text: str, source: str = "<string>") -> BvhMotion:
         if len(raw) != width:
             raise s.error(f"frame {len(rows)} has {len(raw)} values, the hierarchy declares "
                           f"{width} channels", line=line_no + 1)
+        if len(rows) == num_frames:
+            raise s.error(f"'Frames: {num_frames}' but the file holds more frame lines", line=frames_line)
         rows.append(raw)
     if len(rows) != num_frames:
         raise s.error(f"'Frames: {num_frames}' but the file holds {len(rows)} frame lines",
                       line=frames_line)
     try:
         frames = np.array(rows, dtype=np.float64).reshape(num_frames, width)
-    except ValueError:
-        for k, raw in enumerate(rows):  # find the bad line for the message
-            try:
-                [float(v) for v in raw]
-            except ValueError:
-                bad = next(v for v in raw if not _is_float(v))
-                raise s.error(f"non-numeric value {bad!r} in frame {k}",
-                              line=_nth_nonblank(s.lines, first_line, k) + 1) from None
-        raise
-    if not np.isfinite(frames).all():
-        raise s.error("frame data contains inf/nan", line=first_line + 1)
+    except ValueError:  # numpy's parser is stricter than float() (e.g. "1_000"): find the bad value
+        frames = np.empty((num_frames, width))
+        for k, raw in enumerate(rows):
+            for c, v in enumerate(raw):
+                try:
+                    frames[k, c] = float(v)
+                except ValueError:
+                    raise s.error(f"non-numeric value {_show(v)} in frame {k}",
+                                  line=_nth_nonblank(s.lines, first_line, k) + 1) from None
+    bad = ~np.isfinite(frames) | (np.abs(frames) > MAX_ABS_VALUE)
+    if bad.any():
+        k, c = (int(i) for i in np.argwhere(bad)[0])
+        where = f"frame {k}, channel {_channel_name(names, channels, c)}"
+        line = _nth_nonblank(s.lines, first_line, k) + 1
+        if not np.isfinite(frames[k, c]):
+            raise s.error(f"{where}: non-finite value {_show(rows[k][c])} (nan/inf); re-export the file "
+                          "with real numbers", line=line)
+        raise s.error(f"{where}: value {_show(rows[k][c])} is out of range (at most {MAX_ABS_VALUE:g} in "
+                      "magnitude); check the file's units or re-export it", line=line)
     return BvhMotion(tuple(names), tuple(parents), np.array(offsets).reshape(-1, 3), tuple(channels),
                      tuple(end_sites), frame_time, frames, source, tuple(int(c) for c in columns[:-1]))
 
 
-def _is_float(v: str) -> bool:
-    try:
-        float(v)
-        return True
-    except ValueError:
-        return False
+def _channel_name(names: list[str], channels: list[tuple[str, ...]], column: int) -> str:
+    for name, chans in zip(names, channels):
+        if column < len(chans):
+            return f"{name}.{chans[column]}"
+        column -= len(chans)
+    return str(column)
 
 
 def _nth_nonblank(lines: list[str], start: int, n: int) -> int:
@@ -449,4 +511,7 @@ def bvh_to_clip(motion: BvhMotion, *, scale: float = 0.01, skeleton: Skeleton | 
         if name in JOINT_NAMES:
             rot[:, JOINT_NAMES.index(name)] = local[:, k]
     root = motion.local_translations()[:, index["pelvis"]] * scale
-    return Clip(motion.fps, skeleton, rot, root, meta={"source": motion.path})
+    try:
+        return Clip(motion.fps, skeleton, rot, root, meta={"source": motion.path})
+    except ValueError as exc:  # a guard: parse_bvh's limits keep every value finite
+        raise BvhError(f"{motion.path}: {exc}") from exc

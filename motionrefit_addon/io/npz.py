@@ -24,7 +24,10 @@ SMPL-X model data ships with the project.
 from __future__ import annotations
 
 import os
+import struct
 import tempfile
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -42,49 +45,141 @@ class NpzError(ValueError):
     """An ``.npz`` file that is not an SMPL-X motion this reader understands."""
 
 
+#: Limits of what :func:`read_npz` accepts (beyond them the file is refused with an NpzError):
+#: frame count, frame rate, and the magnitude of pose angles (radians), translations and
+#: rest offsets (metres).
+MAX_FRAMES = 1_000_000
+MIN_FPS, MAX_FPS = 1.0, 1000.0
+MAX_ABS_VALUE = 1e6
+MAX_ABS_OFFSET = 1e3
+_POSE_WIDTHS = (165, 66, 156)
+#: Keys read, and the most elements each may hold (checked from the array header, before reading).
+_KEY_LIMITS = {"poses": MAX_FRAMES * 165, "trans": MAX_FRAMES * 3, "mocap_frame_rate": 1, "mocap_framerate": 1,
+               "motionrefit_offsets": NUM_JOINTS * 3, "up_axis": 1}
+#: What a damaged archive or array can raise while being read (zip, zlib, the .npy header parser).
+_DECODE_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError, NotImplementedError,
+                  RuntimeError, struct.error, OverflowError, UnicodeError, MemoryError, SyntaxError)
+
+
 def _detect_up_axis(global_orient_q: np.ndarray) -> str:
     """'Z' if the body's rest up (+Y) mostly points along world +Z, else 'Y'."""
     up = Q.rotate(global_orient_q, np.array([0.0, 1.0, 0.0])).mean(axis=0)
     return "Z" if abs(up[2]) > abs(up[1]) else "Y"
 
 
+def _read_header(f, version):
+    if version == (1, 0):
+        return np.lib.format.read_array_header_1_0(f)
+    if version == (2, 0):
+        return np.lib.format.read_array_header_2_0(f)
+    return np.lib.format._read_array_header(f, version)  # 3.0 (utf-8 field names)
+
+
+def _read_member(zf: zipfile.ZipFile, key: str, path: Path) -> np.ndarray:
+    """One array of the archive, its header checked (no objects, a bounded size) before reading."""
+    member = f"{key}.npy"
+    try:
+        with zf.open(member) as f:
+            shape, _fortran, dtype = _read_header(f, np.lib.format.read_magic(f))
+        if dtype.hasobject:
+            raise NpzError(f"{path}: '{key}' holds Python objects (a pickle), which this reader never loads; "
+                           "save the motion with plain numeric arrays (np.savez)")
+        count = int(np.prod(shape, dtype=object))
+        if count > _KEY_LIMITS[key]:
+            raise NpzError(f"{path}: '{key}' declares shape {tuple(shape)} ({count:,} values), more than a motion "
+                           f"this add-on reads (at most {MAX_FRAMES:,} frames); the file is damaged or not an "
+                           "SMPL-X motion")
+        with zf.open(member) as f:
+            return np.lib.format.read_array(f, allow_pickle=False)
+    except NpzError:
+        raise
+    except _DECODE_ERRORS as exc:
+        detail = " ".join(str(exc).split())[:160] or type(exc).__name__
+        raise NpzError(f"{path}: '{key}' cannot be read ({type(exc).__name__}: {detail}); the file is damaged or "
+                       "truncated: export it again") from None
+
+
+def _numbers(arr: np.ndarray, key: str, path: Path) -> np.ndarray:
+    """``arr`` as float64 if it holds real numbers; NpzError naming ``key`` otherwise."""
+    if arr.dtype.kind == "c":
+        raise NpzError(f"{path}: '{key}' holds complex numbers ({arr.dtype}); SMPL-X motion data is real-valued: "
+                       "save the real part")
+    if arr.dtype.kind not in "fiu":
+        raise NpzError(f"{path}: '{key}' must hold numbers, got dtype {arr.dtype}")
+    with np.errstate(all="ignore"):
+        out = arr.astype(np.float64)
+    return out
+
+
+def _check_values(arr: np.ndarray, key: str, path: Path, limit: float, unit: str) -> None:
+    bad = ~np.isfinite(arr) | (np.abs(arr) > limit)
+    if bad.any():
+        where = tuple(int(i) for i in np.argwhere(bad)[0])
+        value = arr[where]
+        what = "a non-finite value" if not np.isfinite(value) else f"an out-of-range value ({value:g}; at most {limit:g} {unit})"
+        row = f" in frame {where[0]}" if arr.ndim == 2 and key != "motionrefit_offsets" else ""
+        raise NpzError(f"{path}: '{key}' has {what}{row} at index {list(where)}; export the motion again "
+                       "with real values")
+
+
 def read_npz(path: str | os.PathLike, skeleton: Skeleton | None = None, *, up_axis: str | None = None) -> Clip:
     """Read an AMASS-style SMPL-X ``.npz`` into a model-space (Y-up, metres) :class:`Clip`.
 
     ``up_axis``: "Y", "Z" or None (use the file's ``up_axis`` key, else detect).
-    Raises :class:`NpzError` naming the problem (missing key, wrong shape, non-finite values).
+    Raises :class:`NpzError` naming the file, the key and the problem: not a readable zip archive,
+    a missing key, a wrong shape or dtype (complex, strings, objects: pickles are never loaded),
+    non-finite or out-of-range values, a frame rate outside 1..1000 fps, more than
+    :data:`MAX_FRAMES` frames (checked from the array header before anything is read).
     """
     path = Path(path)
     try:
-        data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise NpzError(f"{path}: cannot read as .npz ({exc})") from exc
-    with data:
-        keys = set(data.files)
+        zf = zipfile.ZipFile(path)
+    except FileNotFoundError:
+        raise NpzError(f"{path}: no such file") from None
+    except _DECODE_ERRORS as exc:
+        hint = " (it looks like a single .npy array)" if _starts_with(path, b"\x93NUMPY") else ""
+        raise NpzError(f"{path}: cannot read as .npz{hint}: not a zip archive of arrays ({type(exc).__name__}: "
+                       f"{' '.join(str(exc).split())[:160]}); save the motion with numpy.savez") from None
+    with zf:
+        try:
+            keys = {n[:-4] for n in zf.namelist() if n.endswith(".npy")}
+        except _DECODE_ERRORS as exc:  # pragma: no cover - namelist reads the already parsed directory
+            raise NpzError(f"{path}: cannot list the archive ({exc})") from None
         if "poses" not in keys or "trans" not in keys:
             raise NpzError(f"{path}: an SMPL-X motion .npz needs 'poses' (N,165) and 'trans' (N,3); "
-                           f"found keys {sorted(keys)}")
-        poses = np.asarray(data["poses"], dtype=np.float64)
-        trans = np.asarray(data["trans"], dtype=np.float64)
-        if "mocap_frame_rate" in keys:
-            fps = float(data["mocap_frame_rate"])
-        elif "mocap_framerate" in keys:
-            fps = float(data["mocap_framerate"])
-        else:
+                           f"found keys {sorted(keys)[:20]}")
+        poses = _numbers(_read_member(zf, "poses", path), "poses", path)
+        trans = _numbers(_read_member(zf, "trans", path), "trans", path)
+        rate_key = "mocap_frame_rate" if "mocap_frame_rate" in keys else "mocap_framerate"
+        if rate_key not in keys:
             raise NpzError(f"{path}: missing 'mocap_frame_rate' (frames per second)")
-        offsets = np.asarray(data["motionrefit_offsets"], dtype=np.float64) if "motionrefit_offsets" in keys else None
-        file_up = str(data["up_axis"]) if "up_axis" in keys else None
-    if poses.ndim != 2 or poses.shape[1] not in (165, 66, 156):
-        raise NpzError(f"{path}: 'poses' must be (N, 165) SMPL-X axis-angle (or (N, 66) body only), got {poses.shape}")
+        rate = _read_member(zf, rate_key, path)
+        offsets = (_numbers(_read_member(zf, "motionrefit_offsets", path), "motionrefit_offsets", path)
+                   if "motionrefit_offsets" in keys else None)
+        file_up = _read_member(zf, "up_axis", path) if "up_axis" in keys else None
+    if poses.ndim != 2 or poses.shape[1] not in _POSE_WIDTHS:
+        raise NpzError(f"{path}: 'poses' must be (N, 165) SMPL-X axis-angle (or (N, 66) body only, (N, 156) SMPL-H), "
+                       f"got {poses.shape}")
     if trans.shape != (poses.shape[0], 3):
         raise NpzError(f"{path}: 'trans' must be ({poses.shape[0]}, 3), got {trans.shape}")
     if poses.shape[0] < 1:
         raise NpzError(f"{path}: the motion has no frames")
-    if not (np.isfinite(poses).all() and np.isfinite(trans).all()):
-        raise NpzError(f"{path}: 'poses' or 'trans' contain non-finite values")
-    if not fps > 0:
-        raise NpzError(f"{path}: mocap_frame_rate must be positive, got {fps}")
+    _check_values(poses, "poses", path, MAX_ABS_VALUE, "radians")
+    _check_values(trans, "trans", path, MAX_ABS_VALUE, "metres")
+    if rate.size != 1:
+        raise NpzError(f"{path}: '{rate_key}' must be one number (frames per second), got shape {rate.shape}")
+    fps = float(_numbers(rate, rate_key, path).reshape(()))
+    if not (np.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):
+        raise NpzError(f"{path}: '{rate_key}' must be {MIN_FPS:g} to {MAX_FPS:g} frames per second, got {fps:g}")
+    if file_up is not None:
+        if file_up.dtype.kind not in "US" or file_up.size != 1:
+            raise NpzError(f"{path}: 'up_axis' must be the string 'Y' or 'Z', got {file_up.dtype} {file_up.shape}")
+        file_up = file_up.reshape(()).item()
+        file_up = file_up.decode("ascii", "replace") if isinstance(file_up, bytes) else str(file_up)
     if offsets is not None:
+        if offsets.shape != (NUM_JOINTS, 3):
+            raise NpzError(f"{path}: 'motionrefit_offsets' must be ({NUM_JOINTS}, 3), got {offsets.shape}")
+        _check_values(offsets, "motionrefit_offsets", path, MAX_ABS_OFFSET, "metres")
         skeleton = Skeleton(offsets, name=f"npz:{path.stem}")
     skeleton = skeleton or neutral_skeleton()
 
@@ -99,7 +194,7 @@ def read_npz(path: str | os.PathLike, skeleton: Skeleton | None = None, *, up_ax
     rot = Q.from_axis_angle(aa)
     up = (up_axis or file_up or _detect_up_axis(rot[:, 0])).upper()
     if up not in ("Y", "Z"):
-        raise NpzError(f"{path}: up_axis must be 'Y' or 'Z', got {up!r}")
+        raise NpzError(f"{path}: up_axis must be 'Y' or 'Z', got {up[:20]!r}")
     rest_pelvis = skeleton.offsets[0]
     pelvis = rest_pelvis + trans
     if up == "Z":
@@ -107,7 +202,18 @@ def read_npz(path: str | os.PathLike, skeleton: Skeleton | None = None, *, up_ax
         rot[:, 0] = Q.multiply(qc, rot[:, 0])
         pelvis = pelvis @ _Z_FROM_Y  # C^T p for row vectors
     meta = {"source": str(path), "format": "npz", "up_axis": up}
-    return Clip(fps, skeleton, Q.make_continuous(rot, axis=0), pelvis, meta=meta)
+    try:
+        return Clip(fps, skeleton, Q.make_continuous(rot, axis=0), pelvis, meta=meta)
+    except ValueError as exc:  # a guard: the checks above keep every value finite
+        raise NpzError(f"{path}: {exc}") from exc
+
+
+def _starts_with(path: Path, magic: bytes) -> bool:
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(len(magic)) == magic
+    except OSError:
+        return False
 
 
 def write_npz(clip: Clip, path: str | os.PathLike, *, up_axis: str = "Z") -> Path:
