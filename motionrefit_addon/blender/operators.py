@@ -330,10 +330,13 @@ class MOTIONREFIT_OT_edit(bpy.types.Operator):
 
     def _finish(self, context, job: EditJob) -> set[str]:
         rt = _runtime(context)
+        # A Cancel that came after the worker finished but before this collected the result still
+        # wins: the user pressed it, so the finished edit is dropped, not applied.
+        cancelled = job.cancel_event.is_set() or rt.cancel_requested
         rt.running, rt.cancel_requested = False, False
         _RUNNING_JOBS.discard(job)
-        if job.error is not None:
-            if _is_cancellation(job.error):
+        if job.error is not None or cancelled:
+            if cancelled or _is_cancellation(job.error):
                 rt.last_message, rt.last_message_is_error = "Edit cancelled: nothing was changed", False
                 self.report({"INFO"}, rt.last_message)
                 return {"CANCELLED"}

@@ -480,6 +480,26 @@ def test_modal_escape_cancels_without_changes(rig_with_action, tiny_weights):
     assert status == {"CANCELLED"} and scene_state(obj) == state
 
 
+def test_cancel_after_the_worker_finished_still_wins(rig_with_action, tiny_weights):
+    """Issue 16: the worker has a result, the user presses Cancel before the modal timer collected
+    it: the edit is dropped (nothing changes, "cancelled"), not applied."""
+    from motionrefit_addon.blender.operators import prepare_job
+    obj, _ = rig_with_action
+    state = scene_state(obj)
+    bpy.context.scene.motionrefit.instruction = "raise the left arm"
+    job = prepare_job(bpy.context, str(tiny_weights))
+    driver = _ModalDriver(job)
+    job.start()
+    job.thread.join(60)
+    assert job.result is not None and job.error is None        # finished, not yet collected
+    assert bpy.ops.motionrefit.cancel_edit() == {"FINISHED"}
+    status, _ = driver.run()
+    rt = bpy.context.window_manager.motionrefit_runtime
+    assert status == {"CANCELLED"} and scene_state(obj) == state
+    assert "cancelled" in rt.last_message and "Created" not in rt.last_message and not rt.running
+    assert driver.reports[-1] == ({"INFO"}, "Edit cancelled: nothing was changed")
+
+
 def test_edit_with_the_shipped_weights(rig_with_action):
     """No weights folder given: the operator uses the add-on's own weights/. Until a trained denoiser
     ships, that must be a clear error that changes nothing; afterwards, a real edit."""
