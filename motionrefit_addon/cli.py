@@ -31,7 +31,6 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -125,8 +124,10 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p = sub.add_parser("batch", help="run a JSON list of edit jobs",
                        description="Run every job of JOBS.json (a list of objects with input, instruction, output "
                                    "and optional frames, seed, steps, guidance, coordinator, object, action, in_place, "
-                                   "clean_feet, keep_root_path; or {\"defaults\": {...}, \"jobs\": [...]}). Paths are relative to the "
-                                   "JSON file. A failing job is reported and the others still run.")
+                                   "clean_feet, keep_root_path; or {\"defaults\": {...}, \"jobs\": [...]}). Relative paths are relative to the "
+                                   "JSON file's folder; absolute paths and '..' are honoured as written (the job file is "
+                                   "trusted like a shell script), and an existing output is replaced (atomically; the "
+                                   "result line says so). A failing job is reported and the others still run.")
     p.add_argument("jobs", help="the JSON job file")
     p.add_argument("--weights", default=None, metavar="DIR", help="weights folder (default: the shipped weights)")
     p.add_argument("--quiet", "-q", action="store_true", help="only the summary table")
@@ -242,9 +243,8 @@ def load_input(path: str | Path, object_name: str | None = None, action_name: st
 
 
 def _atomic_path(path: Path) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    return Path(tmp)
+    from .core.atomic import temp_path
+    return temp_path(path)
 
 
 def write_output(loaded: Loaded, edited, output: str | Path, instruction: str) -> Path:
@@ -372,10 +372,12 @@ def run_job(job: Job, weights=None, quiet: bool = False) -> JobResult:
                              guidance=job.guidance, coordinator_strength=job.coordinator,
                              progress=_progress_printer(job.input.name, quiet), clean_feet=job.clean_feet,
                              keep_root_path=job.keep_root_path)
+        replaced = job.output.exists() and not job.in_place
         out = write_output(loaded, edited, job.output, job.instruction)
         stats = editor.stats.as_dict()
         return JobResult(job, True, time.perf_counter() - t0,
-                         f"wrote {out} ({edited.num_frames} frames at {edited.fps:g} fps)", stats)
+                         f"wrote {out} ({edited.num_frames} frames at {edited.fps:g} fps"
+                         f"{'; replaced the file that was there' if replaced else ''})", stats)
     except (engine.EditError, engine.Cancelled, CliError, UsageError, FileNotFoundError, ValueError, OSError) as exc:
         return JobResult(job, False, time.perf_counter() - t0, _one_line(exc))
     except Exception as exc:  # an unexpected bug: report it with the traceback, keep the batch going
@@ -421,11 +423,13 @@ def cmd_edit(args) -> int:
 
 def load_jobs(path: Path) -> tuple[list, dict]:
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(path.read_text(encoding="utf-8-sig"))
     except FileNotFoundError:
         raise CliError(f"{path}: no such job file") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise CliError(f"{path}: not a readable JSON job file ({exc})") from None
+    except RecursionError:
+        raise CliError(f"{path}: not a readable JSON job file (nested too deeply)") from None
     defaults: dict = {}
     if isinstance(data, dict):
         defaults = data.get("defaults") or {}

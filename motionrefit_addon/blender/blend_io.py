@@ -11,6 +11,7 @@ from pathlib import Path
 
 import bpy
 
+from ..core.atomic import temp_path
 from ..core.clip import Clip
 from .action_io import read_action, write_action
 from .neutral_rig import create_neutral_rig
@@ -35,12 +36,31 @@ def edited_action_name(source_name: str, instruction: str) -> str:
         return name.encode("utf-8")[:MAX_ID_NAME_BYTES].decode("utf-8", errors="ignore")
 
 
+#: How a .blend file starts: uncompressed, gzip (Blender < 3.0) or zstd (3.0+) compressed.
+BLEND_MAGICS = (b"BLENDER", b"\x1f\x8b", b"\x28\xb5\x2f\xfd")
+
+
 def open_blend(path: str | os.PathLike) -> None:
-    """Load ``path`` as the current file (``FileNotFoundError`` if it is not there)."""
+    """Load ``path`` as the current file (``FileNotFoundError`` if it is not there; a file that is
+    not a .blend, or that Blender cannot read -- truncated, damaged -- raises :class:`BlendInputError`)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such .blend file")
-    bpy.ops.wm.open_mainfile(filepath=str(path.resolve()), load_ui=False)
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+    except OSError as exc:
+        raise BlendInputError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
+    if not head.startswith(BLEND_MAGICS):
+        raise BlendInputError(f"{path}: not a .blend file (it does not start with Blender's file header); "
+                              "open the right file, or re-save it from Blender")
+    try:
+        bpy.ops.wm.open_mainfile(filepath=str(path.resolve()), load_ui=False)
+    except RuntimeError as exc:
+        lines = [" ".join(line.split()) for line in str(exc).splitlines() if line.strip()]
+        detail = "; ".join(lines)[:200] or "unknown reason"
+        raise BlendInputError(f"{path}: Blender cannot open this .blend ({detail}); it is probably truncated or "
+                              "damaged: restore it from a backup (Blender keeps NAME.blend1 next to it)") from None
 
 
 def new_empty_file(fps: float | None = None) -> None:
@@ -142,7 +162,7 @@ def save_blend_atomic(path: str | os.PathLike) -> Path:
     then moved into place (``os.replace``), so a failure leaves no partial file."""
     path = Path(path).resolve()
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.blend")
+    tmp = temp_path(path)  # also removes what killed saves left in this folder
     try:
         result = bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, check_existing=False, compress=False)
         if "FINISHED" not in result or not tmp.is_file():
@@ -151,7 +171,7 @@ def save_blend_atomic(path: str | os.PathLike) -> Path:
     finally:
         if tmp.exists():
             tmp.unlink()
-        backup = tmp.with_name(tmp.name + "1")
-        if backup.exists():
-            backup.unlink()
+        for extra in (tmp.with_name(tmp.name + "1"), tmp.with_name(tmp.name + "@")):
+            if extra.exists():
+                extra.unlink()
     return path

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import temp_path
 from .axes import BLENDER_FROM_MODEL
 from .clip import Clip
 from .skeleton import JOINT_NAMES
@@ -141,7 +142,7 @@ def write_usd_skel(clip_or_clips: Clip | Iterable[Clip], path: str | os.PathLike
     if suffix not in (".usd", ".usda", ".usdc"):
         raise ValueError(f"USD path must end in .usd, .usda or .usdc, got {path.name!r}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{suffix}")
+    tmp = temp_path(path)
 
     stage = Usd.Stage.CreateNew(str(tmp))
     try:

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -116,6 +117,11 @@ def file_entry(folder: Path | str, path: Path | str) -> dict[str, Any]:
     return {"path": path.relative_to(folder).as_posix(), "sha256": sha256_of(path), "bytes": path.stat().st_size}
 
 
+def _short(value: Any) -> str:
+    text = json.dumps(value) if isinstance(value, (str, int, float, bool, type(None))) else type(value).__name__
+    return text if len(text) <= 40 else text[:40] + "..."
+
+
 def _require(cond: bool, manifest_path: Path, detail: str) -> None:
     if not cond:
         raise WeightsError(manifest_path, "is an invalid manifest", detail)
@@ -137,9 +143,12 @@ def load_manifest(folder: Path | str | None = None, *, verify: bool = True,
         data = json.loads(mpath.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise WeightsError(mpath, "is unreadable", str(exc)) from exc
+    except RecursionError:
+        raise WeightsError(mpath, "is unreadable", "JSON nested too deeply") from None
     _require(isinstance(data, dict), mpath, "top level is not a JSON object")
     version = data.get("format_version")
-    _require(version == FORMAT_VERSION, mpath, f"format_version is {version!r}, this add-on reads {FORMAT_VERSION}")
+    _require(type(version) is int and version == FORMAT_VERSION, mpath,
+             f"format_version is {version!r}, this add-on reads {FORMAT_VERSION}")
     files = data.get("files")
     _require(isinstance(files, dict), mpath, "'files' is not an object")
     for role in required:
@@ -148,14 +157,35 @@ def load_manifest(folder: Path | str | None = None, *, verify: bool = True,
     _require(isinstance(constants, dict), mpath, "'constants' is not an object")
     for key in ("fps", "window", "context", "keypoints", "feature_layout", "text_dim"):
         _require(key in constants, mpath, f"constants.{key} is absent")
+    for key in ("fps", "window", "context", "text_dim", "text_max_tokens"):
+        if key in constants:
+            value = constants[key]
+            _require(type(value) in (int, float) and math.isfinite(value) and value > 0, mpath,
+                     f"constants.{key} must be a positive number, got {_short(value)}")
+    _require(isinstance(constants["keypoints"], list) and all(isinstance(k, str) for k in constants["keypoints"]),
+             mpath, f"constants.keypoints must be a list of joint names, got {_short(constants['keypoints'])}")
+    for key in ("normalizer", "diffusion"):
+        _require(constants.get(key) is None or isinstance(constants[key], dict), mpath,
+                 f"constants.{key} must be an object or null, got {_short(constants.get(key))}")
+    for key in ("sampler_defaults", "export"):
+        _require(data.get(key) is None or isinstance(data[key], dict), mpath,
+                 f"'{key}' must be an object, got {_short(data.get(key))}")
     entries: dict[str, WeightFile] = {}
     for role, entry in files.items():
         _require(role in ROLES, mpath, f"unknown role {role!r} (known: {', '.join(ROLES)})")
         _require(isinstance(entry, dict) and {"path", "sha256", "bytes"} <= set(entry), mpath,
                  f"files.{role} needs path, sha256 and bytes")
+        _require(isinstance(entry["path"], str) and entry["path"].strip() != "", mpath,
+                 f"files.{role}.path must be a file name, got {_short(entry['path'])}")
         rel = Path(entry["path"])
         _require(not rel.is_absolute() and ".." not in rel.parts, mpath, f"files.{role}.path must be inside the folder")
-        wf = WeightFile(role, folder / rel, str(entry["sha256"]).lower(), int(entry["bytes"]))
+        digest = entry["sha256"]
+        _require(isinstance(digest, str) and len(digest) == 64 and all(c in "0123456789abcdefABCDEF" for c in digest),
+                 mpath, f"files.{role}.sha256 must be 64 hexadecimal digits, got {_short(digest)}")
+        size = entry["bytes"]
+        _require(type(size) is int and size >= 0, mpath,
+                 f"files.{role}.bytes must be the file size as a whole number of bytes, got {_short(size)}")
+        wf = WeightFile(role, folder / rel, digest.lower(), size)
         if verify:
             verify_file(wf)
         entries[role] = wf

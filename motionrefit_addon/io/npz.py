@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import os
 import struct
-import tempfile
 import zipfile
 import zlib
 from pathlib import Path
@@ -33,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import quaternion as Q
+from ..core.atomic import temp_path
 from ..core.axes import BLENDER_FROM_MODEL, Q_BLENDER_FROM_MODEL
 from ..core.clip import Clip
 from ..core.skeleton import NUM_JOINTS, Skeleton, neutral_skeleton
@@ -54,8 +54,9 @@ MAX_ABS_VALUE = 1e6
 MAX_ABS_OFFSET = 1e3
 _POSE_WIDTHS = (165, 66, 156)
 #: Keys read, and the most elements each may hold (checked from the array header, before reading).
-_KEY_LIMITS = {"poses": MAX_FRAMES * 165, "trans": MAX_FRAMES * 3, "mocap_frame_rate": 1, "mocap_framerate": 1,
-               "motionrefit_offsets": NUM_JOINTS * 3, "up_axis": 1}
+#: (The small keys get room for a clear shape error after reading.)
+_KEY_LIMITS = {"poses": MAX_FRAMES * 165, "trans": MAX_FRAMES * 3, "mocap_frame_rate": 10_000,
+               "mocap_framerate": 10_000, "motionrefit_offsets": 10_000, "up_axis": 10_000}
 #: What a damaged archive or array can raise while being read (zip, zlib, the .npy header parser).
 _DECODE_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError, NotImplementedError,
                   RuntimeError, struct.error, OverflowError, UnicodeError, MemoryError, SyntaxError)
@@ -86,9 +87,9 @@ def _read_member(zf: zipfile.ZipFile, key: str, path: Path) -> np.ndarray:
                            "save the motion with plain numeric arrays (np.savez)")
         count = int(np.prod(shape, dtype=object))
         if count > _KEY_LIMITS[key]:
-            raise NpzError(f"{path}: '{key}' declares shape {tuple(shape)} ({count:,} values), more than a motion "
-                           f"this add-on reads (at most {MAX_FRAMES:,} frames); the file is damaged or not an "
-                           "SMPL-X motion")
+            most = f"{MAX_FRAMES:,} frames" if key in ("poses", "trans") else f"{_KEY_LIMITS[key]:,} values"
+            raise NpzError(f"{path}: '{key}' declares shape {tuple(shape)} ({count:,} values), more than this reader "
+                           f"takes (at most {most}); the file is damaged or not an SMPL-X motion")
         with zf.open(member) as f:
             return np.lib.format.read_array(f, allow_pickle=False)
     except NpzError:
@@ -232,9 +233,9 @@ def write_npz(clip: Clip, path: str | os.PathLike, *, up_axis: str = "Z") -> Pat
         pelvis = pelvis @ _Z_FROM_Y.T
     trans = pelvis - clip.skeleton.offsets[0]
     poses = Q.to_axis_angle(rot).reshape(clip.num_frames, NUM_JOINTS * 3)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz", dir=path.parent or ".")
+    tmp = temp_path(path)
     try:
-        with os.fdopen(fd, "wb") as fh:
+        with open(tmp, "wb") as fh:
             np.savez(fh, poses=poses, trans=trans, mocap_frame_rate=np.float64(clip.fps),
                      betas=np.zeros(16), gender=np.str_("neutral"), surface_model_type=np.str_("smplx"),
                      up_axis=np.str_(up), motionrefit_offsets=np.asarray(clip.skeleton.offsets))
