@@ -436,6 +436,9 @@ def load_jobs(path: Path) -> tuple[list, dict]:
         data = data.get("jobs")
     if not isinstance(data, list) or not isinstance(defaults, dict):
         raise CliError(f"{path}: expected a JSON list of jobs or {{\"defaults\": {{...}}, \"jobs\": [...]}}")
+    if not data:
+        raise CliError(f"{path}: the job list is empty: add jobs like "
+                       "{\"input\": \"clip.bvh\", \"instruction\": \"...\", \"output\": \"out.usda\"}")
     return data, defaults
 
 
@@ -462,7 +465,7 @@ def cmd_batch(args) -> int:
                            action=spec.get("action"), in_place=spec.get("in_place", False),
                            clean_feet=spec.get("clean_feet", True), keep_root_path=spec.get("keep_root_path", False),
                            base=base)
-        except (UsageError, TypeError, ValueError) as exc:
+        except (UsageError, TypeError, ValueError, OverflowError) as exc:  # OverflowError: int(1e400)
             results.append(JobResult(None, False, 0.0, _one_line(exc)))
             if not args.quiet:
                 print(f"{label}: FAILED {_one_line(exc)}", file=sys.stderr)

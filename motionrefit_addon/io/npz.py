@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import os
 import struct
+import tokenize
 import zipfile
 import zlib
 from pathlib import Path
@@ -58,8 +59,10 @@ _POSE_WIDTHS = (165, 66, 156)
 _KEY_LIMITS = {"poses": MAX_FRAMES * 165, "trans": MAX_FRAMES * 3, "mocap_frame_rate": 10_000,
                "mocap_framerate": 10_000, "motionrefit_offsets": 10_000, "up_axis": 10_000}
 #: What a damaged archive or array can raise while being read (zip, zlib, the .npy header parser).
-_DECODE_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError, NotImplementedError,
-                  RuntimeError, struct.error, OverflowError, UnicodeError, MemoryError, SyntaxError)
+#: (numpy parses the header dict with tokenize + ast.literal_eval: TokenError, SyntaxError, RecursionError.)
+_DECODE_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, TypeError, KeyError,
+                  NotImplementedError, RuntimeError, struct.error, OverflowError, UnicodeError, MemoryError,
+                  SyntaxError, RecursionError, tokenize.TokenError)
 
 
 def _detect_up_axis(global_orient_q: np.ndarray) -> str:

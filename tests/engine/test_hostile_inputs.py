@@ -178,6 +178,7 @@ def _corrupt_deflate(arrays):
     ("pickle", ["Python objects (a pickle)", "never loads"]),
     ("nan_trans", ["'trans' has a non-finite value in frame 3"]),
     ("npy", ["single .npy array", "numpy.savez"]),
+    ("header_syntax", ["'poses' cannot be read (TokenError", "damaged or truncated"]),   # found by the long fuzz run
 ])
 def test_bad_npz_files_are_clear_errors(walk_files, tmp_path, tiny_weights, capsys, case, needles):
     a = dict(walk_files["npz"])
@@ -201,6 +202,12 @@ def test_bad_npz_files_are_clear_errors(walk_files, tmp_path, tiny_weights, caps
         trans = a["trans"].copy()
         trans[3, 1] = np.nan
         data = _npz_bytes({**a, "trans": trans})
+    elif case == "header_syntax":   # an unclosed '(' in poses.npy's header dict
+        raw = bytearray(_npz_bytes(a))
+        at = raw.index(b"'shape': (")
+        close = raw.index(b")", at)
+        raw[close:close + 1] = b" "
+        data = bytes(raw)
     else:
         buf = io.BytesIO()
         np.save(buf, a["poses"])
@@ -222,6 +229,10 @@ def test_hostile_job_files(walk_files, tmp_path, tiny_weights, capsys):
     assert run(["batch", deep, "--weights", tiny_weights, "-q"]) == 1
     err = capsys.readouterr().err
     assert "nested too deeply" in err and "Traceback" not in err
+    empty = tmp_path / "empty.json"    # found by the jobs fuzz: "0 of 0 job(s) succeeded", exit 0
+    empty.write_text('{"jobs": []}')
+    assert run(["batch", empty, "--weights", tiny_weights, "-q"]) == 1
+    assert "the job list is empty" in capsys.readouterr().err
     bom = tmp_path / "bom.json"        # Windows editors write a byte-order mark
     bom.write_text(json.dumps([{"input": str(walk_files["dir"] / "walk.npz"), "instruction": "raise",
                                 "output": "b.npz", "steps": 1}]), encoding="utf-8-sig")

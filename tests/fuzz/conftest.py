@@ -57,3 +57,12 @@ def npz_seeds(tmp_path_factory) -> dict[str, dict]:
              "trans": own["trans"], "mocap_framerate": np.float64(30.0), "betas": np.zeros(16),
              "gender": np.str_("female")}
     return {"own-walk": own, "amass-style": amass}
+
+
+@pytest.fixture(scope="session")
+def tiny_weights():
+    """The committed tiny random-weight networks + manifest (read-only: the manifest fuzz copies them)."""
+    from pathlib import Path
+    folder = Path(__file__).resolve().parents[1] / "engine" / "data" / "tiny_weights"
+    assert (folder / "manifest.json").is_file()
+    return folder

@@ -22,6 +22,7 @@ class CaseTimeout(BaseException):
 @dataclass
 class FuzzStats:
     name: str
+    check_name: str = "non-finite accepted"
     cases: int = 0
     accepted: int = 0          # the reader returned a value (checked for finiteness)
     refused: int = 0           # the reader raised one of the project's errors
@@ -40,7 +41,7 @@ class FuzzStats:
     def summary(self) -> str:
         return (f"fuzz {self.name}: {self.cases} cases in {self.seconds:.1f} s (slowest {self.slowest_s * 1000:.0f} ms): "
                 f"{self.accepted} accepted, {self.refused} refused cleanly, {self.foreign} foreign exceptions, "
-                f"{self.non_finite} non-finite accepted, {self.hangs} hangs")
+                f"{self.non_finite} {self.check_name}, {self.hangs} hangs")
 
     def report(self) -> str:
         lines = [self.summary()] + [f"  {label}: {what}" for label, what in self.failures]
@@ -52,9 +53,11 @@ def _alarm(_signum, _frame):
 
 
 def run_cases(name: str, cases: Iterable[tuple[str, Callable[[], object]]], *, allowed: tuple[type, ...],
-              check: Callable[[object], str | None], time_limit: float = 5.0, keep: int = 12) -> FuzzStats:
-    """Run every ``(label, thunk)``; ``check(value)`` returns a problem description or None."""
-    stats = FuzzStats(name)
+              check: Callable[[object], str | None], time_limit: float = 5.0, keep: int = 12,
+              check_name: str = "non-finite accepted") -> FuzzStats:
+    """Run every ``(label, thunk)``; ``check(value)`` returns a problem description or None
+    (counted in ``non_finite``, reported as ``check_name``)."""
+    stats = FuzzStats(name, check_name=check_name)
     previous = signal.signal(signal.SIGALRM, _alarm)
     start = time.perf_counter()
     try:
