@@ -40,6 +40,48 @@ def edited_action_name(source_name: str, instruction: str) -> str:
 BLEND_MAGICS = (b"BLENDER", b"\x1f\x8b", b"\x28\xb5\x2f\xfd")
 
 
+def blend_block_problem(path: str | os.PathLike) -> str | None:
+    """Walk the file-block headers of an uncompressed .blend (without bpy) and say what is wrong:
+    a block whose length runs past the end of the file, a negative length, no closing ``ENDB``
+    block (a truncated file). Blender reports all of these as "Missing DNA block" (after trying to
+    allocate the bogus length: "Malloc returns null: len=3342580597124 in new_bhead"); this names the
+    block and where the file ends. ``None`` if the chain is sound, or for compressed files and header
+    formats this check does not know (Blender then reports on its own)."""
+    import struct
+
+    path = Path(path)
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(17)
+        if not head.startswith(b"BLENDER"):
+            return None  # compressed (gzip/zstd): Blender decompresses and checks
+        if head[7:12] == b"17-01":        # Blender 5.0+ header: BLENDER17-01v0500, 64-bit block lengths
+            pos, little = 17, head[12:13] == b"v"
+            fmt, bhead = ("<" if little else ">") + "4siQqq", 32
+            length_of = lambda f: f[3]  # noqa: E731
+        elif head[7:8] in (b"_", b"-") and head[8:9] in (b"v", b"V"):   # BLENDER-v402 / BLENDER_v279
+            pos, little, ptr = 12, head[8:9] == b"v", 8 if head[7:8] == b"-" else 4
+            fmt, bhead = ("<" if little else ">") + "4si" + ("Q" if ptr == 8 else "I") + "ii", 16 + ptr
+            length_of = lambda f: f[1]  # noqa: E731
+        else:
+            return None
+        blocks = 0
+        while True:
+            fh.seek(pos)
+            raw = fh.read(bhead)
+            if len(raw) < bhead:
+                return f"it ends at byte {size:,} inside or before block {blocks + 1}'s header, with no end block"
+            fields = struct.unpack(fmt, raw)
+            code, length = fields[0], length_of(fields)
+            if code == b"ENDB":
+                return None
+            if length < 0 or pos + bhead + length > size:
+                return (f"block {blocks + 1} ({code!r} at byte {pos:,}) says it holds {length:,} bytes, but the file "
+                        f"ends at byte {size:,}")
+            pos += bhead + length
+            blocks += 1
+
+
 def open_blend(path: str | os.PathLike) -> None:
     """Load ``path`` as the current file (``FileNotFoundError`` if it is not there; a file that is
     not a .blend, or that Blender cannot read -- truncated, damaged -- raises :class:`BlendInputError`)."""
@@ -54,6 +96,10 @@ def open_blend(path: str | os.PathLike) -> None:
     if not head.startswith(BLEND_MAGICS):
         raise BlendInputError(f"{path}: not a .blend file (it does not start with Blender's file header); "
                               "open the right file, or re-save it from Blender")
+    problem = blend_block_problem(path)
+    if problem:
+        raise BlendInputError(f"{path}: this .blend is truncated or damaged ({problem}): restore it from a backup "
+                              "(Blender keeps NAME.blend1 next to it) or save it again from where it came from")
     try:
         bpy.ops.wm.open_mainfile(filepath=str(path.resolve()), load_ui=False)
     except RuntimeError as exc:

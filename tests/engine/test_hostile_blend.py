@@ -1,5 +1,5 @@
-"""Issue 16, .blend side (real bpy, Blender 4.2 and 5.0): a truncated or garbage .blend is a clear
-error (exit 1, no traceback), and the temporary file a killed save leaves is removed by the next
+"""Issue 16, .blend side (real bpy, Blender 4.2 and 5.0): a truncated, garbage or damaged .blend is a
+clear error (exit 1, no traceback), and the temporary file a killed save leaves is removed by the next
 run that writes into the same folder."""
 from __future__ import annotations
 
@@ -29,16 +29,27 @@ def good_blend(tmp_path_factory):
     return blend_io.save_blend_atomic(d / "shot.blend")
 
 
+def _huge_first_block(data: bytes) -> bytes:
+    """The first file block's length field set to ~1 TB (Blender 5.0: 64-bit at byte 33; older: 32-bit at 16)."""
+    raw = bytearray(data)
+    if raw[7:12] == b"17-01":
+        raw[33:41] = (1 << 40).to_bytes(8, "little")
+    else:
+        raw[16:20] = (2 ** 31 - 1).to_bytes(4, "little")
+    return bytes(raw)
+
+
 @pytest.mark.parametrize("case, needle", [
-    ("truncated", "Blender cannot open this .blend"),
-    ("header_only", "Blender cannot open this .blend"),
+    ("truncated", "truncated or damaged"),
+    ("header_only", "truncated or damaged"),
+    ("block_length", "says it holds"),     # Blender's own message: "Missing DNA block"
     ("garbage", "not a .blend file"),
     ("empty", "not a .blend file"),
 ])
 def test_damaged_blend_is_a_clear_error(good_blend, tmp_path, tiny_weights, capsys, case, needle):
     data = good_blend.read_bytes()
-    data = {"truncated": data[: len(data) // 2], "header_only": data[:12], "garbage": b"GARBAGE!" + os.urandom(4096) + data[12:],
-            "empty": b""}[case]
+    data = {"truncated": data[: len(data) // 2], "header_only": data[:12], "block_length": _huge_first_block(data),
+            "garbage": b"GARBAGE!" + os.urandom(4096) + data[12:], "empty": b""}[case]
     bad = tmp_path / f"{case}.blend"
     bad.write_bytes(data)
     out = tmp_path / "o.npz"
