@@ -205,7 +205,11 @@ def load_manifest(folder: Path | str | None = None, *, verify: bool = True,
 
 def verify_file(wf: WeightFile) -> None:
     """Check that ``wf.path`` exists with the recorded size and sha256; else :class:`WeightsError`."""
-    if not wf.path.is_file():
+    try:
+        present = wf.path.is_file()
+    except OSError as exc:  # e.g. a name too long for the file system
+        raise WeightsError(wf.path, "is unreadable", exc.strerror or str(exc)) from None
+    if not present:
         raise WeightsError(wf.path, "is missing", f"the manifest lists it as the {wf.role}")
     try:
         size = wf.path.stat().st_size

@@ -246,6 +246,7 @@ def test_hostile_job_files(walk_files, tmp_path, tiny_weights, capsys):
     ({"bytes": 1.5}, "files.denoiser.bytes must be"),
     ({"sha256": 12}, "files.denoiser.sha256 must be 64 hexadecimal digits"),
     ({"path": None}, "files.denoiser.path must be a file name"),
+    ({"path": "x" * 10_000}, "is unreadable: File name too long"),     # found by the long fuzz run
 ])
 def test_hostile_manifest_entries(walk_files, tmp_path, tiny_weights_copy, capsys, change, needle):
     mpath = tiny_weights_copy / "manifest.json"
@@ -253,7 +254,8 @@ def test_hostile_manifest_entries(walk_files, tmp_path, tiny_weights_copy, capsy
     manifest["files"]["denoiser"].update(change)
     mpath.write_text(json.dumps(manifest))
     rc, err = _edit(walk_files["dir"] / "walk.npz", tmp_path / "o.npz", tiny_weights_copy, capsys)
-    assert rc == 1 and needle in err and "manifest.json is an invalid manifest" in err, err
+    assert rc == 1 and needle in err, err
+    assert "manifest.json is an invalid manifest" in err or "File name too long" in err
 
 
 def test_hostile_manifest_structure(tiny_weights_copy):
