@@ -200,11 +200,11 @@ def load_bvh_clip(path: str | Path):
         clip = bvh_to_clip(motion)
     else:
         from .io.bandai import BANDAI_TO_SMPLX, bandai_motion_clip
-        missing = [n for names in BANDAI_TO_SMPLX.values() for n in names if n not in motion.names]
+        missing = list(dict.fromkeys(n for names in BANDAI_TO_SMPLX.values() for n in names if n not in motion.names))
         if missing:
             shown = ", ".join(motion.names[:8]) + (", ..." if motion.num_joints > 8 else "")
             raise BvhError(f"{path}: this BVH skeleton ({motion.num_joints} joints: {shown}) is neither the SMPL-X "
-                           f"tree (no 'pelvis' joint) nor the Bandai Namco one (no {', '.join(dict.fromkeys(missing[:4]))}"
+                           f"tree (no 'pelvis' joint) nor the Bandai Namco one (no {', '.join(missing[:4])}"
                            f"{', ...' if len(missing) > 4 else ''}): retarget it onto an SMPL-X armature in Blender "
                            "and edit that .blend, or export it as a BVH with SMPL-X joint names")
         clip = bandai_motion_clip(motion)
