@@ -22,7 +22,7 @@ from .harness import clip_problem, run_cases
 
 FAST_SEED = 16
 LONG_SEED = int(os.environ.get("MOTIONREFIT_FUZZ_SEED", time.strftime("%Y%m%d")))
-FAST = {"bvh": 1200, "npz": 600, "jobs": 300, "manifest": 300}
+FAST = {"bvh": 1000, "npz": 500, "jobs": 200, "manifest": 300}   # ~10 s idle, ~30 s on a busy machine
 LONG = {"bvh": 12000, "npz": 3000, "jobs": 3000, "manifest": 3000}
 TIME_LIMIT = 5.0   # seconds per case; a 12-frame take loads in ~15 ms
 
