@@ -214,6 +214,10 @@ def _curve_map(action, obj) -> dict:
     return out
 
 
+#: What read_action accepts: at most this many frames, F-curve values of at most this magnitude.
+MAX_READ_FRAMES = 1_000_000
+MAX_ABS_CHANNEL = 1e6
+
 #: Above this many F-curve evaluations a read bakes the curves in C instead (see _bake_curves).
 BAKE_THRESHOLD = 2000
 
@@ -329,10 +333,13 @@ def _keyed_frame_range(action, curves: dict, chain: _Chain) -> tuple[int, int]:
     wanted = {compat.bone_data_path(n, p) for n in chain.names
               for p in ("rotation_quaternion", "rotation_axis_angle", "rotation_euler", "location")}
     lo, hi = np.inf, -np.inf
-    for (path, _), fc in curves.items():
+    for (path, index), fc in curves.items():
         if path in wanted and len(fc.keyframe_points):
             co = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
             fc.keyframe_points.foreach_get("co", co)
+            if not np.isfinite(co[0::2]).all():
+                raise RigError(f"Action '{action.name}': a keyframe of the F-curve {path}[{index}] sits at a "
+                               "non-finite frame; delete that keyframe (Graph Editor) or pick another action")
             lo, hi = min(lo, float(co[0::2].min())), max(hi, float(co[0::2].max()))
     if not np.isfinite(lo):
         raise RigError(f"Action '{action.name}' has no keyframes on the SMPL-X bones; key the "
@@ -387,6 +394,10 @@ def read_action(obj, action=None, frame_range: tuple[int, int] | None = None, *,
     first, last = frame_range if frame_range is not None else _keyed_frame_range(action, curves, chain)
     if last < first:
         raise ValueError(f"frame_range {first}..{last} is empty")
+    if last - first + 1 > MAX_READ_FRAMES:
+        raise RigError(f"Action '{action.name}' spans frames {first}..{last} ({last - first + 1:,} frames), more than "
+                       f"{MAX_READ_FRAMES:,}: is there a stray keyframe far from the motion? Delete it, or set the "
+                       "action's manual frame range (Action properties > Manual Frame Range)")
     frames = np.arange(int(first), int(last) + 1, dtype=np.float64)
     F, n = len(frames), len(chain.names)
 
@@ -397,6 +408,13 @@ def read_action(obj, action=None, frame_range: tuple[int, int] | None = None, *,
         if chain.joint[i] <= 0:  # pelvis and its ancestors: their location matters
             paths.add(compat.bone_data_path(name, "location"))
     sampled = _sample_curves(action, obj, curves, paths, frames)
+    for (data_path, index), vals in sampled.items():
+        bad = ~np.isfinite(vals) | (np.abs(vals) > MAX_ABS_CHANNEL)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise RigError(f"Action '{action.name}': the F-curve {data_path}[{index}] is {vals[k]:g} at frame "
+                           f"{int(frames[k])} (non-finite or beyond {MAX_ABS_CHANNEL:g}); fix or delete that keyframe "
+                           "in the Graph Editor")
 
     M = np.empty((F, n, 3, 3))
     T = np.empty((F, n, 3))
@@ -437,10 +455,14 @@ def read_action(obj, action=None, frame_range: tuple[int, int] | None = None, *,
     pelvis = chain.index[rig.bone_names["pelvis"]]
     root = u * (t @ MODEL_FROM_BLENDER.T + s * T[:, pelvis] @ A.T)
     scene = scene_of(obj)
-    return Clip(fps=scene_fps(scene), skeleton=rig_skeleton(obj, rig), rotations=rotations,
-                root_positions=root, start_frame=int(first),
-                meta={"source": "blender", "object": obj.name, "action": action.name,
-                      "rig_variant": rig.variant})
+    try:
+        return Clip(fps=scene_fps(scene), skeleton=rig_skeleton(obj, rig), rotations=rotations,
+                    root_positions=root, start_frame=int(first),
+                    meta={"source": "blender", "object": obj.name, "action": action.name,
+                          "rig_variant": rig.variant})
+    except ValueError as exc:  # non-finite rest pose, unkeyed pose values or object transform
+        raise RigError(f"Armature '{obj.name}' with action '{action.name}' cannot be read: {exc} (check the rest "
+                       "pose, the object's transform and the unkeyed pose values for nan/inf)") from exc
 
 
 def write_action(obj, clip: Clip, name: str, *, assign: bool = True, interpolation: str = "LINEAR",

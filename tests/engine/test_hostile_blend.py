@@ -111,3 +111,33 @@ def test_next_run_removes_what_a_killed_save_left(tmp_path, tiny_weights, capsys
     finally:
         sleeper.kill()
         sleeper.wait()
+
+
+@pytest.mark.parametrize("damage, needle", [
+    ("nan_key", "rotation_quaternion[1] is nan at frame"),
+    ("huge_location", "location[0] is 1e+30 at frame"),
+    ("stray_key", "spans frames 1..50000000"),
+])
+def test_damaged_action_values_are_clear_errors(tmp_path, tiny_weights, capsys, damage, needle):
+    """A .blend that opens but whose action holds nan/inf/huge keys or a stray far-away keyframe."""
+    from motionrefit_addon.blender import blend_io
+    from motionrefit_addon.blender.compat import action_fcurves
+    obj, action = blend_io.build_rig_file(walk_clip(2.0, 30.0), "Walk")
+    obj.animation_data.action = action
+    curves = {(fc.data_path, fc.array_index): fc for fc in action_fcurves(action, obj)}
+    if damage == "nan_key":
+        fc = curves[('pose.bones["left_elbow"].rotation_quaternion', 1)]
+        fc.keyframe_points[10].co = (fc.keyframe_points[10].co[0], float("nan"))
+    elif damage == "huge_location":
+        fc = curves[('pose.bones["pelvis"].location', 0)]
+        fc.keyframe_points[3].co = (fc.keyframe_points[3].co[0], 1e30)
+    else:
+        fc = curves[('pose.bones["pelvis"].location', 0)]
+        fc.keyframe_points.insert(50_000_000, 0.0)
+    path = blend_io.save_blend_atomic(tmp_path / "damaged.blend")
+    out = tmp_path / "o.npz"
+    rc = run(["edit", path, "-i", "raise the left arm", "-o", out, "--weights", tiny_weights, "-q"])
+    err = capsys.readouterr().err
+    assert rc == 1 and not out.exists()
+    assert needle in err and "Action 'Walk'" in err, err
+    assert "Traceback" not in err and "unexpected" not in err
