@@ -3,13 +3,44 @@
 ``python tests/ui/install_and_edit.py EXTENSION.zip WEIGHTS_DIR`` (run by ``test_extension.py`` in a
 subprocess, so the installed copy never meets the repository's ``motionrefit_addon`` in one Blender).
 Prints one JSON line with what it found; exits non-zero on failure.
+
+The edit runs with onnxruntime's and tokenizers' declared-but-unneeded dependencies (``protobuf``,
+``packaging``, ``flatbuffers``, ``huggingface_hub``, none of them bundled) made unimportable, which shows
+that the bundled wheels alone run inference, whatever else this Python has installed.
 """
 from __future__ import annotations
 
+import glob
+import importlib.abc
 import json
 import os
 import sys
 import tempfile
+
+#: Top-level modules the extension must run without (not bundled; see tools/build_extension.py).
+UNNEEDED = ("flatbuffers", "google.protobuf", "huggingface_hub", "packaging")
+
+
+class _Unimportable(importlib.abc.MetaPathFinder):
+    """Refuses :data:`UNNEEDED` (and their submodules), as if they were not installed."""
+
+    def find_spec(self, fullname, path=None, target=None):
+        if any(fullname == m or fullname.startswith(m + ".") for m in UNNEEDED):
+            raise ModuleNotFoundError(f"No module named {fullname!r} (made unimportable by install_and_edit.py)")
+        return None
+
+
+def _make_unneeded_unimportable() -> list[str]:
+    for name in [n for n in sys.modules if any(n == m or n.startswith(m + ".") for m in UNNEEDED)]:
+        del sys.modules[name]
+    sys.meta_path.insert(0, _Unimportable())
+    refused = []
+    for name in UNNEEDED:
+        try:
+            __import__(name)
+        except ModuleNotFoundError:
+            refused.append(name)
+    return refused
 
 
 def main(zip_path: str, weights_dir: str) -> int:
@@ -24,11 +55,20 @@ def main(zip_path: str, weights_dir: str) -> int:
     result["module"] = getattr(addon, "__name__", None)
     result["enabled"] = module_name in bpy.context.preferences.addons
     result["registered"] = hasattr(bpy.types.Scene, "motionrefit")
+    if addon is None:   # the operator reports refusals (version range, Python, platform) without raising
+        print("RESULT " + json.dumps(result))
+        print(f"error: Blender {bpy.app.version_string} did not install {zip_path} (its message is above)")
+        return 1
     # Blender proper puts the extensions' wheel folder before its own site-packages; the bpy module
     # appends it after the venv's. Put it first, as in Blender, so the edit runs on the bundled wheels.
     wheel_dir = os.path.join(bpy.utils.user_resource("EXTENSIONS"), ".local", "lib",
                              f"python{sys.version_info[0]}.{sys.version_info[1]}", "site-packages")
     result["bundled_wheels"] = sorted(n for n in os.listdir(wheel_dir) if n.endswith(".dist-info"))
+    result["onnxruntime_wheel_tags"] = [
+        line.split(":", 1)[1].strip()
+        for wheel_meta in glob.glob(os.path.join(wheel_dir, "onnxruntime-*.dist-info", "WHEEL"))
+        for line in open(wheel_meta, encoding="utf-8") if line.startswith("Tag:")]
+    result["unimportable"] = _make_unneeded_unimportable()
     assert "onnxruntime" not in sys.modules, "onnxruntime was imported before the wheels were installed"
     sys.path.remove(wheel_dir)
     sys.path.insert(0, wheel_dir)
