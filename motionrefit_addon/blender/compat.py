@@ -4,16 +4,19 @@
 * 4.4/4.5: slotted (layered) actions; ``action.fcurves`` still exists as a proxy of the first
   slot, but new code goes through ``action.layers[0].strips[0].channelbag(slot)``;
   ``channelbag.fcurves.new(data_path, index=)`` takes no group argument.
-* 5.0: legacy ``action.fcurves``/``groups``/``id_root`` are gone; ``channelbag.fcurves.new``
-  takes ``group_name=``.
+* 5.0+: legacy ``action.fcurves``/``groups``/``id_root`` are gone; ``channelbag.fcurves.new``
+  takes ``group_name=``. ``bpy_extras.anim_utils.action_ensure_channelbag_for_slot`` (public in
+  5.2's ``__all__``, present since 5.0) makes the layer, keyframe strip and channelbag of a slot: it
+  is used wherever it exists, so a new action is laid out exactly as Blender's own importers do.
 
 Everything that differs between these versions lives here; ``action_io`` only calls these
-helpers. Verified on bpy 4.2.23 and 5.0.1 by ``tests/blender``; the 4.4/4.5 branches follow the
-RNA signatures listed in ``/work/shared/reference/blender-extension.md`` §3.4.
+helpers. Verified on bpy 4.2.23, 5.0.1 and 5.2.3 by ``tests/blender``; the 4.4/4.5 branches follow
+the RNA signatures listed in ``/work/shared/reference/blender-extension.md`` §3.4.
 """
 from __future__ import annotations
 
 import bpy
+from bpy_extras import anim_utils
 
 #: True on Blender 4.4+ (slotted actions), False on 4.2/4.3 (legacy actions).
 HAS_SLOTTED_ACTIONS: bool = "slots" in bpy.types.Action.bl_rna.properties.keys()
@@ -21,6 +24,9 @@ HAS_SLOTTED_ACTIONS: bool = "slots" in bpy.types.Action.bl_rna.properties.keys()
 #: Name given to every slot this package creates: keeps slot auto-assignment working when the
 #: user swaps between actions made here (same convention as Blender's BVH importer).
 SLOT_NAME = "Slot"
+
+#: Blender's own "layer + keyframe strip + channelbag for this slot" helper (5.0+), else ``None``.
+ENSURE_CHANNELBAG = getattr(anim_utils, "action_ensure_channelbag_for_slot", None)
 
 
 def bone_data_path(bone_name: str, prop: str) -> str:
@@ -100,9 +106,12 @@ class FCurveWriter:
         self._groups: dict[str, object] = {}
         if HAS_SLOTTED_ACTIONS:
             self.slot = self.action.slots.new("OBJECT", SLOT_NAME)
-            layer = self.action.layers.new("Layer")
-            strip = layer.strips.new(type="KEYFRAME")
-            self._container = strip.channelbag(self.slot, ensure=True)
+            if ENSURE_CHANNELBAG is not None:   # 5.0+
+                self._container = ENSURE_CHANNELBAG(self.action, self.slot)
+            else:                               # 4.4/4.5: the same steps by hand
+                layer = self.action.layers.new("Layer")
+                strip = layer.strips.new(type="KEYFRAME")
+                self._container = strip.channelbag(self.slot, ensure=True)
         else:
             self.action.id_root = "OBJECT"
             self._container = self.action.fcurves

@@ -96,6 +96,11 @@ def test_read_write_read_is_lossless_and_blender_agrees(empty_blend, naming, key
     assert source.use_fake_user and edited.use_fake_user
     if compat.HAS_SLOTTED_ACTIONS:
         assert obj.animation_data.action_slot == edited.slots[0]
+        # One layer, one keyframe strip, the slot's channelbag (Blender's own helper made it on 5.0+).
+        assert (compat.ENSURE_CHANNELBAG is not None) == (bpy.app.version >= (5, 0, 0))
+        assert len(edited.layers) == 1 and len(edited.layers[0].strips) == 1
+        bag = edited.layers[0].strips[0].channelbag(edited.slots[0])
+        assert bag is not None and len(bag.fcurves) == len(compat.action_fcurves(edited, obj)) > 0
     # The source action is bit-identical.
     assert fcurve_snapshot(source, obj) == before
     again = read_action(obj)
