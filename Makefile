@@ -60,10 +60,9 @@ bench: venv
 	$(PY) -m motionrefit_addon bench --reference-windows 0
 
 ## make extension: one installable zip per platform (Blender 4.2 LTS - 5.2 LTS, cp311 + cp313 wheels) -> dist/;
-## validated by Blender 5.0's packager, and by 4.2's and 5.2's too where those test environments exist.
-extension: venv
-	$(PY) tools/build_extension.py --out dist --split-platforms \
-	    $(foreach v,$(wildcard $(VENV42)/bin/python $(VENV52)/bin/python),--validate-with $(v))
+## built and validated by Blender 5.0's packager, then validated by 4.2 LTS's and 5.2 LTS's.
+extension: venv venv42 venv52
+	$(PY) tools/build_extension.py --out dist --split-platforms --validate-with $(PY42) --validate-with $(PY52)
 
 clean-venv:
 	rm -rf $(VENV) $(VENV42) $(VENV52)

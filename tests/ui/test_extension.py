@@ -132,3 +132,22 @@ def test_damaged_weights_are_never_packaged(tmp_path, tiny_weights):
     denoiser.write_bytes(bytes(data))
     with pytest.raises(build_extension.BuildError, match="denoiser.onnx"):
         build_extension.check_weights(stage)
+
+
+@pytest.mark.parametrize("venv, blender", [(".venv-blender42", "4.2"), (".venv-blender52", "5.2")])
+def test_other_blenders_packagers_accept_the_zip(built_zip, venv, blender, tmp_path):
+    """``make extension``'s --validate-with: the oldest and newest supported Blender validate this zip."""
+    python = REPO / venv / "bin" / "python"
+    if not python.exists():
+        pytest.skip(f"{venv} is not set up (make {venv.replace('.venv-blender', 'venv')})")
+    script, _ = build_extension.blender_ext_script(str(python))
+    assert script.parts[-6] == blender
+    build_extension.run_blender_ext(["validate", str(built_zip)], python=str(python))
+    broken = tmp_path / "broken.zip"
+    with zipfile.ZipFile(built_zip) as src, zipfile.ZipFile(broken, "w") as dst:   # the zip's manifest, broken
+        dst.writestr("__init__.py", src.read("__init__.py"))
+        dst.writestr("blender_manifest.toml",
+                     src.read("blender_manifest.toml").replace(b'\nversion = "', b'\nversion = "v', 1))  # not semver
+    with pytest.raises(build_extension.BuildError,
+                       match=f"(?s)Blender {blender}'s packager failed.*key \"version\" invalid: to be a semantic"):
+        build_extension.run_blender_ext(["validate", str(broken)], python=str(python))
