@@ -22,6 +22,8 @@ dataset-2 (wave-/raise-up- left/right/both, same style, DTW-aligned).
 
 Windows are ``WINDOW`` = 16 frames at ``MODEL_FPS`` = 10 from the model-rate corpus; outputs are
 canonical keypoints, each window canonicalised by its own first frame (core canonical rule).
+``TripletSampler(length=L)`` builds sequence triplets of ``L`` frames the same way (the evaluation's
+multi-window cases); training uses the default, one window.
 
 Model v2's augmentations (all off by default, so the first models' triplets are unchanged):
 
@@ -264,15 +266,18 @@ class _Batch:
 class _WindowSource:
     """Window gathering from a :class:`Corpus` (model rate)."""
 
-    def __init__(self, corpus: Corpus):
+    def __init__(self, corpus: Corpus, length: int = WINDOW):
         self.corpus = corpus
         self.skeleton = corpus.skeleton
-        self.frame_offsets = np.arange(WINDOW)
+        self.length = int(length)
+        self.frame_offsets = np.arange(self.length)
 
     def random_windows(self, pool: np.ndarray, m: int, rng: np.random.Generator, *, by_windows: bool = True,
-                       min_length: int = WINDOW):
+                       min_length: int | None = None):
         """``m`` random (clip index, start) from clip indices ``pool``; clips weighted by their
-        number of windows (``by_windows``) or uniformly."""
+        number of windows (``by_windows``) or uniformly. ``min_length``: frames needed from the start
+        (default: the source's ``length``)."""
+        min_length = self.length if min_length is None else min_length
         lengths = self.corpus.lengths[pool]
         ok = lengths >= min_length
         if not np.any(ok):
@@ -287,7 +292,7 @@ class _WindowSource:
         return clips, starts
 
     def gather(self, clips: np.ndarray, starts: np.ndarray):
-        """``(rot (m, W, 22, 4), root (m, W, 3), kp (m, W, 28, 3))`` float64 windows."""
+        """``(rot (m, W, 22, 4), root (m, W, 3), kp (m, W, 28, 3))`` float64 windows (``W = length``)."""
         idx = (self.corpus.starts[clips] + starts)[:, None] + self.frame_offsets
         c = self.corpus
         return (c.rotations[idx].astype(np.float64), c.root[idx].astype(np.float64),
@@ -320,7 +325,7 @@ class _WindowSource:
 
     def progress(self, clips: np.ndarray, starts: np.ndarray) -> np.ndarray:
         """Relative position of each window in its clip, in ``[0, 0.9]`` (the inference convention)."""
-        span = np.maximum(self.corpus.lengths[clips] - WINDOW, 1)
+        span = np.maximum(self.corpus.lengths[clips] - self.length, 1)
         return 0.9 * np.minimum(starts / span, 1.0)
 
 
@@ -338,25 +343,41 @@ class TripletSampler:
         detail      list[str]              e.g. "style:old:upper", "adjust:raise_arm:left:large"
         source_id, target_id  list[str]    clip ids of the original and of the edit's source motion
         edit_weight (n, 16) float32        per-frame weight of the edit (1 except temporal ramps)
+
+    ``length`` (default one window, 16 frames): *sequence* triplets of that many frames instead (the
+    evaluation's multi-window cases, e.g. 44 = 3 windows), every array's 16 becoming ``length``; only clips
+    (and style pairs, arm pairs) holding ``length`` frames are drawn, and temporal triplets (one window of a
+    virtual sequence) are not available. At the default length the triplets are exactly the first models'.
     """
 
     def __init__(self, corpus: Corpus | None = None, split: str = "train", config: TripletConfig | None = None,
-                 masks: MaskTable | None = None):
+                 masks: MaskTable | None = None, length: int = WINDOW):
         self.split = split
         self.config = config or TripletConfig()
+        self.length = int(length)
+        if self.length < WINDOW:
+            raise ValueError(f"triplets span at least one window ({WINDOW} frames), got length {length}")
         self.corpus = corpus if corpus is not None else Corpus.load(split_ids(split))
         self.instructions = Instructions(split)
         self.masks = masks or MaskTable.load()
-        self.windows = _WindowSource(self.corpus)
+        self.windows = _WindowSource(self.corpus, self.length)
         self.kinds, self.kind_p = self.config.kind_probabilities()
+        if self.length != WINDOW and "temporal" in self.kinds:
+            raise ValueError(f"temporal triplets are one window of a virtual sequence ({WINDOW} frames); "
+                             f"set the 'temporal' ratio to 0 for sequence triplets of {self.length} frames")
         labels = self.corpus.labels
         self.all_clips = np.arange(len(self.corpus))
+        long_enough = self.corpus.lengths >= self.length   # every clip at the default length (a corpus rule)
         self.by_content: dict[str, np.ndarray] = {}
         for c in sorted({lab.content for lab in labels}):
-            self.by_content[c] = self.corpus.select(lambda lab, c=c: lab.content == c)
+            clips = self.corpus.select(lambda lab, c=c: lab.content == c)
+            clips = clips[long_enough[clips]]
+            if len(clips):
+                self.by_content[c] = clips
         self.annotated = [c for c in self.by_content if self.masks.for_content(c) is not None]
         self.adjust_pools = {name: self.corpus.select(lambda lab, a=adj: a.applies(lab.content))
                              for name, adj in A.ADJUSTMENTS.items()}
+        self.adjust_pools = {name: pool[long_enough[pool]] for name, pool in self.adjust_pools.items()}
         self._warp_cache: dict[tuple[int, int], np.ndarray] = {}
         self._build_style_pairs()
         self._build_arm_pairs()
@@ -378,6 +399,10 @@ class TripletSampler:
             k = min(self.config.style_partners, len(partners))
             for j in rng.choice(len(partners), size=k, replace=False):
                 self.style_pairs.setdefault((lab.dataset, lab.style), []).append((partners[int(j)], i))
+        lengths = self.corpus.lengths
+        if self.length != WINDOW:   # sequence triplets: both takes must hold the whole sequence
+            self.style_pairs = {k: kept for k, v in self.style_pairs.items()
+                                if (kept := [p for p in v if min(lengths[p[0]], lengths[p[1]]) >= self.length])}
         self.style_keys = sorted(self.style_pairs)
 
     def _build_arm_pairs(self) -> None:
@@ -385,7 +410,7 @@ class TripletSampler:
         self.arm_cells: dict[tuple[str, str], np.ndarray] = {}
         for group in PAIRED_GROUPS:
             for c in group:
-                for i in self.by_content.get(c, []):
+                for i in self.by_content.get(c, []):   # (clips holding ``length`` frames)
                     lab = self.corpus.labels[i]
                     self.arm_cells.setdefault((c, lab.style), [])
                     self.arm_cells[(c, lab.style)].append(int(i))
@@ -421,14 +446,14 @@ class TripletSampler:
         ``ref_starts``. With ``keep_timing`` (default) DTW only places the window's start (same phase,
         so the context frames correspond) and the other take then plays at its own speed (an old
         person's walk stays slow); otherwise every frame follows the DTW map."""
-        out = np.empty((len(ref_clips), WINDOW))
+        out = np.empty((len(ref_clips), self.length))
         for i, (a, b, s) in enumerate(zip(ref_clips, other_clips, ref_starts)):
             warp = self.warp(int(a), int(b))
             if self.config.keep_timing:
-                last_start = self.corpus.lengths[b] - WINDOW
-                out[i] = min(warp[s], last_start) + np.arange(WINDOW)
+                last_start = self.corpus.lengths[b] - self.length
+                out[i] = min(warp[s], last_start) + np.arange(self.length)
             else:
-                out[i] = warp[s:s + WINDOW]
+                out[i] = warp[s:s + self.length]
         return out
 
     def precompute_alignments(self, cache_file: Path | None = None, progress: bool = False) -> int:
@@ -459,7 +484,7 @@ class TripletSampler:
 
     # -- generators -----------------------------------------------------------------------
     def _empty_meta(self, m: int):
-        return np.zeros(m, dtype=bool), np.ones((m, WINDOW))
+        return np.zeros(m, dtype=bool), np.ones((m, self.length))
 
     def _speeds(self, m: int, rng: np.random.Generator) -> np.ndarray:
         """Per-sample playback speed of a source window: 1, or with ``speed_prob`` log-uniform in ``speed_range``."""
@@ -473,8 +498,8 @@ class TripletSampler:
     def _source_windows(self, pool: np.ndarray, m: int, rng: np.random.Generator):
         """``m`` source windows from ``pool`` at :meth:`_speeds`: (clips, starts, rot, root, kp)."""
         speed = self._speeds(m, rng)
-        need = int(np.ceil(speed.max(initial=1.0) * (WINDOW - 1))) + 1
-        clips, starts = self.windows.random_windows(pool, m, rng, min_length=max(need, WINDOW))
+        need = int(np.ceil(speed.max(initial=1.0) * (self.length - 1))) + 1
+        clips, starts = self.windows.random_windows(pool, m, rng, min_length=max(need, self.length))
         return (clips, starts) + self.windows.gather_scaled(clips, starts, speed)
 
     def _body_part(self, m: int, rng: np.random.Generator) -> _Batch:
@@ -484,7 +509,7 @@ class TripletSampler:
         src_clip, src_start, s_rot, s_root, s_kp = self._source_windows(self.all_clips, m, rng)
         contents = [self.annotated[int(i)] for i in rng.integers(len(self.annotated), size=m)]
         tgt_clip = np.array([self.by_content[c][int(rng.integers(len(self.by_content[c])))] for c in contents])
-        tgt_start = np.floor(rng.random(m) * (self.corpus.lengths[tgt_clip] - WINDOW + 1)).astype(np.int64)
+        tgt_start = np.floor(rng.random(m) * (self.corpus.lengths[tgt_clip] - self.length + 1)).astype(np.int64)
         t_rot, t_root, _ = W.gather(tgt_clip, tgt_start)
         t_rot, t_root = align_to_first_frame(t_rot, t_root, s_rot, s_root)
         masks = [self.masks.for_content(c) for c in contents]
@@ -511,7 +536,7 @@ class TripletSampler:
         picks = [self.arm_pairs[int(i)] for i in rng.integers(len(self.arm_pairs), size=m)]
         a_clip = np.array([self.arm_cells[(s, st)][int(rng.integers(len(self.arm_cells[(s, st)])))] for s, _, st in picks])
         b_clip = np.array([self.arm_cells[(t, st)][int(rng.integers(len(self.arm_cells[(t, st)])))] for _, t, st in picks])
-        a_start = np.floor(rng.random(m) * (self.corpus.lengths[a_clip] - WINDOW + 1)).astype(np.int64)
+        a_start = np.floor(rng.random(m) * (self.corpus.lengths[a_clip] - self.length + 1)).astype(np.int64)
         a_rot, a_root, a_kp = W.gather(a_clip, a_start)
         frames = self.corresponding_frames(a_clip, b_clip, a_start)
         b_rot, b_root = W.gather_fractional(b_clip, frames)
@@ -530,7 +555,7 @@ class TripletSampler:
         pairs = [self.style_pairs[k][int(rng.integers(len(self.style_pairs[k])))] for k in keys]
         n_clip = np.array([p[0] for p in pairs])
         x_clip = np.array([p[1] for p in pairs])
-        n_start = np.floor(rng.random(m) * (self.corpus.lengths[n_clip] - WINDOW + 1)).astype(np.int64)
+        n_start = np.floor(rng.random(m) * (self.corpus.lengths[n_clip] - self.length + 1)).astype(np.int64)
         n_rot, n_root, n_kp = W.gather(n_clip, n_start)
         frames = self.corresponding_frames(n_clip, x_clip, n_start)
         x_rot, x_root = W.gather_fractional(x_clip, frames)
@@ -577,12 +602,12 @@ class TripletSampler:
             pool = self.adjust_pools[name]
             if adj.time_warp:
                 speed = np.array(adj.strengths)[amount_idx[idx]]  # exact speed factors, no jitter
-                need = int(np.ceil(max(speed.max(), 1.0) * (WINDOW - 1))) + 1
+                need = int(np.ceil(max(speed.max(), 1.0) * (self.length - 1))) + 1
                 clips, _ = W.random_windows(pool, k, rng, min_length=need)
-                room = self.corpus.lengths[clips] - 1 - np.maximum(speed, 1.0) * (WINDOW - 1)
+                room = self.corpus.lengths[clips] - 1 - np.maximum(speed, 1.0) * (self.length - 1)
                 starts = np.floor(rng.random(k) * (np.floor(room) + 1)).astype(np.int64)
                 o_rot, o_root, o_kp = W.gather(clips, starts)
-                e_rot, e_root = W.gather_fractional(clips, A.time_scale(starts, speed, WINDOW))
+                e_rot, e_root = W.gather_fractional(clips, A.time_scale(starts, speed, self.length))
                 sides = [None] * k
             else:
                 clips, starts, o_rot, o_root, o_kp = self._source_windows(pool, k, rng)
@@ -606,7 +631,7 @@ class TripletSampler:
             detail = [f"adjust:{name}:{s or '-'}:{A.AMOUNTS[amount_idx[i]]}" for i, s in zip(idx, sides)]
             ids = [labels[c].id for c in clips]
             parts.append(_Batch(o_rot, o_root, o_kp, e_rot, e_root, instr, W.progress(clips, starts), ["adjust"] * k,
-                                detail, ids, ids, np.full(k, adj.ground_fix), np.ones((k, WINDOW))))
+                                detail, ids, ids, np.full(k, adj.ground_fix), np.ones((k, self.length))))
             order.append(idx)
         return _Batch.place(parts, order)
 
@@ -694,7 +719,7 @@ class TripletSampler:
             return
         lo, hi = self.config.ramp_frames
         length = rng.integers(lo, hi + 1, size=len(chosen))[:, None]
-        ramp = _smoothstep((np.arange(WINDOW)[None, :] - (CONTEXT - 1)) / length)
+        ramp = _smoothstep((np.arange(self.length)[None, :] - (CONTEXT - 1)) / length)
         rot, root = crossfade(b.orig_rot[chosen], b.orig_root[chosen], b.edit_rot[chosen], b.edit_root[chosen], ramp)
         b.edit_rot[chosen], b.edit_root[chosen] = rot, root
         b.weight[chosen] = b.weight[chosen] * ramp
