@@ -1,35 +1,71 @@
-"""``python -m models.eval``: Table 1 of the paper on our test split, written to ``docs/results.md``.
+"""``python -m models.eval``: issue 11's measurements and Table 1 on our test split, written to
+``docs/results.md`` and ``docs/results.json``.
 
-    python -m models.eval [--weights motionrefit_addon/weights] [--no-mcm-weights models/eval/weights/no_mcm]
-                          [--checkpoints DIR] [--runs 10] [--cases 64] [--threads 2]
+    python -m models.eval [--weights motionrefit_addon/weights] [--checkpoints DIR] [--runs 10] [--cases 64]
+                          [--windows 3] [--side-cases 32] [--quick] [--all-rows] [--label TEXT] [--threads 2]
                           [--ablations] [--retrain-evaluator] [--evaluator-only]
+
+What it measures (every section in ``docs/results.md``, a "done when" summary table first):
+
+* Table 1 on **multi-window** test cases (:mod:`.multiwindow`: K = 3 windows, 44 frames, the add-on's sampler
+  over the whole sequence), with Err and Moved split into root and pose, Moved ÷ real Moved and the root
+  drift of adjustments whose target keeps the root; the **window-0** view of the same edits (Table 1's
+  single-window protocol) comes with it at no cost;
+* **captured walks** with arm instructions at default settings (:mod:`.walks`): legs, end distance, a wave's
+  wrist frequency and amplitude against the corpus's own waves;
+* **left/right** accuracy on one-sided body-part cases; the **part head**'s accuracy when the weights ship one
+  (:mod:`.part_head`).
 
 * on a fresh clone the Bandai Namco corpus is first prepared from ``../shared`` (as ``python -m
   models.data prepare`` does, a few minutes, once);
 * the retrieval evaluator is loaded from ``models/eval/weights/evaluator.pt`` (retrained
   deterministically when missing or with ``--retrain-evaluator``);
-* by default the models are the exported ONNX weights, run by the add-on's own engine: the shipped
-  ``motionrefit_addon/weights`` (full model) and ``models/eval/weights/no_mcm`` (the same recipe trained
-  with ``data.fixed_pairs_only``, the "w/o MotionCutMix" row), so a fresh clone reproduces the table;
-* ``--checkpoints DIR``: evaluate ``DIR/*/last.pt`` from ``models.train`` (torch) instead; the checkpoint
-  trained with ``data.fixed_pairs_only`` is the "w/o MotionCutMix" row, the other one the full model
-  (``--speed`` needs it: the reference-style loop runs the torch checkpoint);
-* rows without a checkpoint are reported as "not trained".
+* by default the model is the exported ONNX weights, run by the add-on's own engine (``--weights``, default
+  the shipped ``motionrefit_addon/weights``); ``--all-rows`` adds the "w/o MotionCutMix" row
+  (``models/eval/weights/no_mcm``, the same recipe trained with ``data.fixed_pairs_only``) and the style
+  task's inpainting row;
+* ``--checkpoints DIR``: evaluate ``DIR/*/last.pt`` from ``models.train`` (torch) instead (``--speed`` needs
+  it: the reference-style loop runs the torch checkpoint);
+* ``--quick``: 2 runs x 32 cases (a check in a few minutes); rows without a model are "not trained".
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .pipeline import (EVALUATOR_PATH, NO_MCM_WEIGHTS, REPO, SHIPPED_WEIGHTS, TASK_TITLES,
-                       choose_coordinator_strength, evaluate_task, find_checkpoints, find_weights,
-                       load_networks, load_weights_networks,
-                       load_or_train_evaluator, load_test_sets, markdown_table, to_jsonable)
+from . import done_when as D
+from .measures import keeps_root
+from .multiwindow import (KEEP_ROOT_CM, WINDOWS, evaluate_sequences, evaluate_sides, load_sequence_sets,
+                          load_side_set, sequence_frames)
+from .part_head import evaluate_part_head
+from .pipeline import (NO_MCM_WEIGHTS, REPO, SHIPPED_WEIGHTS, choose_coordinator_strength, find_checkpoints,
+                       find_weights, load_networks, load_or_train_evaluator, load_test_sets, load_weights_networks,
+                       to_jsonable)
+from .results_doc import rerender, write_results
+from .walks import evaluate_walks
+
+TASKS = ("body_part", "style", "adjust")
+
+
+def _clean(obj):
+    """JSON-safe copy: NaN -> None, numpy scalars -> Python, tuples -> lists."""
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and math.isnan(obj):
+        return None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
 
 
 def main(argv=None) -> int:
@@ -47,7 +83,17 @@ def main(argv=None) -> int:
     ap.add_argument("--coordinator-strength", type=float, default=None,
                     help="strength of the 'full' row (default: the checkpoint's sampler value, or, if that is 0, "
                          "the best of a small grid on validation body-part cases)")
-    ap.add_argument("--tasks", nargs="*", default=list(TASK_TITLES))
+    ap.add_argument("--tasks", nargs="*", default=list(TASKS), choices=TASKS)
+    ap.add_argument("--windows", type=int, default=WINDOWS, help="windows per test case (3 = 44 frames)")
+    ap.add_argument("--side-cases", type=int, default=32, help="one-sided body-part cases for left/right")
+    ap.add_argument("--part-cases", type=int, default=512, help="test triplets for the part head's accuracy")
+    ap.add_argument("--quick", action="store_true", help="2 runs x 32 cases, 256 part-head triplets, no "
+                    "coordinator-strength search: a check in a few minutes")
+    ap.add_argument("--all-rows", action="store_true", help="also the w/o MotionCutMix row and the style task's "
+                    "inpainting row")
+    ap.add_argument("--skip-walks", action="store_true", help="leave out the captured walks")
+    ap.add_argument("--skip-sides", action="store_true", help="leave out the left/right cases")
+    ap.add_argument("--label", default="", help="a line shown at the top of results.md (e.g. which model this is)")
     ap.add_argument("--ablations", action="store_true", help="also sweep coordinator strength and steps (body-part task)")
     ap.add_argument("--speed", action="store_true", help="also time the add-on sampler vs the reference-style loop")
     ap.add_argument("--speed-only", action="store_true",
@@ -56,6 +102,8 @@ def main(argv=None) -> int:
     ap.add_argument("--evaluator-only", action="store_true")
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "results.md")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.runs, args.cases, args.part_cases = min(args.runs, 2), 32, min(args.part_cases, 256)
     if args.cases % 32:
         ap.error("--cases must be a multiple of 32 (retrieval galleries hold 32)")
 
@@ -63,7 +111,6 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(args.threads)
     if args.speed_only:
-        from .report import rerender
         from .speed import compare
         ckpts = find_checkpoints(args.checkpoints or REPO / "checkpoints")
         if "full" not in ckpts:
@@ -75,7 +122,9 @@ def main(argv=None) -> int:
         return 0
     from models.text_cache import InstructionEmbeddings
 
-    from models.data.corpus import CORPUS_DIR, INDEX_NAME, prepare
+    from models.data.corpus import CORPUS_DIR, INDEX_NAME, Corpus, prepare
+    from models.data.masks import MaskTable
+    from models.data.splits import split_ids
 
     if not (CORPUS_DIR / INDEX_NAME).exists():   # a fresh clone: the test split comes from ../shared
         print(f"no prepared corpus in {CORPUS_DIR}: preparing it once from the shared Bandai Namco archives "
@@ -86,8 +135,7 @@ def main(argv=None) -> int:
     evaluator, ev_meta = load_or_train_evaluator(embed, retrain=args.retrain_evaluator, threads=args.threads)
     print(f"evaluator ready ({time.time() - t0:.0f}s): {json.dumps(ev_meta.get('validation', {}))}")
     if args.evaluator_only:
-        from .report import write_report
-        write_report(args.out, ev_meta, {}, {}, vars(args), {})
+        write_results(args.out, _clean({"settings": vars(args), "evaluator": ev_meta}))
         return 0
 
     if args.checkpoints is not None:
@@ -97,6 +145,8 @@ def main(argv=None) -> int:
     else:
         ckpts = {}
         found = find_weights(args.weights, args.no_mcm_weights)
+        if not args.all_rows:
+            found.pop("no_mcm", None)
         print(f"exported weights: {found or 'none'}")
         nets = {k: load_weights_networks(p, k, args.threads) for k, p in found.items()}
     strength = args.coordinator_strength
@@ -104,40 +154,14 @@ def main(argv=None) -> int:
     base = nets.get("full")
     if strength is None and base is not None:
         strength = float(base.sampler_defaults.get("coordinator_strength", 0.0))
-        if strength == 0.0 and base.coordinator_grad_fn is not None:
+        if strength == 0.0 and base.coordinator_grad_fn is not None and not args.quick:
             print("choosing the coordinator strength on validation body-part cases")
             val = load_test_sets(embed, args.cases, tasks=["body_part"], split="val")["body_part"]
             strength, strength_choice = choose_coordinator_strength(evaluator, val, base)
             print(f"coordinator strength for the full row: {strength:g}")
     strength = 0.0 if strength is None else strength
-    tests = load_test_sets(embed, args.cases, tasks=args.tasks)
-    tables, raw = {}, {}
-    for task in args.tasks:
-        print(f"task {task}: {len(tests[task])} cases")
-        rows = evaluate_task(evaluator, tests[task], nets, runs=args.runs, steps=args.steps, guidance=args.guidance,
-                             coordinator_strength=strength, coordinator_steps=None)
-        tables[task] = markdown_table(rows)
-        raw[task] = to_jsonable(rows)
-        print(tables[task])
-        partial = {"command": "python -m models.eval " + " ".join(sys.argv[1:] if argv is None else argv),
-                   "runs": args.runs, "cases": args.cases, "coordinator_strength_full": strength,
-                   "coordinator_strength_validation": strength_choice, "partial": True}
-        from .report import write_report as _write
-        _write(args.out, ev_meta, tables, raw, partial, {})   # keep finished tasks if the run is cut short
-        args.out.with_suffix(".json").write_text(json.dumps({"settings": partial, "evaluator": ev_meta,
-                                                             "tables": raw}, indent=1))
-    ablations = {}
-    if args.ablations and "full" in nets and "body_part" in tests:
-        from .report import run_ablations
-        ablations = run_ablations(evaluator, tests["body_part"], nets["full"], REPO / "docs" / "figures")
-    speed = None
-    if args.speed and "full" not in ckpts:
-        print("--speed skipped: it needs --checkpoints DIR (the reference-style loop runs the torch checkpoint)")
-    if args.speed and "full" in ckpts:
-        from .speed import compare
-        speed = compare(ckpts["full"], threads=args.threads)
-        print(json.dumps(speed))
     settings = {**{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+                "frames": sequence_frames(args.windows),
                 "coordinator_strength_full": strength,
                 "coordinator_strength_validation": strength_choice,
                 "checkpoints_found": {k: str(v) for k, v in ckpts.items()},
@@ -146,11 +170,69 @@ def main(argv=None) -> int:
                                if n.sampler_defaults.get(key) is not None} for k, n in nets.items()},
                 "sampler": {k: n.sampler_defaults for k, n in nets.items()},
                 "command": "python -m models.eval " + " ".join(sys.argv[1:] if argv is None else argv)}
-    from .report import write_report
-    write_report(args.out, ev_meta, tables, raw, settings, ablations, speed)
-    (args.out.with_suffix(".json")).write_text(json.dumps({"settings": settings, "evaluator": ev_meta,
-                                                           "tables": raw, "ablations": ablations,
-                                                           "speed": speed}, indent=1))
+    issue: dict = {"sequence": {}, "window0": {}}
+    data = {"settings": {**settings, "partial": True}, "evaluator": ev_meta, "issue11": issue}
+
+    def save(final=False):
+        if final:
+            data["settings"] = settings
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.with_suffix(".json").write_text(json.dumps(_clean(data), indent=1))
+        write_results(args.out, _clean(data))
+
+    if "full" not in nets:
+        print("no full model to evaluate")
+    corpus = Corpus.load(split_ids("test"))
+    masks = MaskTable.load()
+    t0 = time.time()
+    tests = load_sequence_sets(embed, args.cases, windows=args.windows, tasks=args.tasks, corpus=corpus, masks=masks)
+    print(f"test cases ready ({time.time() - t0:.0f}s): {args.windows} windows, {sequence_frames(args.windows)} frames")
+    for task in args.tasks:
+        methods = ["real"]
+        if task == "body_part" or args.all_rows:
+            methods.append("mdm_bp")
+        if args.all_rows:
+            methods.append("no_mcm")
+        methods += ["no_coord", "full"]
+        print(f"task {task}: {len(tests[task])} cases, rows {methods}")
+        rows = evaluate_sequences(evaluator, tests[task], nets, runs=args.runs, coordinator_strength=strength,
+                                  steps=args.steps, guidance=args.guidance, methods=methods)
+        issue["sequence"][task] = {"rows": to_jsonable(rows.sequence),
+                                   "per_run": {m: [seq for seq, _ in v] for m, v in rows.per_run.items()},
+                                   "keeps_root_cases": int(keeps_root(tests[task].original, tests[task].target,
+                                                                      KEEP_ROOT_CM).sum())}
+        issue["window0"][task] = {"rows": to_jsonable(rows.window0)}
+        save()
+    if "full" in nets and not args.skip_sides:
+        t0 = time.time()
+        sides = load_side_set(embed, args.side_cases, windows=args.windows, corpus=corpus, masks=masks)
+        issue["sides"] = evaluate_sides(sides, nets["full"], runs=args.runs, coordinator_strength=strength,
+                                        steps=args.steps, guidance=args.guidance)
+        print(f"left/right: {np.mean(issue['sides']['edits']):.1f} % of {len(sides)} cases "
+              f"(targets {issue['sides']['real']:.1f} %), {time.time() - t0:.0f}s")
+        save()
+    if "full" in nets and not args.skip_walks:
+        issue["walks"] = evaluate_walks(nets["full"], embed, runs=args.runs)
+        save()
+    if args.checkpoints is None:
+        issue["part_head"] = evaluate_part_head(args.weights, embed, args.part_cases, threads=args.threads)
+    else:
+        issue["part_head"] = {"status": "skipped: --checkpoints evaluates torch checkpoints; the part head is read "
+                                        "from exported weights (manifest role 'part_head')"}
+    print(f"part head: {issue['part_head'].get('status')}")
+    save()
+    if args.ablations and "full" in nets and "body_part" in tests:
+        from .report import run_ablations
+        data["ablations"] = run_ablations(evaluator, tests["body_part"].first_window(), nets["full"],
+                                          REPO / "docs" / "figures")
+    if args.speed and "full" not in ckpts:
+        print("--speed skipped: it needs --checkpoints DIR (the reference-style loop runs the torch checkpoint)")
+    if args.speed and "full" in ckpts:
+        from .speed import compare
+        data["speed"] = compare(ckpts["full"], threads=args.threads)
+        print(json.dumps(data["speed"]))
+    save(final=True)
+    print(D.markdown(D.done_when(_clean(issue))))
     print(f"wrote {args.out} and {args.out.with_suffix('.json')}")
     return 0
 

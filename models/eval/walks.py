@@ -1,0 +1,188 @@
+"""Arm instructions on captured walks, default settings (issue 11): what a new user sees.
+
+The clips are the test split's captured normal-style walks (Bandai ``walk``, ``walk-turn-left`` and
+``walk-turn-right``, ``normal`` style: takes no training saw), whole, at their own 30 fps. Each is edited
+with each of :data:`ARM_INSTRUCTIONS` exactly as :meth:`motionrefit_addon.core.engine.Editor.edit` does with
+its defaults (Keep Root Path **off**, foot cleanup on, the weights' sampler defaults): keypoints -> 10 fps ->
+the add-on's sampler over every window -> :meth:`~motionrefit_addon.core.engine.Editor.reconstruct` (detail
+restoration, foot cleanup, rotation fit) -> the edited clip's keypoints at 30 fps. The only difference from
+``Editor.edit`` is that the sampling of all edits runs in lock-step (one batched network call per step).
+
+Per run (seed ``1000 run + edit``), medians over the edits:
+
+* **legs cm**: mean world-space distance of the leg keypoints from the source's (:func:`~.measures.legs_moved_cm`);
+* **end ÷ source**: the pelvis's end distance from its start, edit ÷ source (:func:`~.measures.end_distance_m`);
+* for the waves: the waving wrist's side-to-side **frequency** and **amplitude** (:func:`~.measures.wrist_swing`),
+  and each as a ratio to the corpus's own captured waves of that hand (normal style, every split: the
+  reference is data, not a model output).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from motionrefit_addon.core.axes import MODEL_FPS
+
+from . import measures as X
+from .lockstep import run_lockstep
+
+WALK_CONTENTS = ("walk", "walk-turn-left", "walk-turn-right")
+WALK_STYLE = "normal"
+#: instruction -> the wrist that should wave (None: an arm instruction that is not a wave)
+ARM_INSTRUCTIONS = {
+    "wave with the right hand": "right",
+    "wave with the left hand": "left",
+    "raise your left hand": None,
+    "raise your right hand": None,
+}
+SOURCE_FPS = 30.0
+
+
+def _clip_from_npz(path, skeleton=None):
+    from motionrefit_addon.core.clip import Clip
+    from motionrefit_addon.core.skeleton import Skeleton
+
+    with np.load(path) as z:
+        sk = skeleton or Skeleton(z["skeleton_offsets"], name="corpus")
+        return Clip(SOURCE_FPS, sk, z["rotations_30"], z["root_30"]), z["keypoints_30"].astype(np.float64)
+
+
+def walk_clips(split: str = "test", corpus_dir=None) -> list[tuple[str, object]]:
+    """``[(clip id, Clip at 30 fps)]``: the split's captured normal-style walks, sorted by id."""
+    from models.data.corpus import CORPUS_DIR, load_index
+    from models.data.labels import ClipLabels
+    from models.data.splits import split_ids
+
+    d = corpus_dir or CORPUS_DIR
+    index = load_index(d)["clips"]
+    out = []
+    for cid in sorted(split_ids(split)):
+        e = index.get(cid)
+        if e is None or e["status"] != "ok":
+            continue
+        lab = ClipLabels.from_dict(e["labels"])
+        if lab.content in WALK_CONTENTS and lab.style == WALK_STYLE:
+            out.append((cid, _clip_from_npz(d / f"{cid}.npz")[0]))
+    if not out:
+        raise ValueError(f"no captured {WALK_STYLE} walks in the {split} split of the prepared corpus at {d}")
+    return out
+
+
+def captured_wave_reference(corpus_dir=None, style: str = WALK_STYLE) -> dict:
+    """The wrist swing of the corpus's own captured waves, per hand: every prepared ``wave-<side>-hand`` clip
+    of ``style`` (all splits), measured at 30 fps with :func:`~.measures.wrist_swing`. Returns
+    ``{side: {"frequency_hz": median, "amplitude_cm": median, "clips": n, "per_clip": {...}}}``."""
+    from models.data.corpus import CORPUS_DIR, load_index
+    from models.data.labels import ClipLabels
+
+    d = corpus_dir or CORPUS_DIR
+    index = load_index(d)["clips"]
+    out = {}
+    for side in ("left", "right"):
+        per = {}
+        for cid, e in sorted(index.items()):
+            lab = ClipLabels.from_dict(e["labels"]) if e.get("status") == "ok" else None
+            if lab is None or lab.content != f"wave-{side}-hand" or lab.style != style:
+                continue
+            with np.load(d / f"{cid}.npz") as z:
+                per[cid] = X.wrist_swing(z["keypoints_30"].astype(np.float64), side, SOURCE_FPS)
+        if not per:
+            raise ValueError(f"no captured {style} wave-{side}-hand clips in the prepared corpus at {d}")
+        out[side] = {"frequency_hz": float(np.median([v["frequency_hz"] for v in per.values()])),
+                     "amplitude_cm": float(np.median([v["amplitude_cm"] for v in per.values()])),
+                     "clips": len(per), "per_clip": per}
+    return out
+
+
+def _model_rate(clip):
+    from motionrefit_addon.core.engine import model_rate_length
+    from motionrefit_addon.core.fk import keypoints as clip_keypoints
+    from motionrefit_addon.core.resample import resample_keypoints
+
+    full = clip_keypoints(clip)
+    return full, resample_keypoints(full, clip.fps, MODEL_FPS, length=model_rate_length(clip))
+
+
+def edit_walks(net, clips, embed, *, run: int, instructions=tuple(ARM_INSTRUCTIONS)) -> list[dict]:
+    """Edit every clip with every instruction once (default settings, see the module docstring). Returns one
+    ``{"clip", "instruction", "source" (F,28,3), "edited" (F,28,3)}`` per edit, world keypoints at 30 fps."""
+    from motionrefit_addon.core.engine import Editor
+    from motionrefit_addon.core.fk import keypoints as clip_keypoints
+    from motionrefit_addon.core.sampler import edit_keypoints
+
+    from .multiwindow import sampler_kwargs
+
+    d = net.sampler_defaults
+    kw = sampler_kwargs(net)
+    strength = float(d.get("coordinator_strength") or 0.0)
+    if net.coordinator_grad_fn is None:
+        strength = 0.0
+    prepared = [(cid, clip) + _model_rate(clip) for cid, clip in clips]
+    emb = np.asarray(embed(list(instructions)), np.float32)
+    jobs, keys = [], []
+    for ci, (cid, clip, full, model_kp) in enumerate(prepared):
+        for ti, text in enumerate(instructions):
+            i = len(jobs)
+
+            def job(get, model_kp=model_kp, e=emb[ti], seed=1000 * run + i):
+                return edit_keypoints(model_kp, e, get("denoise"), get("coord") if strength else None,
+                                      net.normalizer, seed=seed, steps=kw["steps"], guidance=kw["guidance"],
+                                      coordinator_strength=strength, coordinator_steps=kw["coordinator_steps"],
+                                      coordinator_t_max=d.get("coordinator_t_max"), prediction=net.prediction,
+                                      schedule=net.schedule)
+            jobs.append(job)
+            keys.append((ci, text))
+    fns = {"denoise": net.denoise_fn}
+    if strength:
+        fns["coord"] = net.coordinator_grad_fn
+    outs, _ = run_lockstep(jobs, fns)
+    results = []
+    for (ci, text), edited_model in zip(keys, outs):
+        cid, clip, full, model_kp = prepared[ci]
+        fitted = Editor.reconstruct(clip, model_kp, edited_model, None, clean_feet=True, full_keypoints=full,
+                                    keep_root_path=False)
+        results.append({"clip": cid, "instruction": text, "source": full, "edited": clip_keypoints(fitted)})
+    return results
+
+
+def measure_walk_edits(edits: list[dict], reference: dict, fps: float = SOURCE_FPS) -> dict:
+    """One run's walk measures (medians over the edits, see the module docstring) and the per-edit values."""
+    legs, ends, freq, amp, f_ratio, a_ratio, raised, per = [], [], [], [], [], [], [], []
+    for e in edits:
+        row = {"clip": e["clip"], "instruction": e["instruction"],
+               "legs_cm": X.legs_moved_cm(e["edited"], e["source"]),
+               "end_ratio": X.end_distance_m(e["edited"]) / max(X.end_distance_m(e["source"]), 1e-6)}
+        legs.append(row["legs_cm"])
+        ends.append(row["end_ratio"])
+        side = ARM_INSTRUCTIONS.get(e["instruction"])
+        if side is not None:
+            sw = X.wrist_swing(e["edited"], side, fps)
+            row.update(sw)
+            freq.append(sw["frequency_hz"])
+            amp.append(sw["amplitude_cm"])
+            f_ratio.append(sw["frequency_hz"] / reference[side]["frequency_hz"])
+            a_ratio.append(sw["amplitude_cm"] / reference[side]["amplitude_cm"])
+            raised.append(sw["raised"])
+        per.append(row)
+    med = lambda v: float(np.median(v)) if v else float("nan")   # noqa: E731
+    return {"Legs cm": med(legs), "End ÷ source": med(ends),
+            "End within 15 %": 100.0 * float(np.mean(np.abs(np.array(ends) - 1.0) <= 0.15)),
+            "Wave Hz": med(freq), "Wave cm": med(amp), "Wave Hz ÷ captured": med(f_ratio),
+            "Wave cm ÷ captured": med(a_ratio), "Wave raised %": 100.0 * float(np.mean(raised)) if raised else float("nan"),
+            "edits": per}
+
+
+def evaluate_walks(net, embed, *, runs: int, split: str = "test", log=print) -> dict:
+    """All runs of the walk edits: ``{"runs": [per-run measures], "reference": captured waves, "clips": ids,
+    "instructions": [...], "sources": the source walks' own swing, "seconds"}``."""
+    t0 = time.time()
+    clips = walk_clips(split)
+    reference = captured_wave_reference()
+    per_run = []
+    for r in range(runs):
+        per_run.append(measure_walk_edits(edit_walks(net, clips, embed, run=r), reference))
+        log(f"  walks run {r}: legs {per_run[-1]['Legs cm']:.1f} cm, end x{per_run[-1]['End ÷ source']:.2f}, "
+            f"wave {per_run[-1]['Wave Hz']:.2f} Hz / {per_run[-1]['Wave cm']:.1f} cm")
+    return {"runs": per_run, "reference": reference, "clips": [c for c, _ in clips],
+            "instructions": list(ARM_INSTRUCTIONS), "seconds": round(time.time() - t0, 1)}

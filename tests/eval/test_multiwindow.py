@@ -1,0 +1,102 @@
+"""Multi-window cases end to end on real Bandai clips: sequence test sets, the add-on's sampler over every window,
+the split Err/Moved columns, root drift and left/right, with a real (untrained) evaluator and numpy "models"
+whose behaviour is known (copy the source; drift the root)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytestmark = pytest.mark.torch
+
+from models.eval import multiwindow as MW  # noqa: E402
+from tests.eval.conftest import copy_source_networks  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def evaluator():
+    from models.evaluator import EvaluatorConfig, RetrievalEvaluator
+
+    torch.manual_seed(0)
+    return RetrievalEvaluator(EvaluatorConfig(d_model=32, n_layers=1, latent=16))
+
+
+@pytest.fixture(scope="module")
+def embed():
+    rng = np.random.default_rng(0)
+    table: dict = {}
+
+    def fn(texts):
+        for t in texts:
+            table.setdefault(t, rng.standard_normal(384).astype(np.float32))
+        return np.stack([table[t] for t in texts])
+    return fn
+
+
+@pytest.fixture(scope="module")
+def sets(small_corpus, embed):
+    return MW.load_sequence_sets(embed, 32, windows=3, tasks=("body_part", "adjust"), split="test",
+                                 corpus=small_corpus)
+
+
+def test_sequence_frames():
+    assert [MW.sequence_frames(k) for k in (1, 2, 3, 4)] == [16, 30, 44, 58]
+    with pytest.raises(ValueError):
+        MW.sequence_frames(0)
+
+
+def test_sequence_sets_start_from_the_source(sets):
+    for task, s in sets.items():
+        assert s.original.shape == s.target.shape == (32, 44, 28, 3) and s.windows == 3
+        np.testing.assert_allclose(s.target[:, :2], s.original[:, :2], atol=1e-5)   # the source's context
+        assert all("source_context" in d for d in s.detail)
+        w0 = s.first_window()
+        assert w0.original.shape == (32, 16, 28, 3)
+    assert sets["body_part"].regen_keypoints is not None and sets["adjust"].regen_keypoints is None
+
+
+def test_scores_of_the_targets_and_of_a_copy(sets, evaluator):
+    s = sets["adjust"]
+    seq, w0 = MW.score_sequences(evaluator, s, s.target, np.random.default_rng(0))
+    assert seq["Err cm"] == 0 and seq["Err root cm"] == 0 and seq["Err pose cm"] == 0
+    assert seq["Moved ÷ real"] == pytest.approx(1.0) and w0["Moved ÷ real"] == pytest.approx(1.0)
+    assert seq["E2T R@1"] == 100.0 and seq["Root drift cm"] < 1.0
+    seq, w0 = MW.score_sequences(evaluator, s, s.original, np.random.default_rng(0))
+    assert seq["Moved cm"] == 0 and seq["Moved ÷ real"] == 0 and seq["E2S R@1"] == 100.0
+    assert seq["Err cm"] > 0 and seq["Err root cm"] + seq["Err pose cm"] > 0
+    assert set(w0) >= {"E2T R@1", "FID", "FS", "Err root cm", "Moved pose cm"}
+
+
+def test_rows_through_the_sampler(sets, evaluator, shipped_constants):
+    """A model that copies its source moves nothing, over all three windows; one that drifts the pelvis moves
+    the root, not the pose, and shows as root drift on the adjustments that keep the root."""
+    copy = copy_source_networks(shipped_constants)
+    s = sets["adjust"]
+    rows = MW.evaluate_sequences(evaluator, s, {"full": copy}, runs=2, coordinator_strength=0.0,
+                                 methods=("real", "mdm_bp", "no_coord", "full"), log=lambda *_: None)
+    status = {r.method: r.status for r in rows.sequence}
+    assert status == {"real": "ok", "mdm_bp": "n/a: no body-part mask for this task",
+                      "no_coord": "= full (coordinator strength 0)", "full": "ok"}
+    full = {r.method: r for r in rows.sequence}["full"].summary
+    assert full["Moved cm"][0] < 0.5 and full["Root drift cm"][0] < 0.5
+    assert len(rows.per_run["full"]) == 2
+    drift = copy_source_networks(shipped_constants, pelvis_drift=0.01)
+    rows = MW.evaluate_sequences(evaluator, s, {"full": drift}, runs=1, coordinator_strength=0.0,
+                                 methods=("full",), log=lambda *_: None)
+    d = rows.sequence[0].summary
+    assert d["Moved root cm"][0] > 10 * max(d["Moved pose cm"][0], 0.1)
+    from models.eval.measures import keeps_root
+    if keeps_root(s.original, s.target, MW.KEEP_ROOT_CM).any():
+        assert d["Root drift cm"][0] > 10
+    w0 = rows.window0[0].summary
+    assert w0["Moved root cm"][0] < d["Moved root cm"][0]     # the drift accumulates over the windows
+
+
+def test_side_set_and_accuracy(small_corpus, embed, shipped_constants):
+    side = MW.load_side_set(embed, 8, windows=3, split="test", corpus=small_corpus)
+    assert len(side) == 8 and side.sides and set(side.sides) <= {"left", "right"}
+    from models.eval.measures import named_side
+    assert [named_side(t) for t in side.instruction] == side.sides
+    out = MW.evaluate_sides(side, copy_source_networks(shipped_constants), runs=1, coordinator_strength=0.0)
+    assert out["real"] >= 75.0          # the targets move the named arm
+    assert out["cases"] == 8 and len(out["edits"]) == 1
