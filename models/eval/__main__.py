@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -169,7 +170,7 @@ def main(argv=None) -> int:
                                                                           "step", "fixed_pairs_only")
                                if n.sampler_defaults.get(key) is not None} for k, n in nets.items()},
                 "sampler": {k: n.sampler_defaults for k, n in nets.items()},
-                "command": "python -m models.eval " + " ".join(sys.argv[1:] if argv is None else argv)}
+                "command": shlex.join(["python", "-m", "models.eval", *(sys.argv[1:] if argv is None else argv)])}
     issue: dict = {"sequence": {}, "window0": {}}
     data = {"settings": {**settings, "partial": True}, "evaluator": ev_meta, "issue11": issue}
 

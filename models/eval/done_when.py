@@ -32,7 +32,7 @@ def _row(target: str, values, test, fmt: str, note: str = "", threshold=None) ->
         crosses = any(lo < t < hi for t in (threshold if isinstance(threshold, tuple) else (threshold,)))
         if crosses:
             note = (note + "; " if note else "") + "CI crosses the target"
-    return {"target": target, "value": f"{mean:{fmt}} ± {ci:{fmt}}", "mean": mean, "ci95": ci, "pass": passed,
+    return {"target": target, "value": f"{mean:{fmt}} ± {ci:{fmt.lstrip('+')}}", "mean": mean, "ci95": ci, "pass": passed,
             "note": note}
 
 

@@ -73,13 +73,15 @@ def evaluate_part_head(folder: Path, embed, cases: int = 512, *, threads: int = 
                        corpus=None) -> dict:
     """``{"status": "ok", "accuracy": {...}, "by_kind": {...}, ...}`` or ``{"status": "skipped: ..."}`` when
     the weights ship no part head."""
+    from .pipeline import _display
+
     path = find_part_head(folder)
     if path is None:
-        return {"status": f"skipped: {folder} ships no '{ROLE}' (the manifest has no such role)"}
+        return {"status": f"skipped: {_display(folder)} ships no '{ROLE}' (the manifest has no such role)"}
     head = PartHead(path, threads=threads)
     data = part_test_cases(embed, cases, split=split, corpus=corpus)
     probs = head(data["text_emb"])
-    out = {"status": "ok", "file": str(path), "cases": cases, "accuracy": X.part_accuracy(probs, data["parts"]),
+    out = {"status": "ok", "file": _display(path), "cases": cases, "accuracy": X.part_accuracy(probs, data["parts"]),
            "label_rate": {k: 100.0 * float(v) for k, v in zip(EDIT_PARTS, data["parts"].mean(axis=0))}}
     kinds = np.array(data["kind"])
     out["by_kind"] = {k: X.part_accuracy(probs[kinds == k], data["parts"][kinds == k])["exact"]

@@ -76,7 +76,12 @@ def _model_lines(settings: dict) -> list[str]:
                                                          "coordinator_t_max") if sampler.get(k) is not None)
         lines.append(f"* {title}: `{where}` (model_version {model.get('model_version', '-')}, "
                      f"training step {model.get('step', '-')}); {knobs}")
-    lines += [f"* coordinator strength of the full row: {settings.get('coordinator_strength_full')}", ""]
+    lines.append(f"* coordinator strength of the full row: {settings.get('coordinator_strength_full')}")
+    val = settings.get("coordinator_strength_validation")
+    if val:
+        lines.append("  (chosen on validation body-part cases, single windows, 1 run, lowest E2T AvgR: "
+                     + ", ".join(f"{k}: AvgR {v['E2T AvgR']:.2f} / R@1 {v['E2T R@1']:.1f}" for k, v in val.items()) + ")")
+    lines.append("")
     return lines
 
 
