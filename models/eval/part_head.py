@@ -3,7 +3,8 @@
 The head is a separate ONNX file listed in the weights' ``manifest.json`` under the role ``"part_head"``
 (``files.part_head = {"path", "sha256", "bytes"}``, like every other role): input the instruction's text
 embedding ``(B, 384)`` float32, output the probabilities ``(B, 5)`` that the edit changes each of
-:data:`motionrefit_addon.core.skeleton.EDIT_PARTS` (left arm, right arm, legs, head/torso, root). The
+:data:`motionrefit_addon.core.skeleton.EDIT_PARTS` (left arm, right arm, legs, head/torso, root), in the
+order of the manifest's ``constants.edit_parts`` when it lists one (the exporter does). The
 manifest is read directly (the role may be newer than this add-on's manifest reader) and the file's size
 and sha256 are checked before it is opened.
 
@@ -81,6 +82,11 @@ def evaluate_part_head(folder: Path, embed, cases: int = 512, *, threads: int = 
     head = PartHead(path, threads=threads)
     data = part_test_cases(embed, cases, split=split, corpus=corpus)
     probs = head(data["text_emb"])
+    order = (json.loads((Path(folder) / "manifest.json").read_text()).get("constants") or {}).get("edit_parts")
+    if order is not None:   # the head's columns, as the exporter lists them: bring them into EDIT_PARTS order
+        if sorted(order) != sorted(EDIT_PARTS) or len(order) != probs.shape[1]:
+            raise ValueError(f"constants.edit_parts {order} of {folder} is not a permutation of {list(EDIT_PARTS)}")
+        probs = probs[:, [order.index(name) for name in EDIT_PARTS]]
     out = {"status": "ok", "file": _display(path), "cases": cases, "accuracy": X.part_accuracy(probs, data["parts"]),
            "label_rate": {k: 100.0 * float(v) for k, v in zip(EDIT_PARTS, data["parts"].mean(axis=0))}}
     kinds = np.array(data["kind"])

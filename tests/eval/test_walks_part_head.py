@@ -97,6 +97,21 @@ def test_part_head_file_format_and_accuracy(tmp_path, small_corpus):
                              corpus=small_corpus)
     only_left = (data["parts"] == np.array([1, 0, 0, 0, 0])).all(axis=1).mean() * 100
     assert out["status"] == "ok" and out["accuracy"]["exact"] == pytest.approx(only_left)
+    # columns in another order, as constants.edit_parts says: the accuracy is the same after reordering
+    manifest = json.loads((tmp_path / "w" / "manifest.json").read_text())
+    weight2 = weight[:, [4, 0, 1, 2, 3]]
+    path2 = _export_head(tmp_path / "w2", weight2)
+    m2 = json.loads((tmp_path / "w2" / "manifest.json").read_text())
+    m2["constants"] = {"edit_parts": ["root", "left_arm", "right_arm", "legs", "head_torso"]}
+    (tmp_path / "w2" / "manifest.json").write_text(json.dumps(m2))
+    out2 = evaluate_part_head(tmp_path / "w2", lambda t: np.tile(text[:1], (len(t), 1)), 32, split="test",
+                              corpus=small_corpus)
+    assert out2["accuracy"] == out["accuracy"] and path2.is_file() and manifest["files"]
+    m2["constants"] = {"edit_parts": ["root", "left_arm", "right_arm", "legs", "hands"]}
+    (tmp_path / "w2" / "manifest.json").write_text(json.dumps(m2))
+    with pytest.raises(ValueError, match="permutation"):
+        evaluate_part_head(tmp_path / "w2", lambda t: np.tile(text[:1], (len(t), 1)), 32, split="test",
+                           corpus=small_corpus)
     path.write_bytes(path.read_bytes() + b"x")          # altered after export
     with pytest.raises(ValueError, match="sha256"):
         find_part_head(tmp_path / "w")
