@@ -11,6 +11,9 @@ Commands:
   ``normalizer_v2.json``, the same ranges with the pelvis's ground-plane channels as per-frame velocities).
 * ``sheet --out docs/figures/triplets.png``: stick-figure sheet of a few triplets.
 * ``bench``: triplet-sampler throughput (windows/s) on one core.
+* ``pack [--out FILE] [--text]``: the train and val splits in one file for another machine
+  (``cache/pack/corpus-v<version>.npz``, about 12 MB; see ``pack.py``); ``--text`` adds the
+  instruction-embedding table gathered so far (1.5 kB per sentence).
 """
 from __future__ import annotations
 
@@ -18,6 +21,10 @@ import argparse
 import os
 import sys
 from pathlib import Path
+
+from .paths import CACHE
+
+CACHE_TEXT = CACHE / "text"
 
 
 def _single_core() -> None:
@@ -85,6 +92,20 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_pack(args) -> int:
+    from .pack import build_pack
+    text = None
+    if args.text:
+        tables = sorted((CACHE_TEXT).glob("instructions-*.npz"), key=lambda p: p.stat().st_mtime)
+        if not tables:
+            print(f"--text: no instruction-embedding table in {CACHE_TEXT} (training writes one)", file=sys.stderr)
+            return 1
+        text = tables[-1]
+    report = build_pack(Path(args.out) if args.out else None, text_table=text)
+    print(report.summary())
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m models.data", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -113,6 +134,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--seconds", type=float, default=10.0)
     p.set_defaults(func=cmd_bench)
+    p = sub.add_parser("pack", help="train + val in one file (cache/pack/corpus-v<version>.npz)")
+    p.add_argument("--out", help="output file (default cache/pack/corpus-v<corpus version>.npz)")
+    p.add_argument("--text", action="store_true",
+                   help="include the instruction-embedding table of cache/text (the newest)")
+    p.set_defaults(func=cmd_pack)
     args = parser.parse_args(argv)
     _single_core()
     return args.func(args)

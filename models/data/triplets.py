@@ -482,6 +482,19 @@ class TripletSampler:
             os.replace(tmp, cache_file)
         return computed
 
+    def use_alignments(self, stored: dict) -> int:
+        """Take DTW alignments ``{"<reference id>|<other id>": warp}`` (a corpus pack's, or the cache file's)
+        for the style pairs they cover; entries of other clips or lengths are ignored. Returns how many."""
+        index = {cid: i for i, cid in enumerate(self.corpus.ids)}
+        used = 0
+        for key, warp in stored.items():
+            ref_id, _, other_id = key.partition("|")
+            ref, other = index.get(ref_id), index.get(other_id)
+            if ref is not None and other is not None and len(warp) == self.corpus.lengths[ref]:
+                self._warp_cache[(ref, other)] = np.asarray(warp)
+                used += 1
+        return used
+
     # -- generators -----------------------------------------------------------------------
     def _empty_meta(self, m: int):
         return np.zeros(m, dtype=bool), np.ones((m, self.length))

@@ -1,0 +1,234 @@
+"""One file holding what training needs: ``python -m models.data pack`` -> ``cache/pack/corpus-v<version>.npz``.
+
+A GPU machine gets the training data as one carried file instead of ``cache/corpus`` (2,700 npz files,
+320 MB with the 30 fps arrays). The pack holds, for the train and val splits, at the model rate:
+
+* local body-joint rotations ``(T, 22, 4)`` as 16-bit fixed point (``round(q * 32767)``, step 3e-5), stored
+  as per-frame differences (int16, wrapping) split into a high and a low byte plane, which deflate packs
+  best (11.7 MB for 115k frames, against 14.4 MB for plain int16 and 36 MB for float32). Decoding is one
+  wrapping cumulative sum. Keypoints are not stored: :func:`load_pack` rebuilds them by FK, within 0.12 mm
+  of the prepared corpus's (float16 rotations: 0.73 mm; measured over train + val);
+* the root ``(T, 3)`` float32 exactly, clip labels, lengths, the rest skeleton and the corpus version;
+* the DTW alignment of every style pair the samplers draw (:meth:`TripletSampler.precompute_alignments`,
+  keyed by clip ids), so no worker recomputes them;
+* optionally (``--text``) the instruction-embedding table gathered so far (``cache/text/instructions-*.npz``,
+  float32 as computed, 1.5 kB per sentence), a head start for the workers' own caches.
+
+:class:`Pack` gives each split's :class:`~models.data.corpus.Corpus` and alignments; the samplers built
+from them draw the same triplets for a seed as those built from ``cache/corpus`` (keypoints to 1e-4 m).
+No other file of ``cache/`` is read.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from motionrefit_addon.core.skeleton import NUM_BODY_JOINTS, Skeleton
+
+from .blend import body_keypoints
+from .corpus import CORPUS_DIR, Corpus, load_index
+from .labels import ClipLabels
+from .paths import CACHE
+
+PACK_FORMAT = "motionrefit-pack-1"
+PACK_DIR = CACHE / "pack"
+QUAT_SCALE = 32767.0
+PACK_SPLITS = ("train", "val")
+
+
+def default_pack_path(corpus_dir: Path | None = None) -> Path:
+    """``cache/pack/corpus-v<prepared corpus version>.npz``."""
+    return PACK_DIR / f"corpus-v{load_index(corpus_dir)['version']}.npz"
+
+
+# ----------------------------------------------------------------------------------------------
+# rotation coding
+# ----------------------------------------------------------------------------------------------
+def encode_rotations(rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(T, J, 4)`` unit quaternions -> (high int8, low uint8) byte planes ``(J, 4, T)`` of the wrapping
+    int16 differences of ``round(q * 32767)`` along time (joint-major, so each plane is smooth)."""
+    q = np.round(np.asarray(rot, dtype=np.float64) * QUAT_SCALE).astype(np.int16)
+    q = np.ascontiguousarray(q.transpose(1, 2, 0))
+    delta = np.diff(q, axis=-1, prepend=np.zeros(q.shape[:-1] + (1,), np.int16))   # int16, wraps
+    u = delta.view(np.uint16)
+    return (u >> 8).astype(np.uint8).view(np.int8), (u & 0xFF).astype(np.uint8)
+
+
+def decode_rotations(hi: np.ndarray, lo: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`encode_rotations`: ``(T, J, 4)`` float32 unit quaternions."""
+    u = (hi.view(np.uint8).astype(np.uint16) << 8) | lo.astype(np.uint16)
+    q = np.cumsum(u.view(np.int16), axis=-1, dtype=np.int16)                        # wraps back exactly
+    q = q.transpose(2, 0, 1).astype(np.float64)
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return q.astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# writing
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class PackReport:
+    path: Path
+    bytes: int
+    clips: dict
+    frames: dict
+    style_pairs: dict
+    texts: int
+    fk_error_mm: float
+    seconds: float
+
+    def summary(self) -> str:
+        parts = ", ".join(f"{s} {self.clips[s]} clips / {self.frames[s]} frames / {self.style_pairs[s]} style pairs"
+                          for s in self.clips)
+        text = f", {self.texts} instruction embeddings" if self.texts else ""
+        return (f"wrote {self.path}: {self.bytes / 1e6:.1f} MB ({parts}{text}); keypoints rebuilt by FK within "
+                f"{self.fk_error_mm:.3f} mm of the prepared corpus; {self.seconds:.0f} s")
+
+
+def build_pack(out: Path | str | None = None, *, corpus_dir: Path | None = None,
+               splits: dict[str, Iterable[str]] | None = None, text_table: Path | str | None = None,
+               log=print) -> PackReport:
+    """Write the pack (see the module docstring) from the prepared corpus at ``corpus_dir``.
+
+    ``splits``: clip ids per split (default: ``train`` and ``val`` of ``splits.json``). ``text_table``: an
+    ``instructions-*.npz`` of :class:`models.text_cache.InstructionEmbeddings` to include (float32).
+    The style-pair alignments are those of the default :class:`TripletConfig` pairing (``seed`` 0,
+    ``style_partners`` 3, which model v2 keeps); pairs of another pairing are computed on first use."""
+    from .splits import split_ids
+    from .triplets import TripletConfig, TripletSampler
+
+    t0 = time.monotonic()
+    corpus_dir = Path(corpus_dir or CORPUS_DIR)
+    if splits is None:
+        splits = {s: split_ids(s) for s in PACK_SPLITS}
+    out = Path(out) if out is not None else default_pack_path(corpus_dir)
+    arrays: dict[str, np.ndarray] = {}
+    report = {"clips": {}, "frames": {}, "style_pairs": {}}
+    worst = 0.0
+    version = None
+    skeleton_offsets = None
+    for split, ids in splits.items():
+        corpus = Corpus.load(list(ids), corpus_dir)
+        version = corpus.version if version is None else version
+        if skeleton_offsets is None:
+            skeleton_offsets = corpus.skeleton.offsets
+        elif not np.array_equal(skeleton_offsets, corpus.skeleton.offsets):
+            raise ValueError("the splits of the corpus have different skeletons; re-run `python -m models.data prepare`")
+        hi, lo = encode_rotations(corpus.rotations)
+        rebuilt = body_keypoints(corpus.skeleton, decode_rotations(hi, lo), corpus.root)
+        worst = max(worst, float(np.linalg.norm(rebuilt - corpus.keypoints, axis=-1).max()) * 1e3)
+        # the style pairing depends on TripletConfig.seed and style_partners only (defaults); adjustments
+        # alone need nothing of the split, so a split without some triplet kind still packs
+        sampler = TripletSampler(corpus, split=split, config=TripletConfig(ratios={"adjust": 1.0}))
+        sampler.precompute_alignments()
+        keys, warps = [], []
+        for (ref, other), warp in sorted(sampler._warp_cache.items()):
+            keys.append(f"{corpus.ids[ref]}|{corpus.ids[other]}")
+            warps.append(np.asarray(warp, np.float64))
+        arrays.update({
+            f"{split}_labels": np.array(json.dumps([lab.to_dict() for lab in corpus.labels])),
+            f"{split}_lengths": corpus.lengths.astype(np.int64),
+            f"{split}_rot_hi": hi, f"{split}_rot_lo": lo,
+            f"{split}_root": corpus.root.astype(np.float32),
+            f"{split}_align_keys": np.array(keys, dtype=str),
+            f"{split}_align_lengths": np.array([len(w) for w in warps], np.int64),
+            f"{split}_align": np.concatenate(warps) if warps else np.zeros(0),
+        })
+        report["clips"][split], report["frames"][split] = len(corpus), int(corpus.lengths.sum())
+        report["style_pairs"][split] = len(keys)
+        log(f"{split}: {len(corpus)} clips, {int(corpus.lengths.sum())} frames, {len(keys)} style alignments")
+    texts = 0
+    if text_table is not None:
+        with np.load(text_table, allow_pickle=False) as z:
+            arrays["text_texts"] = z["texts"]
+            arrays["text_vectors"] = z["vectors"].astype(np.float32)   # exactly what the encoder gave
+            arrays["text_table"] = np.array(Path(text_table).name)
+            texts = len(z["texts"])
+    meta = {"format": PACK_FORMAT, "corpus_version": version, "splits": list(splits),
+            "quat_scale": QUAT_SCALE, "fk_error_mm": worst}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp.npz")
+    np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), skeleton_offsets=skeleton_offsets, **arrays)
+    os.replace(tmp, out)
+    return PackReport(out, out.stat().st_size, report["clips"], report["frames"], report["style_pairs"], texts,
+                      worst, time.monotonic() - t0)
+
+
+# ----------------------------------------------------------------------------------------------
+# reading
+# ----------------------------------------------------------------------------------------------
+class Pack:
+    """A loaded pack: :meth:`corpus`, :meth:`alignments` per split, and the optional text table."""
+
+    def __init__(self, path: Path | str):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"no corpus pack at {self.path}: build it with `python -m models.data pack` "
+                                    "(from a prepared cache/corpus)")
+        with np.load(self.path, allow_pickle=False) as z:
+            self._z = {k: z[k] for k in z.files}
+        self.meta = json.loads(str(self._z["meta"]))
+        if self.meta.get("format") != PACK_FORMAT:
+            raise ValueError(f"{self.path} is not a corpus pack of format {PACK_FORMAT!r} "
+                             f"(found {self.meta.get('format')!r}); rebuild it with `python -m models.data pack`")
+        self.version = self.meta["corpus_version"]
+        self.skeleton = Skeleton(self._z["skeleton_offsets"], name="corpus")
+        self._corpora: dict[str, Corpus] = {}
+
+    @property
+    def splits(self) -> list[str]:
+        return list(self.meta["splits"])
+
+    def _check_split(self, split: str) -> None:
+        if split not in self.splits:
+            raise KeyError(f"split {split!r} is not in the pack {self.path} (it holds {self.splits})")
+
+    def corpus(self, split: str) -> Corpus:
+        """The split's :class:`Corpus` (keypoints rebuilt by FK from the stored rotations and root)."""
+        self._check_split(split)
+        if split not in self._corpora:
+            z = self._z
+            labels = [ClipLabels.from_dict(d) for d in json.loads(str(z[f"{split}_labels"]))]
+            lengths = z[f"{split}_lengths"].astype(np.int64)
+            rot = decode_rotations(z[f"{split}_rot_hi"], z[f"{split}_rot_lo"])
+            root = z[f"{split}_root"].astype(np.float32)
+            if rot.shape[1] != NUM_BODY_JOINTS or len(rot) != int(lengths.sum()) or len(root) != len(rot):
+                raise ValueError(f"{self.path}: split {split!r} is inconsistent (rotations {rot.shape}, root "
+                                 f"{root.shape}, {int(lengths.sum())} frames by the lengths); rebuild the pack")
+            kp = body_keypoints(self.skeleton, rot, root).astype(np.float32)
+            starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+            corpus = Corpus(labels, starts, lengths, rot, root, kp, self.skeleton, version=self.version)
+            self._corpora[split] = corpus
+        return self._corpora[split]
+
+    def alignments(self, split: str) -> dict[str, np.ndarray]:
+        """``{"<reference id>|<other id>": warp}`` (the format of ``precompute_alignments``' cache file)."""
+        self._check_split(split)
+        z = self._z
+        ends = np.cumsum(z[f"{split}_align_lengths"])
+        values = z[f"{split}_align"]
+        return {k: values[e - n:e] for k, n, e in zip(z[f"{split}_align_keys"].tolist(),
+                                                      z[f"{split}_align_lengths"].tolist(), ends.tolist())}
+
+    def text_table(self) -> tuple[list[str], np.ndarray] | None:
+        """``(texts, (N, 384) float32 vectors)`` when the pack holds an embedding table, else ``None``."""
+        if "text_texts" not in self._z:
+            return None
+        return self._z["text_texts"].tolist(), self._z["text_vectors"].astype(np.float32)
+
+    def triplet_sampler(self, split: str, config=None):
+        """A :class:`TripletSampler` over the split, with the pack's alignments in place."""
+        from .triplets import TripletSampler
+        sampler = TripletSampler(self.corpus(split), split=split, config=config)
+        sampler.use_alignments(self.alignments(split))
+        return sampler
+
+
+def load_pack(path: Path | str) -> Pack:
+    return Pack(path)
