@@ -54,6 +54,17 @@ class InstructionEmbeddings:
             return np.zeros((0, TEXT_DIM), np.float32)
         return np.stack([self._cache[t] for t in texts])
 
+    def add(self, texts: Sequence[str], vectors: np.ndarray) -> None:
+        """Take precomputed embeddings (e.g. a corpus pack's table, computed by the same encoder); they are
+        not written to ``store`` unless other new texts are."""
+        vectors = np.asarray(vectors, dtype=np.float32)
+        if vectors.shape != (len(texts), TEXT_DIM):
+            raise ValueError(f"embedding table of shape {vectors.shape} for {len(texts)} texts, "
+                             f"expected ({len(texts)}, {TEXT_DIM})")
+        before = len(self._cache)
+        self._cache.update(zip(texts, vectors))
+        self._saved += len(self._cache) - before
+
     def save(self) -> None:
         """Write the table to ``store`` atomically (no-op without a store or when nothing is new)."""
         if self.store is None or len(self._cache) == self._saved:

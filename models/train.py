@@ -95,6 +95,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "checkpoint_every": 500,
         "log_every": 25,
         "threads": 2,
+        "workers": 0,                    # DataLoader worker processes building the step batches (0 = in-process);
+                                         # step s's batch is the same either way (see BatchMaker)
+        "prefetch_factor": 4,            # batches each worker builds ahead
         "progress_bar": True,
         "only": "all",                   # "coordinator": train only the coordinator (denoiser frozen,
                                          # copied unchanged), e.g. fine-tuning via --init-from
@@ -180,9 +183,12 @@ class TrainingData:
     normalizer: Normalizer
 
 
-def real_training_data(cfg: dict) -> TrainingData:
+def real_training_data(cfg: dict, pack: Path | str | None = None) -> TrainingData:
     """The Bandai Namco samplers of ``models.data.triplets`` (train and val splits) and the committed
-    normaliser statistics. ``data.fixed_pairs_only`` turns MotionCutMix off (the ablation)."""
+    normaliser statistics. ``data.fixed_pairs_only`` turns MotionCutMix off (the ablation).
+
+    ``pack``: a corpus pack (``python -m models.data pack``) to load the splits and the style pairs' DTW
+    alignments from instead of ``cache/corpus`` (see :mod:`models.data.pack`)."""
     try:
         from .data.triplets import CoordinatorSampler, TripletConfig, TripletSampler
     except ImportError as exc:
@@ -198,10 +204,19 @@ def real_training_data(cfg: dict) -> TrainingData:
 
     triplet_cfg = TripletConfig.from_dict({**cfg["data"].get("triplets", {}),
                                            "fixed_pairs_only": bool(cfg["data"]["fixed_pairs_only"])})
-    train_corpus, val_corpus = Corpus.load(split_ids("train")), Corpus.load(split_ids("val"))
+    if pack is not None:
+        from .data.pack import load_pack
+        loaded = load_pack(pack)
+        train_corpus, val_corpus = loaded.corpus("train"), loaded.corpus("val")
+        triplets = loaded.triplet_sampler("train", triplet_cfg)
+        triplets_val = loaded.triplet_sampler("val", triplet_cfg)
+    else:
+        train_corpus, val_corpus = Corpus.load(split_ids("train")), Corpus.load(split_ids("val"))
+        triplets = TripletSampler(train_corpus, split="train", config=triplet_cfg)
+        triplets_val = TripletSampler(val_corpus, split="val", config=triplet_cfg)
     return TrainingData(
-        triplets=TripletSampler(train_corpus, split="train", config=triplet_cfg),
-        triplets_val=TripletSampler(val_corpus, split="val", config=triplet_cfg),
+        triplets=triplets,
+        triplets_val=triplets_val,
         coordinator=CoordinatorSampler(train_corpus, split="train"),
         coordinator_val=CoordinatorSampler(val_corpus, split="val"),
         normalizer=normalizer,
@@ -214,6 +229,142 @@ def _features(normalizer: Normalizer, kp: np.ndarray) -> torch.Tensor:
 
 def _step_seed(seed: int, rank: int, step: int, stream: int) -> int:
     return int(np.random.SeedSequence([seed, rank, step, stream]).generate_state(1, dtype=np.uint64)[0]) >> 1
+
+
+# ----------------------------------------------------------------------------------------------
+# batches: in-process or from DataLoader workers, the same for a step either way
+# ----------------------------------------------------------------------------------------------
+class BatchMaker:
+    """Builds the training batches of a step from the samplers, the normaliser and ``embed``: a pure
+    function of ``(config, data, rank, world size, step)``, so a DataLoader worker process builds exactly
+    what :meth:`Trainer.step` would in-process. Holds no networks (cheap to copy into workers)."""
+
+    def __init__(self, cfg: dict, data: TrainingData, embed: Callable[[list[str]], np.ndarray],
+                 rank: int = 0, world_size: int = 1):
+        self.cfg, self.data, self.embed = cfg, data, embed
+        self.rank, self.world_size = rank, world_size
+        self.num_steps = int(cfg["diffusion"]["num_steps"])
+
+    def denoiser_batch(self, rng: np.random.Generator, gen: torch.Generator, n: int, dropout: float,
+                       sampler=None) -> dict:
+        b = (sampler or self.data.triplets).sample(n, rng)
+        x0 = _features(self.data.normalizer, b["edited"])
+        orig = _features(self.data.normalizer, b["original"])
+        text = torch.from_numpy(np.asarray(self.embed(list(b["instruction"])), dtype=np.float32))
+        if dropout > 0:
+            keep = (torch.rand(n, generator=gen) >= dropout).float()[:, None]
+            text = text * keep
+        t = torch.randint(0, self.num_steps, (n,), generator=gen)
+        noise = torch.randn(x0.shape, generator=gen)
+        progress = torch.from_numpy(np.asarray(b["progress"], dtype=np.float32))
+        out = {"x0": x0, "original": orig, "text": text, "t": t, "noise": noise, "progress": progress}
+        if "parts" in b:
+            out["parts"] = torch.from_numpy(np.asarray(b["parts"], dtype=np.float32))
+        return out
+
+    def coordinator_batch(self, rng: np.random.Generator, gen: torch.Generator, n: int, sampler=None) -> dict:
+        b = (sampler or self.data.coordinator).sample(n, rng)
+        x0 = _features(self.data.normalizer, b["window"])
+        t = torch.randint(0, coordinator_t_limit(self.cfg) + 1, (n,), generator=gen)
+        clean = torch.rand(n, generator=gen) < self.cfg["train"]["coordinator_clean_fraction"]
+        t = torch.where(clean, torch.zeros_like(t), t)
+        noise = torch.randn(x0.shape, generator=gen)
+        return {"x0": x0, "t": t, "noise": noise, "label": torch.from_numpy(np.asarray(b["label"], np.float32))}
+
+    def step_batches(self, step: int) -> dict:
+        """``{"step", "denoiser": batch or None, "coordinator": batch or None}`` of training step ``step``:
+        data and noise from generators seeded by ``(seed, rank, step)``, the denoiser's batch drawn first."""
+        tc = self.cfg["train"]
+        rng = np.random.default_rng(_step_seed(tc["seed"], self.rank, step, 0))
+        gen = torch.Generator().manual_seed(_step_seed(tc["seed"], self.rank, step, 1))
+        out = {"step": int(step), "denoiser": None, "coordinator": None}
+        if tc["only"] == "all":
+            n = max(tc["batch_size"] // self.world_size, 1)
+            out["denoiser"] = self.denoiser_batch(rng, gen, n, tc["cfg_dropout"])
+        if self.cfg["coordinator"]["enabled"] and step % max(int(tc["coordinator_every"]), 1) == 0:
+            nc = max(tc["coordinator_batch_size"] // self.world_size, 1)
+            out["coordinator"] = self.coordinator_batch(rng, gen, nc)
+        return out
+
+
+class _StepDataset(torch.utils.data.Dataset):
+    """Item ``s`` = :meth:`BatchMaker.step_batches` ``(s)``. In a worker process the instruction embedder is
+    replaced by ``embed_factory()`` on first use (an ONNX session per process, never one shared across fork)."""
+
+    def __init__(self, maker: BatchMaker, embed_factory: Callable[[], Callable] | None):
+        self.maker, self.embed_factory = maker, embed_factory
+        self._pid = os.getpid()
+
+    def __len__(self) -> int:
+        return int(self.maker.cfg["train"]["max_steps"])
+
+    def __getitem__(self, step: int) -> dict:
+        if self._pid != os.getpid():
+            if self.embed_factory is not None:
+                self.maker.embed = self.embed_factory()
+            self._pid = os.getpid()
+        return self.maker.step_batches(int(step))
+
+    def __getstate__(self):          # spawn: the parent's embedder (an ONNX session) stays behind
+        state = dict(self.__dict__)
+        state["maker"] = copy.copy(self.maker)
+        state["maker"].embed = None
+        state["_pid"] = None
+        return state
+
+
+class LoaderBatches:
+    """Step batches built ahead by ``workers`` DataLoader processes, delivered in step order from ``start``:
+    ``source(s)`` returns what ``maker.step_batches(s)`` would. ``embed_factory`` makes each worker's
+    instruction embedder (default: the maker's own, fine for pure functions; use one ONNX session per worker
+    for the text encoder, see :class:`WorkerEmbeddings`)."""
+
+    def __init__(self, maker: BatchMaker, start: int, stop: int, workers: int, *, prefetch_factor: int = 4,
+                 pin_memory: bool = False, embed_factory: Callable[[], Callable] | None = None):
+        import multiprocessing as mp
+        if workers < 1:
+            raise ValueError(f"LoaderBatches needs at least one worker, got {workers}")
+        context = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+        self.loader = torch.utils.data.DataLoader(
+            _StepDataset(maker, embed_factory), batch_size=None, sampler=range(int(start), int(stop)),
+            num_workers=int(workers), prefetch_factor=int(prefetch_factor), pin_memory=pin_memory,
+            multiprocessing_context=context, persistent_workers=False)
+        self.next_step = int(start)
+        self._it = iter(self.loader)
+
+    def __call__(self, step: int) -> dict:
+        if step != self.next_step:
+            raise RuntimeError(f"LoaderBatches delivers steps in order: asked for step {step}, "
+                               f"the next one built is {self.next_step}")
+        batch = next(self._it)
+        if batch["step"] != step:
+            raise RuntimeError(f"a worker delivered step {batch['step']} for step {step}")
+        self.next_step += 1
+        return batch
+
+    def close(self) -> None:
+        """Stop the workers (batches built ahead are dropped)."""
+        it, self._it = self._it, None
+        if it is not None and hasattr(it, "_shutdown_workers"):
+            it._shutdown_workers()
+
+
+class WorkerEmbeddings:
+    """Picklable factory of a worker's instruction embedder: the shipped text encoder on one thread
+    (``weights_folder``, default the shipped one), memory only, pre-filled with ``table`` ``(texts, vectors)``
+    (a corpus pack's embedding table) when given."""
+
+    def __init__(self, weights_folder: Path | str | None = None,
+                 table: tuple[list[str], np.ndarray] | None = None):
+        self.weights_folder = None if weights_folder is None else Path(weights_folder)
+        self.table = table
+
+    def __call__(self):
+        from .text_cache import InstructionEmbeddings
+        embed = InstructionEmbeddings.shipped(self.weights_folder, threads=1, cache_dir=None)
+        if self.table is not None:
+            embed.add(*self.table)
+        return embed
 
 
 # ----------------------------------------------------------------------------------------------
@@ -256,6 +407,9 @@ class Trainer:
         self.history: list[dict] = []
         self._val_cache: dict | None = None
         self.warm_restart_at: int | None = None   # step of a compact-state resume (its warm-up restarts)
+        self.batches = BatchMaker(cfg, data, embed, rank, world_size)
+        #: step -> that step's batches (BatchMaker.step_batches, or LoaderBatches: the same, built ahead)
+        self.batch_source: Callable[[int], dict] = self.batches.step_batches
 
     # -- learning rate -------------------------------------------------------------------------
     def minutes(self) -> float:
@@ -283,29 +437,10 @@ class Trainer:
     # -- batches -------------------------------------------------------------------------------
     def denoiser_batch(self, rng: np.random.Generator, gen: torch.Generator, n: int, dropout: float,
                        sampler=None) -> dict:
-        b = (sampler or self.data.triplets).sample(n, rng)
-        x0 = _features(self.data.normalizer, b["edited"])
-        orig = _features(self.data.normalizer, b["original"])
-        text = torch.from_numpy(np.asarray(self.embed(list(b["instruction"])), dtype=np.float32))
-        if dropout > 0:
-            keep = (torch.rand(n, generator=gen) >= dropout).float()[:, None]
-            text = text * keep
-        t = torch.randint(0, self.schedule.num_steps, (n,), generator=gen)
-        noise = torch.randn(x0.shape, generator=gen)
-        progress = torch.from_numpy(np.asarray(b["progress"], dtype=np.float32))
-        out = {"x0": x0, "original": orig, "text": text, "t": t, "noise": noise, "progress": progress}
-        if "parts" in b:
-            out["parts"] = torch.from_numpy(np.asarray(b["parts"], dtype=np.float32))
-        return out
+        return self.batches.denoiser_batch(rng, gen, n, dropout, sampler)
 
     def coordinator_batch(self, rng: np.random.Generator, gen: torch.Generator, n: int, sampler=None) -> dict:
-        b = (sampler or self.data.coordinator).sample(n, rng)
-        x0 = _features(self.data.normalizer, b["window"])
-        t = torch.randint(0, coordinator_t_limit(self.cfg) + 1, (n,), generator=gen)
-        clean = torch.rand(n, generator=gen) < self.cfg["train"]["coordinator_clean_fraction"]
-        t = torch.where(clean, torch.zeros_like(t), t)
-        noise = torch.randn(x0.shape, generator=gen)
-        return {"x0": x0, "t": t, "noise": noise, "label": torch.from_numpy(np.asarray(b["label"], np.float32))}
+        return self.batches.coordinator_batch(rng, gen, n, sampler)
 
     def _q_sample(self, x0, t, noise):
         ab = self.alpha_bar.to(x0.device)[t][:, None, None]
@@ -368,17 +503,15 @@ class Trainer:
     def step(self) -> dict:
         tc = self.cfg["train"]
         s = self.step_count
-        rng = np.random.default_rng(_step_seed(tc["seed"], self.rank, s, 0))
-        gen = torch.Generator().manual_seed(_step_seed(tc["seed"], self.rank, s, 1))
+        batches = self.batch_source(s)          # data and noise from generators seeded by (seed, rank, s)
         torch.manual_seed(_step_seed(tc["seed"], self.rank, s, 2))      # dropout inside the networks
-        n = max(tc["batch_size"] // self.world_size, 1)
         factor = self.lr_factor(s)
-        out = {"step": s + 1}
+        out = {"step": s + 1, "batch_size": int(tc["batch_size"])}
         if self.train_denoiser:
             for g in self.opt.param_groups:
                 g["lr"] = tc["lr"] * factor
             self.den_train.train()
-            loss = self.denoiser_loss(self.den_train, self.denoiser_batch(rng, gen, n, tc["cfg_dropout"]))
+            loss = self.denoiser_loss(self.den_train, batches["denoiser"])
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
             if tc["grad_clip"] > 0:
@@ -390,12 +523,11 @@ class Trainer:
                     for pe, p in zip(self.ema.parameters(), self.denoiser.parameters()):
                         pe.lerp_(p, 1 - d)
             out.update(loss=float(loss.detach()), lr=tc["lr"] * factor)
-        if self.coordinator_enabled and s % max(int(tc["coordinator_every"]), 1) == 0:
+        if batches["coordinator"] is not None:
             for g in self.coord_opt.param_groups:
                 g["lr"] = tc["coordinator_lr"] * factor
-            nc = max(tc["coordinator_batch_size"] // self.world_size, 1)
             self.coord_train.train()
-            closs, acc = self.coordinator_loss(self.coord_train, self.coordinator_batch(rng, gen, nc))
+            closs, acc = self.coordinator_loss(self.coord_train, batches["coordinator"])
             self.coord_opt.zero_grad(set_to_none=True)
             closs.backward()
             if tc["grad_clip"] > 0:
@@ -650,6 +782,8 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
           data: TrainingData | None = None, embed: Callable[[list[str]], np.ndarray] | None = None,
           stop_after_steps: int | None = None, init_from: Path | str | None = None,
           state_file: Path | str | None = None, init_weights: Path | str | None = None,
+          pack: Path | str | None = None, run_minutes: float | None = None,
+          worker_embed: Callable[[], Callable] | None = None,
           log: Callable[[str], None] = print) -> dict:
     """Train per ``cfg`` (a merged config) into ``out_dir``; returns the final state dict.
 
@@ -664,7 +798,16 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
     ``stop_after_steps`` ends this run early (checkpoint saved), like an interruption.
     ``init_from``: a checkpoint (same architecture) whose denoiser, coordinator and normaliser the run
     starts from (see :meth:`Trainer.load_init`); with ``train.only = "coordinator"`` this fine-tunes the
-    coordinator and writes the denoiser unchanged. ``resume`` from ``out_dir/last.pt`` takes precedence."""
+    coordinator and writes the denoiser unchanged. ``resume`` from ``out_dir/last.pt`` takes precedence.
+
+    ``pack``: load the real samplers (and any instruction-embedding table) from a corpus pack
+    (:mod:`models.data.pack`) instead of ``cache/``. ``run_minutes``: stop this run (checkpoint saved)
+    after that many wall-clock minutes from the call, start-up included (``train.max_minutes`` counts the
+    minutes of every resumed run together). With ``train.workers > 0`` the step batches are built by that
+    many DataLoader processes (:class:`LoaderBatches`; the same batches as in-process); ``worker_embed``
+    makes each worker's instruction embedder (default :class:`WorkerEmbeddings`, the shipped encoder on one
+    thread, or ``lambda: embed`` when ``embed`` is given)."""
+    call_start = time.monotonic()
     out_dir = Path(out_dir)
     init_ck = None
     if init_from is not None and not (resume and (out_dir / "last.pt").is_file()):
@@ -693,15 +836,26 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
     if tc["threads"]:
         torch.set_num_threads(int(tc["threads"]))
     if data is None:
-        data = real_training_data(cfg)
+        data = real_training_data(cfg, pack=pack)
         if init_ck is not None:
             data.normalizer = Normalizer.from_dict(init_ck["normalizer"])
+    text_table = None
+    if pack is not None and embed is None:
+        from .data.pack import load_pack
+        text_table = load_pack(pack).text_table()
+    own_embed = embed is None                 # the shipped encoder: each worker opens its own session
     if embed is None and tc["only"] == "coordinator":
         def embed(texts):
             raise RuntimeError("train.only='coordinator' does not embed instructions")
     if embed is None:
         from .text_cache import InstructionEmbeddings
-        embed = InstructionEmbeddings.shipped(threads=max(int(tc["threads"] or 1), 1))
+        # a run from a pack reads and writes nothing of cache/ (a lent machine keeps nothing anyway)
+        embed = InstructionEmbeddings.shipped(threads=max(int(tc["threads"] or 1), 1),
+                                              **({"cache_dir": None} if pack is not None else {}))
+        if text_table is not None:
+            embed.add(*text_table)
+    if worker_embed is None:
+        worker_embed = WorkerEmbeddings(table=text_table) if own_embed and tc["only"] == "all" else (lambda: embed)
     trainer = Trainer(cfg, data, embed, dev, rank, world_size)
     ck_path = out_dir / "last.pt"
     if resume and ck_path.is_file():
@@ -763,6 +917,14 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
         if hasattr(embed, "save"):
             embed.save()
 
+    loader = None
+    if int(tc["workers"]) > 0 and trainer.step_count < tc["max_steps"]:
+        loader = LoaderBatches(trainer.batches, trainer.step_count, tc["max_steps"], int(tc["workers"]),
+                               prefetch_factor=int(tc["prefetch_factor"]), pin_memory=dev.type == "cuda",
+                               embed_factory=worker_embed)
+        trainer.batch_source = loader
+        if rank == 0:
+            log(f"step batches from {tc['workers']} DataLoader worker processes")
     start = time.monotonic()
     steps_this_run = 0
     log_file = None
@@ -800,6 +962,8 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
                 want_stop, reason = 1, f"signal {stop['signal']}"
             if stop_after_steps is not None and steps_this_run >= stop_after_steps:
                 want_stop, reason = 1, "stop_after_steps"
+            if run_minutes and (time.monotonic() - call_start) / 60 >= run_minutes:
+                want_stop, reason = 1, f"this run's wall-clock limit {run_minutes} min"
             if world_size > 1:                   # every rank stops at the same step
                 import torch.distributed as dist
                 flag = torch.tensor([want_stop], device=dev)
@@ -812,6 +976,9 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
         else:
             save_all()
     finally:
+        if loader is not None:
+            loader.close()
+            trainer.batch_source = trainer.batches.step_batches
         if bar is not None:
             bar.close()
         if log_file:
@@ -848,7 +1015,14 @@ def main(argv: list[str] | None = None, *, data: TrainingData | None = None,
                     help="start the denoiser from an exported weights folder (e.g. motionrefit_addon/weights) "
                          "when there is nothing to resume from")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (overrides train.threads)")
-    ap.add_argument("--max-minutes", type=float, default=None, help="override train.max_minutes")
+    ap.add_argument("--max-minutes", type=float, default=None,
+                    help="override train.max_minutes (the minutes of all resumed runs together)")
+    ap.add_argument("--run-minutes", type=float, default=None,
+                    help="stop this run after that many wall-clock minutes, start-up included (e.g. a GPU lease)")
+    ap.add_argument("--pack", default=None, metavar="FILE",
+                    help="corpus pack (python -m models.data pack) to train from instead of cache/")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="DataLoader worker processes for the step batches (overrides train.workers)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=JSON",
                     help="override one config value, e.g. --set diffusion.prediction='\"eps\"' "
                          "--set coordinator.enabled=false (repeatable)")
@@ -875,6 +1049,8 @@ def main(argv: list[str] | None = None, *, data: TrainingData | None = None,
         cfg["train"]["threads"] = args.threads
     if args.max_minutes is not None:
         cfg["train"]["max_minutes"] = args.max_minutes
+    if args.workers is not None:
+        cfg["train"]["workers"] = args.workers
     if args.out:
         out = Path(args.out)
     elif args.config:
@@ -884,7 +1060,8 @@ def main(argv: list[str] | None = None, *, data: TrainingData | None = None,
     if args.init_from and Path(args.init_from).resolve() == (out / "last.pt").resolve():
         ap.error("--out must differ from the --init-from checkpoint's folder")
     state = train(cfg, out, device=args.device, resume=args.resume, data=data, embed=embed,
-                  init_from=args.init_from, state_file=args.state, init_weights=args.init_weights)
+                  init_from=args.init_from, state_file=args.state, init_weights=args.init_weights,
+                  pack=args.pack, run_minutes=args.run_minutes)
     if int(os.environ.get("WORLD_SIZE", 1)) > 1:
         import torch.distributed as dist
         dist.destroy_process_group()
