@@ -13,7 +13,7 @@ Commands:
 * ``bench``: triplet-sampler throughput (windows/s) on one core.
 * ``pack [--out FILE] [--text]``: the train and val splits in one file for another machine
   (``cache/pack/corpus-v<version>.npz``, about 12 MB; see ``pack.py``); ``--text`` adds the
-  instruction-embedding table gathered so far (1.5 kB per sentence).
+  instruction-embedding table gathered so far (float16, 0.8 kB per sentence).
 """
 from __future__ import annotations
 

@@ -104,4 +104,5 @@ def test_pack_carries_the_instruction_table(prepared, tmp_path):
     out = build_pack(tmp_path / "p.npz", corpus_dir=prepared, splits={"train": TRAIN[:2], "val": VAL[:1]},
                      text_table=table, log=lambda _m: None)
     texts, got = Pack(out.path).text_table()
-    assert texts == ["wave", "walk slowly", "bow"] and np.array_equal(got, vectors)
+    assert texts == ["wave", "walk slowly", "bow"] and got.dtype == np.float32
+    np.testing.assert_allclose(got, vectors, rtol=1e-3)          # float16 in the file
