@@ -12,8 +12,8 @@ Commands:
 * ``sheet --out docs/figures/triplets.png``: stick-figure sheet of a few triplets.
 * ``bench``: triplet-sampler throughput (windows/s) on one core.
 * ``pack [--out FILE] [--text]``: the train and val splits in one file for another machine
-  (``cache/pack/corpus-v<version>.npz``, about 12 MB; see ``pack.py``); ``--text`` adds the
-  instruction-embedding table gathered so far (float16, 0.8 kB per sentence).
+  (``cache/pack/corpus-v<version>.npz``, 10.4 MB; see ``pack.py``); ``--text`` adds the
+  instruction-embedding table gathered so far (float16, about 0.7 kB per sentence).
 """
 from __future__ import annotations
 

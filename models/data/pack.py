@@ -3,21 +3,23 @@
 A GPU machine gets the training data as one carried file instead of ``cache/corpus`` (2,700 npz files,
 320 MB with the 30 fps arrays). The pack holds, for the train and val splits, at the model rate:
 
-* local body-joint rotations ``(T, 22, 4)`` as 16-bit fixed point (``round(q * 32767)``, step 3e-5), stored
-  as per-frame differences (int16, wrapping) split into a high and a low byte plane, which deflate packs
-  best (11.7 MB for 115k frames, against 14.4 MB for plain int16 and 36 MB for float32). Decoding is one
-  wrapping cumulative sum. Keypoints are not stored: :func:`load_pack` rebuilds them by FK, within 0.12 mm
-  of the prepared corpus's (float16 rotations: 0.73 mm; measured over train + val);
-* the root ``(T, 3)`` float32 exactly, clip labels, lengths, the rest skeleton and the corpus version;
+* local body-joint rotations ``(T, 22, 4)`` as 16-bit fixed point (``round(q * 8192)``), stored as per-frame
+  differences (wrapping) split into a high and a low byte plane, which deflate packs best: 9.7 MB for the
+  115k frames (float32: 36 MB; plain int16 at step 1/32767: 14.4 MB). Keypoints are not stored:
+  :class:`Pack` rebuilds them by FK, within 0.54 mm of the prepared corpus's (measured over train + val;
+  step 1/32767 gives 0.11 mm for 2.2 MB more, float16 rotations 0.73 mm). Decoding is one wrapping
+  cumulative sum, the whole pack is 10.4 MB;
+* the root ``(T, 3)`` the same way at 10-micrometre steps (int32, 0.6 MB), clip labels, lengths, the rest
+  skeleton and the corpus version;
 * the DTW alignment of every style pair the samplers draw (:meth:`TripletSampler.precompute_alignments`,
   keyed by clip ids), so no worker recomputes them;
 * optionally (``--text``) the instruction-embedding table gathered so far (``cache/text/instructions-*.npz``,
-  float16, 0.8 kB per sentence), a head start for the workers' own caches: with the 22k sentences of
-  the first v2 run, 88 % of a fresh batch's instructions are in it, and a worker builds batches about
-  2.8 times as fast (the text encoder costs 3.3 ms per new sentence on one core, a triplet 0.8 ms).
+  float16, about 0.7 kB per sentence: +25 MB for the 35k sentences of the first v2 run), a head start for
+  the workers' own caches: 88 % of a fresh batch's instructions are in it, and a worker builds 988 v2
+  samples per CPU second instead of 302 (the text encoder costs 3.3 ms per new sentence, a triplet 0.8 ms).
 
 :class:`Pack` gives each split's :class:`~models.data.corpus.Corpus` and alignments; the samplers built
-from them draw the same triplets for a seed as those built from ``cache/corpus`` (keypoints to 1e-4 m).
+from them draw the same triplets for a seed as those built from ``cache/corpus`` (keypoints to 1 mm).
 No other file of ``cache/`` is read.
 """
 from __future__ import annotations
@@ -38,9 +40,12 @@ from .corpus import CORPUS_DIR, Corpus, load_index
 from .labels import ClipLabels
 from .paths import CACHE
 
-PACK_FORMAT = "motionrefit-pack-1"
+PACK_FORMAT = "motionrefit-pack-2"
 PACK_DIR = CACHE / "pack"
-QUAT_SCALE = 32767.0
+#: quaternion components in steps of 1/8192 (FK keypoints within 0.6 mm; 1/32767 would give 0.11 mm for 2.2 MB more)
+QUAT_SCALE = 8192.0
+#: root positions in steps of 10 micrometres (int32)
+ROOT_SCALE = 1e5
 PACK_SPLITS = ("train", "val")
 
 
@@ -50,23 +55,42 @@ def default_pack_path(corpus_dir: Path | None = None) -> Path:
 
 
 # ----------------------------------------------------------------------------------------------
-# rotation coding
+# fixed-point coding
 # ----------------------------------------------------------------------------------------------
-def encode_rotations(rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(T, J, 4)`` unit quaternions -> (high int8, low uint8) byte planes ``(J, 4, T)`` of the wrapping
-    int16 differences of ``round(q * 32767)`` along time (joint-major, so each plane is smooth)."""
-    q = np.round(np.asarray(rot, dtype=np.float64) * QUAT_SCALE).astype(np.int16)
-    q = np.ascontiguousarray(q.transpose(1, 2, 0))
-    delta = np.diff(q, axis=-1, prepend=np.zeros(q.shape[:-1] + (1,), np.int16))   # int16, wraps
-    u = delta.view(np.uint16)
-    return (u >> 8).astype(np.uint8).view(np.int8), (u & 0xFF).astype(np.uint8)
+def encode_fixed(x: np.ndarray, scale: float, nbytes: int) -> np.ndarray:
+    """``(T, ...)`` values -> ``(nbytes, ..., T)`` uint8 byte planes (most significant first) of the wrapping
+    differences along time of ``round(x * scale)`` as ``8 * nbytes``-bit integers. Smooth signals give small
+    differences, so the high planes are nearly constant and deflate packs them to almost nothing."""
+    itype = {2: np.int16, 4: np.int32}[nbytes]
+    q = np.round(np.asarray(x, dtype=np.float64) * scale)
+    limit = float(np.iinfo(itype).max)
+    if np.abs(q).max(initial=0.0) > limit:
+        raise ValueError(f"values up to {np.abs(x).max():.4g} do not fit {8 * nbytes}-bit fixed point at scale {scale:g}")
+    q = np.moveaxis(q.astype(itype), 0, -1)
+    delta = np.diff(q, axis=-1, prepend=np.zeros(q.shape[:-1] + (1,), itype))          # wraps, exactly invertible
+    u = np.ascontiguousarray(delta).view(np.uint16 if nbytes == 2 else np.uint32)
+    return np.stack([((u >> (8 * k)) & 0xFF).astype(np.uint8) for k in reversed(range(nbytes))])
 
 
-def decode_rotations(hi: np.ndarray, lo: np.ndarray) -> np.ndarray:
+def decode_fixed(planes: np.ndarray, scale: float) -> np.ndarray:
+    """Inverse of :func:`encode_fixed`: ``(T, ...)`` float64."""
+    nbytes = len(planes)
+    utype, itype = {2: (np.uint16, np.int16), 4: (np.uint32, np.int32)}[nbytes]
+    u = np.zeros(planes.shape[1:], utype)
+    for k, plane in enumerate(planes):
+        u |= plane.astype(utype) << utype(8 * (nbytes - 1 - k))
+    q = np.cumsum(u.view(itype), axis=-1, dtype=itype)                                  # wraps back exactly
+    return np.moveaxis(q, -1, 0).astype(np.float64) / scale
+
+
+def encode_rotations(rot: np.ndarray) -> np.ndarray:
+    """``(T, J, 4)`` unit quaternions -> 2 byte planes ``(2, J, 4, T)`` at :data:`QUAT_SCALE`."""
+    return encode_fixed(rot, QUAT_SCALE, 2)
+
+
+def decode_rotations(planes: np.ndarray, scale: float = QUAT_SCALE) -> np.ndarray:
     """Inverse of :func:`encode_rotations`: ``(T, J, 4)`` float32 unit quaternions."""
-    u = (hi.view(np.uint8).astype(np.uint16) << 8) | lo.astype(np.uint16)
-    q = np.cumsum(u.view(np.int16), axis=-1, dtype=np.int16)                        # wraps back exactly
-    q = q.transpose(2, 0, 1).astype(np.float64)
+    q = decode_fixed(planes, scale)
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     return q.astype(np.float32)
 
@@ -122,8 +146,9 @@ def build_pack(out: Path | str | None = None, *, corpus_dir: Path | None = None,
             skeleton_offsets = corpus.skeleton.offsets
         elif not np.array_equal(skeleton_offsets, corpus.skeleton.offsets):
             raise ValueError("the splits of the corpus have different skeletons; re-run `python -m models.data prepare`")
-        hi, lo = encode_rotations(corpus.rotations)
-        rebuilt = body_keypoints(corpus.skeleton, decode_rotations(hi, lo), corpus.root)
+        rot_planes, root_planes = encode_rotations(corpus.rotations), encode_fixed(corpus.root, ROOT_SCALE, 4)
+        rebuilt = body_keypoints(corpus.skeleton, decode_rotations(rot_planes),
+                                 decode_fixed(root_planes, ROOT_SCALE))
         worst = max(worst, float(np.linalg.norm(rebuilt - corpus.keypoints, axis=-1).max()) * 1e3)
         # the style pairing depends on TripletConfig.seed and style_partners only (defaults); adjustments
         # alone need nothing of the split, so a split without some triplet kind still packs
@@ -136,8 +161,7 @@ def build_pack(out: Path | str | None = None, *, corpus_dir: Path | None = None,
         arrays.update({
             f"{split}_labels": np.array(json.dumps([lab.to_dict() for lab in corpus.labels])),
             f"{split}_lengths": corpus.lengths.astype(np.int64),
-            f"{split}_rot_hi": hi, f"{split}_rot_lo": lo,
-            f"{split}_root": corpus.root.astype(np.float32),
+            f"{split}_rot": rot_planes, f"{split}_root": root_planes,
             f"{split}_align_keys": np.array(keys, dtype=str),
             f"{split}_align_lengths": np.array([len(w) for w in warps], np.int64),
             f"{split}_align": np.concatenate(warps) if warps else np.zeros(0),
@@ -157,7 +181,7 @@ def build_pack(out: Path | str | None = None, *, corpus_dir: Path | None = None,
             arrays["text_table"] = np.array(Path(text_table).name)
             texts = len(z["texts"])
     meta = {"format": PACK_FORMAT, "corpus_version": version, "splits": list(splits),
-            "quat_scale": QUAT_SCALE, "fk_error_mm": worst}
+            "quat_scale": QUAT_SCALE, "root_scale": ROOT_SCALE, "fk_error_mm": worst}
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp.npz")
     np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), skeleton_offsets=skeleton_offsets, **arrays)
@@ -202,8 +226,8 @@ class Pack:
             z = self._z
             labels = [ClipLabels.from_dict(d) for d in json.loads(str(z[f"{split}_labels"]))]
             lengths = z[f"{split}_lengths"].astype(np.int64)
-            rot = decode_rotations(z[f"{split}_rot_hi"], z[f"{split}_rot_lo"])
-            root = z[f"{split}_root"].astype(np.float32)
+            rot = decode_rotations(z[f"{split}_rot"], float(self.meta["quat_scale"]))
+            root = decode_fixed(z[f"{split}_root"], float(self.meta["root_scale"])).astype(np.float32)
             if rot.shape[1] != NUM_BODY_JOINTS or len(rot) != int(lengths.sum()) or len(root) != len(rot):
                 raise ValueError(f"{self.path}: split {split!r} is inconsistent (rotations {rot.shape}, root "
                                  f"{root.shape}, {int(lengths.sum())} frames by the lengths); rebuild the pack")

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from models.data.corpus import INDEX_NAME, Corpus, clip_arrays
-from models.data.pack import Pack, build_pack, decode_rotations, encode_rotations
+from models.data.pack import (QUAT_SCALE, ROOT_SCALE, Pack, build_pack, decode_fixed, decode_rotations, encode_fixed,
+                              encode_rotations)
 from models.data.triplets import TripletConfig, TripletSampler
 
 TRAIN = ("dataset-2_walk_normal_001", "dataset-2_walk_elderly_001", "dataset-2_wave-left-hand_normal_001",
@@ -34,20 +35,26 @@ def prepared(small_clips, tmp_path_factory):
 def pack_file(prepared, tmp_path_factory):
     out = tmp_path_factory.mktemp("pack") / "corpus.npz"
     report = build_pack(out, corpus_dir=prepared, splits={"train": TRAIN, "val": VAL}, log=lambda _m: None)
-    assert report.fk_error_mm < 0.5 and report.style_pairs["train"] > 0
+    assert report.fk_error_mm < 1.0 and report.style_pairs["train"] > 0
     return out
 
 
-def test_rotation_coding_is_exact_to_the_quantisation_step():
+def test_fixed_point_coding_is_exact_to_the_quantisation_step():
     rng = np.random.default_rng(0)
     q = rng.standard_normal((500, 22, 4))
     q[1:] = q[:1] + 0.05 * np.cumsum(rng.standard_normal((499, 22, 4)), axis=0)   # smooth, with jumps
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    hi, lo = encode_rotations(q)
-    assert hi.dtype == np.int8 and lo.dtype == np.uint8 and hi.shape == (22, 4, 500)
-    back = decode_rotations(hi, lo)
+    planes = encode_rotations(q)
+    assert planes.dtype == np.uint8 and planes.shape == (2, 22, 4, 500)
+    back = decode_rotations(planes)
     assert back.dtype == np.float32
-    assert np.abs(back - q).max() < 3e-5          # half a step (1 / 32767) plus renormalisation
+    assert np.abs(back - q).max() < 1.2 / QUAT_SCALE          # half a step per component, then renormalised
+    root = np.cumsum(rng.uniform(-0.6, 0.6, (500, 3)), axis=0) + [1500.0, 0.9, -800.0]   # far from the origin
+    planes = encode_fixed(root, ROOT_SCALE, 4)
+    assert planes.shape == (4, 3, 500)
+    assert np.abs(decode_fixed(planes, ROOT_SCALE) - root).max() <= 0.5 / ROOT_SCALE + 1e-9
+    with pytest.raises(ValueError, match="do not fit"):
+        encode_fixed(np.full((3, 1), 40000.0), ROOT_SCALE, 4)
 
 
 def test_pack_round_trip_matches_the_prepared_corpus(prepared, pack_file):
@@ -57,9 +64,9 @@ def test_pack_round_trip_matches_the_prepared_corpus(prepared, pack_file):
         ref, got = Corpus.load(ids, prepared), pack.corpus(split)
         assert got.ids == ref.ids and got.version == ref.version
         assert np.array_equal(got.lengths, ref.lengths) and np.array_equal(got.starts, ref.starts)
-        assert np.array_equal(got.root, ref.root)                                  # exact
-        assert np.abs(got.rotations - ref.rotations).max() < 3e-5
-        assert np.linalg.norm(got.keypoints - ref.keypoints, axis=-1).max() < 5e-4   # FK, under 0.5 mm
+        assert np.abs(got.root - ref.root).max() < 1e-5                            # 10 micrometre steps
+        assert np.abs(got.rotations - ref.rotations).max() < 1.2 / QUAT_SCALE
+        assert np.linalg.norm(got.keypoints - ref.keypoints, axis=-1).max() < 1e-3   # FK, under 1 mm
         assert np.array_equal(got.skeleton.offsets, ref.skeleton.offsets)
         assert [lab.to_dict() for lab in got.labels] == [lab.to_dict() for lab in ref.labels]
 

@@ -106,6 +106,13 @@ def test_gpu_config_path_three_steps_on_cpu_with_two_workers(small_pack, tmp_pat
     v2 = T.load_config(REPO / "models/configs/v2.json")
     for section in ("diffusion", "data"):   # the sections the shrunk model kept: v2.json's
         assert T.architecture(compact["config"])[section] == T.architecture(v2)[section]
+    # the CPU recipe continues from the GPU recipe's compact state (in-process batches, its own train section)
+    small[small.index("train.max_steps=3")] = "train.max_steps=4"
+    state = T.main(["--config", str(REPO / "models/configs/v2.json"), "--device", "cpu", "--pack", str(small_pack),
+                    "--out", str(tmp_path / "cpu"), "--state", str(state_file)]
+                   + [a for kv in small for a in ("--set", kv)])
+    assert state["step"] == 4 and state["history"][-1]["batch_size"] == 16
+    assert "continued from the compact state" in capsys.readouterr().out
 
 
 def test_gpu_config_shares_v2_architecture():
