@@ -9,7 +9,7 @@ Subcommands (``--help`` on each)::
 
     edit INPUT --instruction TEXT -o OUTPUT [--frames A:B] [--seed N] [--steps N] [--guidance W]
          [--coordinator L] [--object NAME] [--action NAME] [--in-place] [--no-clean-feet] [--keep-root-path] [--weights DIR]
-    batch JOBS.json [--weights DIR]
+    batch JOBS.json [--workers N | --cluster ADDRESS] [--skip-existing] [--part K/N] [--weights DIR]
     export-usd INPUT.blend -o OUT.usda [--object NAME] [--action NAME]
     import-bvh IN.bvh -o OUT.blend
     demo --out DIR [--seconds S] [--instruction TEXT] [--steps N] [--weights DIR]
@@ -127,10 +127,15 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                                    "clean_feet, keep_root_path; or {\"defaults\": {...}, \"jobs\": [...]}). Relative paths are relative to the "
                                    "JSON file's folder; absolute paths and '..' are honoured as written (the job file is "
                                    "trusted like a shell script), and an existing output is replaced (atomically; the "
-                                   "result line says so). A failing job is reported and the others still run.")
+                                   "result line says so; --skip-existing keeps it). \"input\" may be a glob or a list, "
+                                   "\"instruction\" and \"seed\" lists (the cross product), \"output\" a pattern with "
+                                   "{stem} {name} {parent} {seed} {instruction} {index}. Jobs run on every core "
+                                   "(--workers) or a Dask cluster (--cluster). A failing job is reported and the others still run.")
     p.add_argument("jobs", help="the JSON job file")
     p.add_argument("--weights", default=None, metavar="DIR", help="weights folder (default: the shipped weights)")
     p.add_argument("--quiet", "-q", action="store_true", help="only the summary table")
+    from .batch import add_arguments as _add_batch_arguments
+    _add_batch_arguments(p)
 
     p = sub.add_parser("export-usd", help="write an existing action of a .blend as UsdSkel",
                        description="Export an armature's action from INPUT.blend to a .usd/.usda/.usdc file.")
@@ -443,59 +448,13 @@ def load_jobs(path: Path) -> tuple[list, dict]:
 
 
 def cmd_batch(args) -> int:
+    from . import batch
     path = Path(args.jobs)
     entries, defaults = load_jobs(path)
-    base = path.resolve().parent
-    results: list[JobResult] = []
-    for i, entry in enumerate(entries, 1):
-        label = f"job {i}/{len(entries)}"
-        try:
-            if not isinstance(entry, dict):
-                raise UsageError(f"{label} is not a JSON object")
-            spec = {**defaults, **entry}
-            unknown = set(spec) - JOB_KEYS
-            if unknown:
-                raise UsageError(f"{label}: unknown key(s) {', '.join(sorted(unknown))} (known: {', '.join(sorted(JOB_KEYS))})")
-            for key in ("input", "instruction"):
-                if key not in spec:
-                    raise UsageError(f"{label}: missing {key!r}")
-            job = make_job(spec["input"], spec["instruction"], spec.get("output"), frames=spec.get("frames"),
-                           seed=spec.get("seed", 0), steps=spec.get("steps"), guidance=spec.get("guidance"),
-                           coordinator=spec.get("coordinator"), object=spec.get("object"),
-                           action=spec.get("action"), in_place=spec.get("in_place", False),
-                           clean_feet=spec.get("clean_feet", True), keep_root_path=spec.get("keep_root_path", False),
-                           base=base)
-        except (UsageError, TypeError, ValueError, OverflowError) as exc:  # OverflowError: int(1e400)
-            results.append(JobResult(None, False, 0.0, _one_line(exc)))
-            if not args.quiet:
-                print(f"{label}: FAILED {_one_line(exc)}", file=sys.stderr)
-            continue
-        if not args.quiet:
-            print(f"{label}: {job.input.name} <- {job.instruction!r}", file=sys.stderr)
-        result = run_job(job, args.weights, args.quiet)
-        results.append(result)
-        if not args.quiet:
-            print(f"{label}: {'ok' if result.ok else 'FAILED'} {result.message}", file=sys.stderr)
-    print(summary_table(entries, results))
-    failed = sum(not r.ok for r in results)
-    print(f"{len(results) - failed} of {len(results)} job(s) succeeded")
-    return 1 if failed else 0
-
-
-def summary_table(entries: list, results: list[JobResult]) -> str:
-    rows = [("#", "input", "instruction", "status", "seconds", "result")]
-    for i, (entry, r) in enumerate(zip(entries, results), 1):
-        src = r.job.input.name if r.job else (Path(str(entry.get("input", "?"))).name if isinstance(entry, dict) else "?")
-        text = r.job.instruction if r.job else str(entry.get("instruction", "") if isinstance(entry, dict) else "")
-        text = text if len(text) <= 32 else text[:31] + "\u2026"
-        rows.append((str(i), src, text, "ok" if r.ok else "FAILED", f"{r.seconds:.2f}", r.message))
-    widths = [max(len(row[c]) for row in rows) for c in range(5)]
-    lines = []
-    for k, row in enumerate(rows):
-        lines.append("  ".join(cell.ljust(widths[c]) for c, cell in enumerate(row[:5])) + "  " + row[5])
-        if k == 0:
-            lines.append("  ".join("-" * w for w in widths) + "  " + "-" * 6)
-    return "\n".join(lines)
+    try:
+        return batch.run_batch_command(entries, defaults, path.resolve().parent, JOB_KEYS, args)
+    except batch.BatchError as exc:
+        raise CliError(str(exc)) from None
 
 
 def cmd_export_usd(args) -> int:
