@@ -285,9 +285,19 @@ def weights_fingerprint(weights) -> str:
 _WORKER: dict[str, Any] = {}
 
 
+def _blender_scripts_path(path: str) -> bool:
+    """``.../bpy/5.0/scripts/modules`` and the like: the paths the bpy wheel adds once imported."""
+    parts = Path(path).parts
+    return "scripts" in parts and "bpy" in parts[:parts.index("scripts")]
+
+
 def _worker_init(weights, threads: int, started) -> None:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+    # a parent that imported the bpy wheel hands down Blender's script folders on sys.path, where a
+    # second, pure-Python `bpy` package would shadow the wheel's module: drop them (bpy re-adds them)
+    if "bpy" not in sys.modules:
+        sys.path[:] = [p for p in sys.path if not _blender_scripts_path(p)]
     from .core import engine
     _WORKER["started"] = started
     try:
@@ -325,11 +335,18 @@ def _run_local(jobs: list[BatchJob], workers: int, weights, on_done: Callable[[O
         pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=ctx,
                                    initializer=_worker_init, initargs=(weights, threads, started))
         broken = False
+        running: set[int] = set()       # started (a worker said so) and not finished
+
+        def drain() -> None:           # read the pipe often: a full pipe would block the workers
+            while not started.empty():
+                running.add(started.get()[0])
+
         try:
             futures = {pool.submit(_worker_run, job): i for i, job in pending.items()}
             remaining = set(futures)
             while remaining:
                 done, remaining = wait(remaining, return_when=FIRST_COMPLETED)
+                drain()
                 for fut in done:
                     i = futures[fut]
                     try:
@@ -338,6 +355,7 @@ def _run_local(jobs: list[BatchJob], workers: int, weights, on_done: Callable[[O
                         broken = True
                         continue
                     pending.pop(i, None)
+                    running.discard(i)
                     on_done(outcome)
                 if broken:
                     break
@@ -347,12 +365,8 @@ def _run_local(jobs: list[BatchJob], workers: int, weights, on_done: Callable[[O
         pool.shutdown(wait=True, cancel_futures=True)
         if broken:
             # the jobs that had started and never finished were on the process that died (or beside it)
-            suspects = set()
-            while not started.empty():
-                i, _pid = started.get()
-                if i in pending:
-                    suspects.add(i)
-            for i in sorted(suspects):
+            drain()
+            for i in sorted(running & set(pending)):
                 deaths[i] = deaths.get(i, 0) + 1
                 if deaths[i] >= MAX_WORKER_DEATHS:
                     job = pending.pop(i)
@@ -376,16 +390,21 @@ def _import_distributed():
     return distributed
 
 
-def _cluster_threads() -> int:
-    env = os.environ.get(THREADS_ENV)
-    if env:
-        return max(1, int(env))
+def _host(address: str) -> str:
+    """``tcp://10.0.0.5:40123`` -> ``10.0.0.5``."""
+    return address.split("://", 1)[-1].rsplit(":", 1)[0]
+
+
+def _cluster_threads(slots_per_host: dict) -> int:
+    """onnxruntime threads for a job on this worker: the host's cores shared by every job slot
+    (worker threads) the cluster has on the same host."""
     try:
         from distributed import get_worker
-        nthreads = get_worker().state.nthreads
+        worker = get_worker()
+        slots = slots_per_host.get(_host(worker.address), worker.state.nthreads)
     except Exception:  # noqa: BLE001 - not on a worker: one job at a time
-        nthreads = 1
-    return threads_per_job(nthreads)
+        slots = 1
+    return threads_per_job(slots)
 
 
 def _cluster_probe(weights) -> dict:
@@ -398,7 +417,7 @@ def _cluster_probe(weights) -> dict:
     return out
 
 
-def _cluster_run(job: BatchJob, weights, fingerprint: str) -> Outcome:
+def _cluster_run(job: BatchJob, weights, fingerprint: str, slots_per_host: dict) -> Outcome:
     """A cluster task: the worker process keeps its Editor between jobs (engine.get_editor caches it)."""
     from .core import engine
     try:
@@ -407,7 +426,7 @@ def _cluster_run(job: BatchJob, weights, fingerprint: str) -> Outcome:
     except Exception:  # noqa: BLE001
         where = f"pid {os.getpid()}"
     try:
-        editor = engine.get_editor(weights, threads=_cluster_threads())
+        editor = engine.get_editor(weights, threads=_cluster_threads(slots_per_host))
         mine = weights_fingerprint(editor.manifest)
     except engine.EditError as exc:
         return Outcome(job.index, job.input, job.instruction, "failed", 0.0, f"on {where}: {_one_line(exc)}",
@@ -436,10 +455,16 @@ def _run_cluster(jobs: list[BatchJob], address: str, weights, on_done: Callable[
     distributed = _import_distributed()
     client = _open_client(distributed, address, timeout)
     try:
-        workers = client.scheduler_info().get("workers", {})
-        if not workers:
+        if not client.scheduler_info().get("workers"):
             client.wait_for_workers(1, timeout=timeout)
-        fingerprint = weights_fingerprint(weights)
+        workers = client.scheduler_info().get("workers", {})
+        slots_per_host: dict[str, int] = {}
+        for addr, info in workers.items():
+            slots_per_host[_host(addr)] = slots_per_host.get(_host(addr), 0) + int(info.get("nthreads", 1))
+        try:
+            fingerprint = weights_fingerprint(weights)
+        except Exception as exc:  # noqa: BLE001 - the weights folder given here does not load
+            raise BatchError(f"the weights do not load here: {_one_line(exc)}") from None
         try:
             probes = client.run(_cluster_probe, weights)
         except Exception as exc:  # noqa: BLE001 - e.g. the workers cannot import motionrefit_addon
@@ -448,9 +473,14 @@ def _run_cluster(jobs: list[BatchJob], address: str, weights, on_done: Callable[
         for addr, probe in probes.items():
             if "error" in probe:
                 raise BatchError(f"worker {addr} cannot open the weights: {probe['error']}")
+        others = sorted(addr for addr, probe in probes.items() if probe["fingerprint"] != fingerprint)
+        if others:
+            raise BatchError(f"worker(s) {', '.join(others)} have other weights than this machine, so their outputs "
+                             f"would differ: install the same release on every worker, or pass --weights DIR on "
+                             f"shared storage")
         token = hashlib.sha256(f"{time.time_ns()} {os.getpid()}".encode()).hexdigest()[:10]
-        futures = {client.submit(_cluster_run, job, weights, fingerprint, key=f"motionrefit-{token}-{job.index}",
-                                 pure=False): job for job in jobs}
+        futures = {client.submit(_cluster_run, job, weights, fingerprint, slots_per_host, pure=False,
+                                 key=f"motionrefit-{token}-{job.index}"): job for job in jobs}
         try:
             for fut in distributed.as_completed(futures):
                 job = futures[fut]
@@ -546,8 +576,9 @@ class LoopbackCluster:
 class Progress:
     """One line per finished job on stderr: done / failed / skipped / remaining, clips per minute, ETA."""
 
-    def __init__(self, total: int, quiet: bool = False, stream=None):
+    def __init__(self, total: int, quiet: bool = False, stream=None, label_total: int | None = None):
         self.total, self.quiet = total, quiet
+        self.label_total = label_total or total     # jobs in the whole file (more than total with --part)
         self.stream = stream if stream is not None else sys.stderr
         self.done = self.failed = self.skipped = 0
         self.t0 = time.perf_counter()
@@ -571,7 +602,7 @@ class Progress:
         ran = self.done + self.failed
         eta = f"{_duration(elapsed / ran * remaining)}" if ran and remaining else "-"
         status = "ok" if outcome.ok else outcome.status.upper()
-        print(f"job {outcome.index}/{self.total}: {status} {outcome.message}", file=self.stream)
+        print(f"job {outcome.index}/{self.label_total}: {status} {outcome.message}", file=self.stream)
         print(f"  [{self.done} done, {self.failed} failed, {self.skipped} skipped, {remaining} remaining] "
               f"{self.rate():.1f} clips/min, ETA {eta}", file=self.stream, flush=True)
 
@@ -615,7 +646,9 @@ def run_jobs(items: list[BatchJob | Outcome], *, workers: int | None = None, clu
         if cluster:
             _run_cluster(runnable, cluster, weights, done)
         else:
-            n = default_workers() if workers is None else int(workers)
+            if workers is None:   # inside the Blender binary: its own process (see below)
+                workers = 1 if _in_blender_binary() else default_workers()
+            n = int(workers)
             if n < 1:
                 raise BatchError(f"--workers must be at least 1, got {n}")
             if n > 1 and _in_blender_binary():
@@ -669,14 +702,16 @@ def add_arguments(p) -> None:
 
 def run_batch_command(entries: list, defaults: dict, base: Path, allowed_keys: Iterable[str], args) -> int:
     """``batch``: expand, run, print the summary table; exit code 0 if every job succeeded or was skipped."""
-    items = select_part(expand_jobs(entries, defaults, base, allowed_keys), getattr(args, "part", None))
+    expanded = expand_jobs(entries, defaults, base, allowed_keys)
+    items = select_part(expanded, getattr(args, "part", None))
     cluster = getattr(args, "cluster", None) or os.environ.get(CLUSTER_ENV) or None
     if not args.quiet:
-        where = f"the Dask cluster at {cluster}" if cluster else \
-            f"{min(args.workers or default_workers(), max(len(items), 1))} local worker(s)"
+        n = args.workers or (1 if _in_blender_binary() else default_workers())
+        where = f"the Dask cluster at {cluster}" if cluster else f"{min(n, max(len(items), 1))} local worker(s)"
         print(f"batch: {len(items)} job(s) on {where}", file=sys.stderr)
     outcomes = run_jobs(items, workers=args.workers, cluster=cluster, weights=args.weights,
-                        skip_existing=args.skip_existing, quiet=args.quiet)
+                        skip_existing=args.skip_existing, quiet=args.quiet,
+                        progress=Progress(len(items), args.quiet, label_total=len(expanded)))
     print(summary_table(outcomes))
     ok = sum(o.ok for o in outcomes)
     skipped = sum(o.status == "skipped" for o in outcomes)

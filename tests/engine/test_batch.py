@@ -112,6 +112,19 @@ def test_part_splits_the_batch_for_farm_tasks():
             B.select_part(items, bad)
 
 
+def test_part_runs_its_share_of_the_file(library, tmp_path, tiny_weights, capsys):
+    jobs = _jobfile(tmp_path / "jobs.json", {"defaults": {"steps": 1}, "jobs": [
+        {"input": str(library / "walks" / "walk_a.bvh"), "instruction": "wave", "seed": [0, 1, 2, 3, 4],
+         "output": "out/{stem}_s{seed}.bvh"}]})
+    assert run(["batch", jobs, "--weights", tiny_weights, "--workers", "1", "--part", "2/2"]) == 0
+    captured = capsys.readouterr()
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["walk_a_s1.bvh", "walk_a_s3.bvh"]
+    assert "job 2/5: ok" in captured.err and "job 4/5: ok" in captured.err
+    assert "2 of 2 job(s) succeeded" in captured.out
+    assert run(["batch", jobs, "--part", "3/2"]) == 1
+    assert "need 1 <= K <= N" in capsys.readouterr().err
+
+
 def test_worker_count_and_thread_cap(monkeypatch):
     monkeypatch.delenv(B.THREADS_ENV, raising=False)
     assert B.default_workers() == len(os.sched_getaffinity(0))
