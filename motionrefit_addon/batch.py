@@ -120,7 +120,7 @@ def _inputs(spec, base: Path, label: str) -> list[Path]:
 def _seeds(spec, label: str) -> list[int]:
     seeds = []
     for s in _as_list(spec, "seed", label):
-        if isinstance(s, bool) or not isinstance(s, (int, float)) or float(s) != int(s):
+        if isinstance(s, bool) or not isinstance(s, (int, float)) or (isinstance(s, float) and not s.is_integer()):
             raise ValueError(f"{label}: seeds must be whole numbers, got {s!r}")
         seeds.append(int(s))
     return seeds
@@ -138,7 +138,7 @@ def _output(pattern, src: Path, instruction: str, seed: int, index: int, base: P
     except KeyError as exc:
         raise ValueError(f"{label}: output pattern {pattern!r} has an unknown field {{{exc.args[0]}}}; "
                          f"use {', '.join('{' + f + '}' for f in OUTPUT_FIELDS)}") from None
-    except (ValueError, IndexError) as exc:
+    except (ValueError, IndexError, AttributeError, TypeError) as exc:
         raise ValueError(f"{label}: output pattern {pattern!r} is malformed ({exc}); "
                          f"write braces as {{stem}} etc., or double them for a literal brace") from None
     return str(_resolve(text, base))
@@ -180,7 +180,7 @@ def expand_jobs(entries: Sequence, defaults: dict, base: Path,
                     for seed in seeds:
                         dst = _output(spec.get("output"), src, text, seed, len(jobs) + 1, base, label)
                         jobs.append((src, text, seed, dst))
-        except (ValueError, TypeError) as exc:
+        except (ValueError, TypeError, OverflowError, OSError) as exc:   # OverflowError: a seed of 1e400
             entry_d = entry if isinstance(entry, dict) else {}
             n += 1
             out.append(Outcome(n, str(entry_d.get("input", "?")), str(entry_d.get("instruction", "")),
@@ -188,7 +188,10 @@ def expand_jobs(entries: Sequence, defaults: dict, base: Path,
             continue
         for src, text, seed, dst in jobs:
             n += 1
-            target = str(Path(dst if dst is not None else src).resolve()) if (dst or settings.get("in_place")) else None
+            try:
+                target = str(Path(dst if dst is not None else src).resolve()) if (dst or settings.get("in_place")) else None
+            except (ValueError, OSError):   # a path the system cannot resolve: validate() reports it
+                target = None
             if target is not None and target in writers:
                 out.append(Outcome(n, str(src), text, "failed", output=dst or "", message=(
                     f"job {n} writes {target}, which job {writers[target]} writes too (they would overwrite "
@@ -225,7 +228,7 @@ def validate(job: BatchJob) -> str | None:
     from . import cli
     try:
         _cli_job(job)
-    except (cli.UsageError, TypeError, ValueError) as exc:
+    except (cli.UsageError, TypeError, ValueError, OverflowError, OSError) as exc:
         return _one_line(exc)
     return None
 
@@ -242,7 +245,7 @@ def execute(job: BatchJob, editor, worker: str = "", quiet: bool = True) -> Outc
     t0 = time.perf_counter()
     try:
         cjob = _cli_job(job)
-    except (cli.UsageError, TypeError, ValueError) as exc:
+    except (cli.UsageError, TypeError, ValueError, OverflowError, OSError) as exc:
         return Outcome(job.index, job.input, job.instruction, "failed", time.perf_counter() - t0, _one_line(exc),
                        job.output or "", worker)
     r = cli.run_job(cjob, editor, quiet)
@@ -656,7 +659,15 @@ def run_jobs(items: list[BatchJob | Outcome], *, workers: int | None = None, clu
                                  "farm run one task per core, e.g. with --part K/N), or run `python -m "
                                  "motionrefit_addon batch` with the bpy module for local worker processes")
             n = min(n, len(runnable))
-            if n == 1:
+            if n > 1:   # a weights folder without a readable manifest fails every job here, before N processes start
+                try:
+                    weights_fingerprint(weights)
+                except Exception as exc:  # noqa: BLE001 - WeightsError, OSError: reported per job
+                    n, weights_error = 0, _one_line(exc)
+            if n == 0:
+                for job in runnable:
+                    done(Outcome(job.index, job.input, job.instruction, "failed", 0.0, weights_error, job.output or ""))
+            elif n == 1:
                 from .core import engine
                 try:
                     editor = engine.get_editor(weights, threads=threads_per_job(1))
