@@ -14,7 +14,7 @@ TEST_ZIP_DIR := build/test-extension
 TEST_ZIP := $(TEST_ZIP_DIR)/motionrefit-$(VERSION)-linux_x64.zip
 PYTEST := tools/run_tests.py tests -q -p no:cacheprovider
 
-.PHONY: venv venv42 venv52 test test-core test-extension-zip demo bench extension clean-venv
+.PHONY: venv venv42 venv52 test test-core test-extension-zip demo bench batch-bench extension clean-venv
 
 $(VENV)/.installed: requirements/runtime.txt requirements/dev.txt requirements/cluster.txt requirements/text-model.txt
 	$(PYTHON) -m venv $(VENV)
@@ -58,6 +58,10 @@ demo: venv
 ## make bench: the speed benchmark (prints a table; last line is JSON); the torch reference loop runs on every window.
 bench: venv
 	$(PY) -m motionrefit_addon bench --reference-windows 0
+
+## make batch-bench: batch throughput, 200 jobs on 1 and 2 local workers and a 2-worker Dask cluster on 127.0.0.1.
+batch-bench: venv
+	$(PY) tools/batch_bench.py
 
 ## make extension: one installable zip per platform (Blender 4.2 LTS - 5.2 LTS, cp311 + cp313 wheels) -> dist/;
 ## built and validated by Blender 5.0's packager, then validated by 4.2 LTS's and 5.2 LTS's.
