@@ -14,6 +14,8 @@ Commands:
 * ``pack [--out FILE] [--text]``: the train and val splits in one file for another machine
   (``cache/pack/corpus-v<version>.npz``, 10.4 MB; see ``pack.py``); ``--text`` adds the
   instruction-embedding table gathered so far (float16, about 0.7 kB per sentence).
+* ``text-coverage``: for held-out instructions, the share whose nearest training instruction (shipped text
+  encoder, cosine) asks for the right content / part / side / amount (``text_coverage.py``).
 """
 from __future__ import annotations
 
@@ -106,6 +108,32 @@ def cmd_pack(args) -> int:
     return 0
 
 
+def cmd_text_coverage(args) -> int:
+    from models.text_cache import InstructionEmbeddings
+    from motionrefit_addon.core.text import TextEncoder
+    from motionrefit_addon.core.weights import load_manifest
+
+    from .corpus import Corpus
+    from .paths import CACHE
+    from .splits import split_ids
+    from .text_coverage import coverage_table, text_coverage
+    encoder = TextEncoder.from_manifest(load_manifest(None), threads=1)
+    # read (never write) the training run's embedding table: most training sentences are in it already
+    store = CACHE / "text" / f"instructions-{encoder.sha256[:16]}.npz"
+    embed = InstructionEmbeddings(encoder.embed, store if store.is_file() else None)
+    results = text_coverage(embed, Corpus.load(split_ids("train")), Corpus.load(split_ids(args.split)),
+                            heldout_split=args.split, kinds=args.kinds.split(","), n_train=args.train,
+                            n_heldout=args.heldout, seed=args.seed,
+                            instructions_path=Path(args.instructions) if args.instructions else None,
+                            config_path=Path(args.config) if args.config else None)
+    print(coverage_table(results, markdown=args.markdown))
+    if args.misses:
+        for r in results:
+            for held, near, field in r.misses:
+                print(f"{r.kind} wrong {field}: {held!r} -> {near!r}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m models.data", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -139,6 +167,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--text", action="store_true",
                    help="include the instruction-embedding table of cache/text (the newest)")
     p.set_defaults(func=cmd_pack)
+    p = sub.add_parser("text-coverage", help="held-out instructions whose nearest training instruction is right")
+    p.add_argument("--train", type=int, default=2000, help="training instructions drawn per kind")
+    p.add_argument("--heldout", type=int, default=500, help="held-out instructions drawn per kind")
+    p.add_argument("--split", default="test", choices=("val", "test"), help="split of the held-out draws")
+    p.add_argument("--kinds", default="body_part,style,adjust")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--instructions", help="another instructions.json (default: annotations/instructions.json)")
+    p.add_argument("--config", help="training config whose triplet settings the training draws use "
+                                    "(default models/configs/v2.json)")
+    p.add_argument("--markdown", action="store_true")
+    p.add_argument("--misses", action="store_true", help="print examples of wrong nearest sentences")
+    p.set_defaults(func=cmd_text_coverage)
     args = parser.parse_args(argv)
     _single_core()
     return args.func(args)
