@@ -118,14 +118,17 @@ def cmd_text_coverage(args) -> int:
     from .splits import split_ids
     from .text_coverage import coverage_table, text_coverage
     encoder = TextEncoder.from_manifest(load_manifest(None), threads=1)
-    # read (never write) the training run's embedding table: most training sentences are in it already
-    store = CACHE / "text" / f"instructions-{encoder.sha256[:16]}.npz"
-    embed = InstructionEmbeddings(encoder.embed, store if store.is_file() else None)
+    # the training run's embedding table holds most training sentences already: read it, never save it
+    # (training rewrites it); the rest come from --embeddings (this command's own table) or the encoder
+    own = InstructionEmbeddings(encoder.embed, args.embeddings)
+    shared = CACHE / "text" / f"instructions-{encoder.sha256[:16]}.npz"
+    embed = InstructionEmbeddings(own, shared) if shared.is_file() else own
     results = text_coverage(embed, Corpus.load(split_ids("train")), Corpus.load(split_ids(args.split)),
                             heldout_split=args.split, kinds=args.kinds.split(","), n_train=args.train,
                             n_heldout=args.heldout, seed=args.seed,
                             instructions_path=Path(args.instructions) if args.instructions else None,
                             config_path=Path(args.config) if args.config else None)
+    own.save()
     print(coverage_table(results, markdown=args.markdown))
     if args.misses:
         for r in results:
@@ -168,14 +171,16 @@ def main(argv: list[str] | None = None) -> int:
                    help="include the instruction-embedding table of cache/text (the newest)")
     p.set_defaults(func=cmd_pack)
     p = sub.add_parser("text-coverage", help="held-out instructions whose nearest training instruction is right")
-    p.add_argument("--train", type=int, default=2000, help="training instructions drawn per kind")
-    p.add_argument("--heldout", type=int, default=500, help="held-out instructions drawn per kind")
+    p.add_argument("--train", type=int, default=10000, help="training instructions drawn per kind")
+    p.add_argument("--heldout", type=int, default=2000, help="held-out instructions drawn per kind")
     p.add_argument("--split", default="test", choices=("val", "test"), help="split of the held-out draws")
     p.add_argument("--kinds", default="body_part,style,adjust")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--instructions", help="another instructions.json (default: annotations/instructions.json)")
     p.add_argument("--config", help="training config whose triplet settings the training draws use "
                                     "(default models/configs/v2.json)")
+    p.add_argument("--embeddings", help="an .npz table of sentence embeddings this command reads and extends "
+                                        "(e.g. /tmp/text-coverage.npz); default: memory only")
     p.add_argument("--markdown", action="store_true")
     p.add_argument("--misses", action="store_true", help="print examples of wrong nearest sentences")
     p.set_defaults(func=cmd_text_coverage)

@@ -13,6 +13,11 @@ share of held-out instructions whose nearest training instruction has the right
 * **side**: left / right, over the held-out cases that have one (a sided content, part or adjustment);
 * **amount** (adjust): small / medium / large.
 
+When the training config mirrors triplets (model v2: half of them, "left" and "right" swapped in the text),
+the training draw is closed under that mirror: each drawn instruction is kept with its mirror image too, as
+training (millions of draws) sees every sentence on both sides; a finite draw would otherwise hold many
+sentences on one side only and count the missing twin against the other side.
+
 A nearest training sentence that several samples share with different labels (``"dance"`` for two dance
 contents) counts as right when any of them is.
 
@@ -20,7 +25,9 @@ The nearest single sentence depends on how many training sentences are drawn (mo
 near-misses: a wrong-side sentence of the same template is often closer than the right-side one of another), so
 the report also gives a measure that settles as the draw grows: the **nearest centroid**, where each label's
 centroid is the mean embedding of the training instructions that have it (frequency-weighted, as training sees
-them) and a held-out instruction gets the label of its nearest centroid. ``python -m models.data text-coverage`` prints the table
+them) and a held-out instruction gets the label of its nearest centroid; and a **linear probe** (a ridge
+classifier on the training embeddings, one-hot targets), the best a linear read-out of the pooled embedding
+(what the denoiser's text projection is) can do with these training phrasings. ``python -m models.data text-coverage`` prints the table
 (``--instructions`` measures another phrasing file, e.g. an earlier revision, on the same draws).
 """
 from __future__ import annotations
@@ -82,16 +89,20 @@ class Coverage:
     exact: int                   # held-out instructions that are also training sentences (should be 0)
     right: dict                  # field -> share in [0, 1] (None where no held-out case has the field)
     centroid: dict               # field -> share in [0, 1] by the nearest label centroid
+    probe: dict                  # field -> share in [0, 1] by the linear probe
     cases: dict                  # field -> number of held-out cases the share is over
     misses: list                 # (held-out text, nearest training text, field) examples, for inspection
 
-    def row(self) -> list[str]:
-        def pct(f):
-            return "-" if self.right[f] is None else f"{100 * self.right[f]:.1f}"
-        def cpct(f):
-            return "-" if self.centroid[f] is None else f"{100 * self.centroid[f]:.1f}"
-        return [self.kind, str(self.heldout), str(self.train_sentences)] + [pct(f) for f in FIELDS] + \
-            [cpct(f) for f in FIELDS]
+    MEASURES = ("nearest", "centroid", "probe")
+
+    def rows(self) -> list[list[str]]:
+        """One table row per measure: kind, measure, held-out, train sentences, then a share per field."""
+        out = []
+        for m in self.MEASURES:
+            shares = getattr(self, "right" if m == "nearest" else m)
+            out.append([self.kind, m, str(self.heldout), str(self.train_sentences)]
+                       + ["-" if shares[f] is None else f"{100 * shares[f]:.1f}" for f in FIELDS])
+        return out
 
 
 def nearest_coverage(kind: str, train_texts: Sequence[str], train_labels: Sequence[dict],
@@ -123,8 +134,10 @@ def nearest_coverage(kind: str, train_texts: Sequence[str], train_labels: Sequen
             member = np.array([[lab[f] == v for lab in train_labels] for v in values], dtype=np.float64)
             c = unit(member @ e_train[train_rows])  # (values, dim): frequency-weighted mean direction
             centroids[f] = (values, c)
+    probes = {f: _ridge_probe(e_train[train_rows], [lab[f] for lab in train_labels], f) for f in FIELDS}
     hits = {f: [] for f in FIELDS}
     chits = {f: [] for f in FIELDS}
+    phits = {f: [] for f in FIELDS}
     misses = []
     for text, lab in zip(held_texts, held_labels):
         j = int(nearest_of[text])
@@ -138,10 +151,29 @@ def nearest_coverage(kind: str, train_texts: Sequence[str], train_labels: Sequen
             if f in centroids:
                 values, c = centroids[f]
                 chits[f].append(values[int(np.argmax(c @ e_held[held_row[text]]))] == lab[f])
+            if probes[f] is not None:
+                values, w = probes[f]
+                phits[f].append(values[int(np.argmax(np.append(e_held[held_row[text]], 1.0) @ w))] == lab[f])
     return Coverage(kind, len(held_texts), len(sentences), sum(t in index for t in held_texts),
                     {f: (float(np.mean(h)) if h else None) for f, h in hits.items()},
                     {f: (float(np.mean(h)) if h else None) for f, h in chits.items()},
+                    {f: (float(np.mean(h)) if h else None) for f, h in phits.items()},
                     {f: len(h) for f, h in hits.items()}, misses)
+
+
+def _ridge_probe(x: np.ndarray, values: Sequence[str], field: str, ridge: float = 0.1):
+    """``(labels, weights (dim + 1, labels))`` of a ridge classifier on rows ``x`` (bias column appended) for the
+    measured ``values`` (``None`` with fewer than two labels). ``ridge`` is relative to the mean diagonal of
+    ``x.T @ x``, so it does not depend on how many rows are drawn."""
+    keep = np.array([_measured(field, v) for v in values])
+    labels = sorted({v for v, k in zip(values, keep) if k})
+    if len(labels) < 2:
+        return None
+    xs = np.concatenate([x[keep], np.ones((int(keep.sum()), 1))], axis=1)
+    y = np.array([[v == lab for lab in labels] for v, k in zip(values, keep) if k], dtype=np.float64)
+    gram = xs.T @ xs
+    w = np.linalg.solve(gram + ridge * np.trace(gram) / len(gram) * np.eye(len(gram)), xs.T @ y)
+    return labels, w
 
 
 def _measured(field: str, value: str) -> bool:
@@ -162,24 +194,38 @@ def triplet_config(config_path: Path | None, kind: str, heldout: bool):
 
 
 def draw(corpus, split: str, kind: str, n: int, seed: int, config, instructions_path: Path | None = None,
-         batch: int = 500) -> tuple[list[str], list[dict]]:
-    """``n`` instructions of ``kind`` and their labels from a :class:`~models.data.triplets.TripletSampler` on
+         batch: int = 500) -> tuple[list[str], list[dict], list[str]]:
+    """``n`` instructions of ``kind``, their labels and the sampler's details from a :class:`~models.data.triplets.TripletSampler` on
     ``corpus`` (phrasings of ``split``; ``instructions_path`` swaps in another phrasing file)."""
     from .triplets import TripletSampler
     sampler = TripletSampler(corpus=corpus, split=split, config=config)
     if instructions_path is not None:
         sampler.instructions = Instructions(split, instructions_path)
     rng = np.random.default_rng([seed, KINDS.index(kind)])
-    texts, labels = [], []
+    texts, labels, details = [], [], []
     while len(texts) < n:
         b = sampler.sample(min(batch, n - len(texts)), rng)
         texts += b["instruction"]
         labels += [labels_of(d) for d in b["detail"]]
-    return texts, labels
+        details += b["detail"]
+    return texts, labels, details
+
+
+def mirror_closure(texts: Sequence[str], labels: Sequence[dict], details: Sequence[str]):
+    """``texts``/``labels`` plus the mirror image of each (the sampler's own swap of "left"/"right" in the
+    instruction and the detail), for the instructions whose mirror differs."""
+    from .triplets import swap_sides
+    out_t, out_l = list(texts), list(labels)
+    for text, detail in zip(texts, details):
+        mirrored = swap_sides(text)
+        if mirrored != text:
+            out_t.append(mirrored)
+            out_l.append(labels_of(swap_sides(detail)))
+    return out_t, out_l
 
 
 def text_coverage(embed: EmbedFn, train_corpus, heldout_corpus, heldout_split: str = "test",
-                  kinds: Sequence[str] = KINDS, n_train: int = 2000, n_heldout: int = 500, seed: int = 0,
+                  kinds: Sequence[str] = KINDS, n_train: int = 10000, n_heldout: int = 2000, seed: int = 0,
                   instructions_path: Path | None = None, config_path: Path | None = None) -> list[Coverage]:
     """:class:`Coverage` per kind (see the module docstring). Fixed seeds: the held-out draws depend only on
     ``seed`` and the held-out phrasings, so two phrasing files with the same held-out sets are measured on the
@@ -188,8 +234,10 @@ def text_coverage(embed: EmbedFn, train_corpus, heldout_corpus, heldout_split: s
     for kind in kinds:
         if kind not in KINDS:
             raise ValueError(f"unknown kind {kind!r}: expected one of {KINDS}")
-        tr = draw(train_corpus, "train", kind, n_train, seed, triplet_config(config_path, kind, False),
-                  instructions_path)
+        train_config = triplet_config(config_path, kind, False)
+        tr = draw(train_corpus, "train", kind, n_train, seed, train_config, instructions_path)
+        if train_config.mirror_prob > 0:
+            tr = mirror_closure(*tr)
         he = draw(heldout_corpus, heldout_split, kind, n_heldout, seed + 1, triplet_config(config_path, kind, True),
                   instructions_path)
         out.append(nearest_coverage(kind, tr[0], tr[1], he[0], he[1], embed))
@@ -197,9 +245,8 @@ def text_coverage(embed: EmbedFn, train_corpus, heldout_corpus, heldout_split: s
 
 
 def coverage_table(results: Sequence[Coverage], markdown: bool = False) -> str:
-    head = ["kind", "held-out", "train sentences", "content %", "part %", "side %", "amount %",
-            "centroid: content %", "part %", "side %", "amount %"]
-    rows = [head] + [r.row() for r in results]
+    head = ["kind", "measure", "held-out", "train sentences", "content %", "part %", "side %", "amount %"]
+    rows = [head] + [row for r in results for row in r.rows()]
     if markdown:
         lines = ["| " + " | ".join(rows[0]) + " |", "|" + "---|" * len(head)]
         return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows[1:]])

@@ -30,6 +30,15 @@ def test_labels_of_sampler_details():
 VOCAB = ("wave", "your", "the", "left", "right", "hand", "please", "walk", "forward", "slowly", "dance")
 
 
+def test_mirror_closure_adds_each_sided_instruction_on_the_other_side():
+    from models.data.text_coverage import mirror_closure
+    texts = ["wave your left hand", "bow", "lean back a little"]
+    details = ["body_part:wave-left-hand:left_arm", "body_part:bow:upper_body", "adjust:lean_back:-:small"]
+    out_t, out_l = mirror_closure(texts, [labels_of(d) for d in details], details)
+    assert out_t == texts + ["wave your right hand"]
+    assert (out_l[-1]["content"], out_l[-1]["part"], out_l[-1]["side"]) == ("wave-right-hand", "right_arm", "right")
+
+
 def _bag_of_words(texts):
     """A plain bag-of-words embedding (a real, transparent similarity for checking the counting)."""
     out = np.zeros((len(texts), len(VOCAB)))
@@ -57,9 +66,11 @@ def test_nearest_coverage_counts_right_and_wrong_neighbours():
     assert cov.right["side"] == pytest.approx(1 / 2) and cov.cases["side"] == 2
     assert cov.right["amount"] is None and cov.cases["amount"] == 0
     assert cov.misses[0] == ("wave your right hand", "wave your right hand", "content")
-    row = coverage_table([cov], markdown=True).splitlines()[-1]
+    table = coverage_table([cov], markdown=True).splitlines()
     assert cov.centroid["content"] == pytest.approx(2 / 3) and cov.centroid["side"] == pytest.approx(1 / 2)
-    assert row == "| body_part | 3 | 3 | 66.7 | 66.7 | 50.0 | - | 66.7 | 66.7 | 50.0 | - |"
+    assert table[2] == "| body_part | nearest | 3 | 3 | 66.7 | 66.7 | 50.0 | - |"
+    assert table[3] == "| body_part | centroid | 3 | 3 | 66.7 | 66.7 | 50.0 | - |"
+    assert table[4].startswith("| body_part | probe | 3 | 3 |") and len(table) == 5
 
 
 def test_a_sentence_shared_by_two_labels_counts_for_either():
@@ -77,12 +88,14 @@ def test_text_coverage_on_real_clips_with_the_shipped_encoder(small_corpus):
                             n_heldout=40, seed=3)
     assert [r.kind for r in results] == list(KINDS)
     for r in results:
-        assert r.heldout == 40 and 0 < r.train_sentences <= 120
+        assert r.heldout == 40 and 0 < r.train_sentences <= 240  # 120 draws and their mirror images
         assert r.exact == 0  # held-out phrasings never render a training sentence
-        assert all(v is None or 0.0 <= v <= 1.0 for v in list(r.right.values()) + list(r.centroid.values()))
+        shares = list(r.right.values()) + list(r.centroid.values()) + list(r.probe.values())
+        assert all(v is None or 0.0 <= v <= 1.0 for v in shares)
     assert results[0].cases["side"] > 0 and results[2].cases["amount"] == 40
     # a set measured against itself: every nearest sentence is the sentence, so everything is right
     from models.data.text_coverage import draw, triplet_config
-    texts, labels = draw(small_corpus, "train", "adjust", 60, 0, triplet_config(None, "adjust", False))
+    texts, labels, _ = draw(small_corpus, "train", "adjust", 60, 0, triplet_config(None, "adjust", False))
     self_cov = nearest_coverage("adjust", texts, labels, texts, labels, encoder.embed)
     assert self_cov.right["content"] == 1.0 and self_cov.right["amount"] == 1.0
+    assert self_cov.probe["content"] > 0.9  # a linear read-out of its own training sentences
