@@ -114,14 +114,13 @@ def cmd_text_coverage(args) -> int:
     from motionrefit_addon.core.weights import load_manifest
 
     from .corpus import Corpus
-    from .paths import CACHE
     from .splits import split_ids
     from .text_coverage import coverage_table, text_coverage
     encoder = TextEncoder.from_manifest(load_manifest(None), threads=1)
     # the training run's embedding table holds most training sentences already: read it, never save it
     # (training rewrites it); the rest come from --embeddings (this command's own table) or the encoder
     own = InstructionEmbeddings(encoder.embed, args.embeddings)
-    shared = CACHE / "text" / f"instructions-{encoder.sha256[:16]}.npz"
+    shared = CACHE_TEXT / f"instructions-{encoder.sha256[:16]}.npz"
     embed = InstructionEmbeddings(own, shared) if shared.is_file() else own
     results = text_coverage(embed, Corpus.load(split_ids("train")), Corpus.load(split_ids(args.split)),
                             heldout_split=args.split, kinds=args.kinds.split(","), n_train=args.train,
