@@ -196,23 +196,29 @@ def _need_bpy(what: str):
     return blend_io
 
 
-def load_bvh_clip(path: str | Path):
-    """A Clip from a BVH: SMPL-X-tree BVHs directly, other skeletons via the Bandai retarget."""
+def load_bvh_clip(path: str | Path, rig_map: str | None = "auto"):
+    """A Clip from a BVH: SMPL-X-tree BVHs directly, any other humanoid skeleton through the rig
+    maps (``rig_map``: ``"auto"``, a family name or a map file; see ``io/humanoid_bvh.py``)."""
     from .io.bvh import BvhError, bvh_to_clip, read_bvh
 
     motion = read_bvh(path)
-    if "pelvis" in motion.names:
+    if "pelvis" in motion.names and rig_map in (None, "auto"):
         clip = bvh_to_clip(motion)
     else:
-        from .io.bandai import BANDAI_TO_SMPLX, bandai_motion_clip
-        missing = list(dict.fromkeys(n for names in BANDAI_TO_SMPLX.values() for n in names if n not in motion.names))
-        if missing:
+        from .core.rigmap import RigMapError
+        from .io.humanoid_bvh import load_humanoid_bvh
+        try:
+            clip = load_humanoid_bvh(path, rig_map, motion=motion)[0]
+        except RigMapError as exc:
+            from .io.bandai import BANDAI_TO_SMPLX
+            missing = list(dict.fromkeys(n for names in BANDAI_TO_SMPLX.values() for n in names
+                                         if n not in motion.names))
             shown = ", ".join(motion.names[:8]) + (", ..." if motion.num_joints > 8 else "")
             raise BvhError(f"{path}: this BVH skeleton ({motion.num_joints} joints: {shown}) is neither the SMPL-X "
                            f"tree (no 'pelvis' joint) nor the Bandai Namco one (no {', '.join(missing[:4])}"
-                           f"{', ...' if len(missing) > 4 else ''}): retarget it onto an SMPL-X armature in Blender "
-                           "and edit that .blend, or export it as a BVH with SMPL-X joint names")
-        clip = bandai_motion_clip(motion)
+                           f"{', ...' if len(missing) > 4 else ''}) nor another humanoid the rig maps know "
+                           f"({exc}); or retarget it onto an SMPL-X armature in Blender and edit that .blend, or "
+                           "export it as a BVH with SMPL-X joint names") from exc
     # BVH stores the frame time with a few decimals (0.03333333 s): snap to the whole rate it means
     fps = round(clip.fps) if abs(clip.fps - round(clip.fps)) < 1e-3 * clip.fps else clip.fps
     return clip.with_(fps=float(fps), start_frame=FIRST_FILE_FRAME, meta={**clip.meta, "name": Path(path).stem})
