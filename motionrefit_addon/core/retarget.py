@@ -261,41 +261,89 @@ def rig_to_clip(motion: RigMotion, match: RigMatch, *, fit_iterations: int = 8) 
     return clip, Retarget(motion, match, joints, bones, D, idx["pelvis"], clip)
 
 
+#: single-child chains whose bone is aimed at its child's position on write-back: (joint, child);
+#: without a spine2 bone, spine1 aims at spine3.
+_AIM = (("spine1", "spine2"), ("spine2", "spine3"), ("neck", "head"),
+        ("left_hip", "left_knee"), ("right_hip", "right_knee"), ("left_knee", "left_ankle"),
+        ("right_knee", "right_ankle"), ("left_ankle", "left_foot"), ("right_ankle", "right_foot"),
+        ("left_collar", "left_shoulder"), ("right_collar", "right_shoulder"),
+        ("left_shoulder", "left_elbow"), ("right_shoulder", "right_elbow"),
+        ("left_elbow", "left_wrist"), ("right_elbow", "right_wrist"))
+
+
+def _between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``(F, 3, 3)`` minimal rotations taking directions ``u`` to ``v`` (both ``(F, 3)``)."""
+    u = u / np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), 1e-12)
+    v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+    axis = np.cross(u, v)
+    c = np.sum(u * v, axis=-1)
+    k = np.zeros(u.shape[:-1] + (3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -axis[..., 2], axis[..., 1], -axis[..., 0]
+    k = k - np.swapaxes(k, -1, -2)
+    scale = np.where(c > -0.999999, 1.0 / np.maximum(1.0 + c, 1e-12), 0.0)[..., None, None]
+    return np.eye(3) + k + k @ k * scale
+
+
 def clip_to_rig(state: Retarget, clip: Clip) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The rig's pose bases for ``clip`` (the clip :func:`rig_to_clip` returned, possibly edited;
     same frames): ``(basis_rot (F, B, 3, 3), basis_loc (F, B, 3), changed (B,) bool)``.
-    Bones with ``changed`` False have exactly the source's bases."""
+    Bones with ``changed`` False have exactly the source's bases.
+
+    Each mapped bone gets the world rotation ``G' D``; then, along the limbs and the spine, each
+    bone is swung (minimal rotation) so that its child joint lies in the direction the clip puts
+    it -- this only matters where the rig has extra (folded) bones between two mapped ones, or no
+    spine2 bone, which the clip's joints can bend about but the rig cannot."""
     motion = state.motion
     F = motion.num_frames
     if clip.num_frames != F:
         raise RetargetError(f"the clip has {clip.num_frames} frames but the rig motion {F}; an edit keeps "
                             "the frame count, so retarget the clip read from this rig")
-    _, G = forward_kinematics_arrays(clip.skeleton, clip.rotations, clip.root_positions, joints=22)
+    pos_c, G = forward_kinematics_arrays(clip.skeleton, clip.rotations, clip.root_positions, joints=22)
     K, s, o = np.asarray(motion.to_model, dtype=np.float64), float(motion.scale), np.asarray(motion.origin)
     target = {b: K.T @ (G[:, j] @ state.offsets[:, k]) for k, (j, b) in enumerate(zip(state.joints, state.bones))}
     pelvis_target = ((clip.root_positions - o) / s) @ K
-    basis_rot = np.array(motion.basis_rot, dtype=np.float64, copy=True)
-    basis_loc = np.array(motion.basis_loc, dtype=np.float64, copy=True)
-    changed = np.zeros(len(motion.names), dtype=bool)
-    rot = np.empty((F, len(motion.names), 3, 3))
-    pos = np.empty((F, len(motion.names), 3))
-    for b, p in enumerate(motion.parents):
-        lr, lt = motion.rest_local[b, :3, :3], motion.rest_local[b, :3, 3]
-        if p < 0:
-            frame_r, frame_t = np.broadcast_to(lr, (F, 3, 3)), np.broadcast_to(lt, (F, 3))
-        else:
-            frame_r = rot[:, p] @ lr
-            frame_t = pos[:, p] + np.einsum("fab,b->fa", rot[:, p], lt)
-        if b in target:
-            new = np.swapaxes(frame_r, -1, -2) @ target[b]
-            if np.max(np.abs(new - basis_rot[:, b])) > _UNCHANGED:
-                basis_rot[:, b] = new
-                changed[b] = True
-        if b == state.pelvis_bone:
-            new = np.einsum("fba,fb->fa", frame_r, pelvis_target - frame_t)
-            if np.max(np.abs(new - basis_loc[:, b])) > _UNCHANGED * max(1.0, 1.0 / s):
-                basis_loc[:, b] = new
-                changed[b] = True
-        rot[:, b] = frame_r @ basis_rot[:, b]
-        pos[:, b] = frame_t + np.einsum("fab,fb->fa", frame_r, basis_loc[:, b])
+    joint_pos = (pos_c - o) / s @ K  # (F, 22, 3) armature space
+    bones = state.match.bones
+    B = len(motion.names)
+
+    def solve():
+        basis_rot = np.array(motion.basis_rot, dtype=np.float64, copy=True)
+        basis_loc = np.array(motion.basis_loc, dtype=np.float64, copy=True)
+        changed = np.zeros(B, dtype=bool)
+        rot = np.empty((F, B, 3, 3))
+        pos = np.empty((F, B, 3))
+        for b, p in enumerate(motion.parents):
+            lr, lt = motion.rest_local[b, :3, :3], motion.rest_local[b, :3, 3]
+            if p < 0:
+                frame_r, frame_t = np.broadcast_to(lr, (F, 3, 3)), np.broadcast_to(lt, (F, 3))
+            else:
+                frame_r = rot[:, p] @ lr
+                frame_t = pos[:, p] + np.einsum("fab,b->fa", rot[:, p], lt)
+            if b in target:
+                new = np.swapaxes(frame_r, -1, -2) @ target[b]
+                if np.max(np.abs(new - basis_rot[:, b])) > _UNCHANGED:
+                    basis_rot[:, b] = new
+                    changed[b] = True
+            if b == state.pelvis_bone:
+                new = np.einsum("fba,fb->fa", frame_r, pelvis_target - frame_t)
+                if np.max(np.abs(new - basis_loc[:, b])) > _UNCHANGED * max(1.0, 1.0 / s):
+                    basis_loc[:, b] = new
+                    changed[b] = True
+            rot[:, b] = frame_r @ basis_rot[:, b]
+            pos[:, b] = frame_t + np.einsum("fab,fb->fa", frame_r, basis_loc[:, b])
+        return basis_rot, basis_loc, changed, pos
+
+    for joint, child in _AIM:
+        if joint == "spine1" and "spine2" not in bones:
+            child = "spine3"
+        if joint not in bones or child not in bones:
+            continue
+        b, c = motion.index(bones[joint]), motion.index(bones[child])
+        pos = solve()[3]
+        have = pos[:, c] - pos[:, b]
+        want = joint_pos[:, JOINT_INDEX[child]] - joint_pos[:, JOINT_INDEX[joint]]
+        delta = _between(have, want)
+        if np.max(np.abs(delta - np.eye(3))) > 1e-12:
+            target[b] = delta @ target[b]
+    basis_rot, basis_loc, changed, _ = solve()
     return basis_rot, basis_loc, changed

@@ -17,8 +17,9 @@ Matching (:func:`match_rig`) is order-free and tolerant:
   the one that matches most joints wins, ties going to the order of the map's ``prefixes``;
 * each bone plays at most one joint; candidates are tried in the order the map lists them
   (so UE5's ``spine_05`` becomes spine3 before UE4's ``spine_03`` is considered);
-* with parents given, every mapped joint must hang below its SMPL-X parent's bone (possibly
-  through extra bones, which are then folded in).
+* with parents given, the nearest mapped bone above a mapped bone must play one of its SMPL-X
+  ancestors (extra bones in between are folded in; control rigs such as Rigify parent their
+  ``ORG-`` bones to tweak/mechanism bones, which is fine).
 
 :func:`detect_rig_map` tries every family and keeps the best; :class:`RigMatch` reports what
 matched, what is missing and which bones are left alone (:meth:`RigMatch.report`).
@@ -277,19 +278,23 @@ def match_rig(bone_names: Iterable[str], rig_map: RigMap, parents: dict | None =
             used.add(pick)
     problems = []
     if parents is not None:
+        # The nearest mapped bone above each mapped bone must play an SMPL-X ancestor of its joint
+        # (a left knee under the right hip is a wrong match); unmapped bones in between (folded
+        # spine bones, Rigify's tweak/MCH bones) and no mapped bone above at all are fine.
+        joint_of = {b: j for j, b in bones.items()}
         for joint, bone in bones.items():
-            j = JOINT_NAMES.index(joint)
-            p = PARENTS[j]
-            while p >= 0 and JOINT_NAMES[p] not in bones:
+            ancestors = set()
+            p = PARENTS[JOINT_NAMES.index(joint)]
+            while p >= 0:
+                ancestors.add(JOINT_NAMES[p])
                 p = PARENTS[p]
-            if p < 0:
-                continue
-            want = bones[JOINT_NAMES[p]]
-            b = parents.get(bone)
-            while b is not None and b != want:
+            b, seen = parents.get(bone), set()
+            while b is not None and b not in joint_of and b not in seen:
+                seen.add(b)
                 b = parents.get(b)
-            if b is None:
-                problems.append(f"bone {bone!r} ({joint}) is not below {want!r} ({JOINT_NAMES[p]})")
+            if b is not None and b in joint_of and joint_of[b] not in ancestors:
+                problems.append(f"bone {bone!r} ({joint}) hangs below {b!r} ({joint_of[b]}), "
+                                f"which is not one of its SMPL-X parents")
     missing = tuple(j for j in REQUIRED_BODY_JOINTS if j not in bones)
     optional = tuple(j for j in ("spine2",) + FINGER_JOINTS if j not in bones)
     unmapped = tuple(n for n in names if n not in used)

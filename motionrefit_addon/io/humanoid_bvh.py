@@ -22,7 +22,7 @@ from ..core.retarget import Retarget, RigMotion, rig_to_clip
 from ..core.rigmap import RigMap, RigMatch, detect_rig_map
 from .bvh import BvhMotion, read_bvh
 
-__all__ = ["bvh_rig_motion", "match_bvh", "guess_bvh_scale", "load_humanoid_bvh", "TYPICAL_LEG_M"]
+__all__ = ["bvh_rig_motion", "match_bvh", "guess_bvh_scale", "guess_unit", "rig_leg_length", "load_humanoid_bvh", "TYPICAL_LEG_M"]
 
 #: hip -> knee -> ankle of an adult, metres (only used to guess a BVH's unit)
 TYPICAL_LEG_M = 0.85
@@ -38,11 +38,22 @@ def match_bvh(motion: BvhMotion, rig_map: str | Path | RigMap | None = "auto") -
 def guess_bvh_scale(motion: BvhMotion, match: RigMatch) -> tuple[float, str]:
     """``(metres per file unit, unit name)`` from the rest leg length."""
     rest = motion.rest_positions()
+    return guess_unit(rig_leg_length({j: rest[motion.index(b)] for j, b in match.bones.items()}))
+
+
+def rig_leg_length(heads: dict) -> float:
+    """Mean hip -> knee -> ankle length of ``{joint: rest head}`` (any unit)."""
     leg = 0.0
     for side in ("left", "right"):
-        hip, knee, ankle = (rest[motion.index(match.bones[f"{side}_{j}"])] for j in ("hip", "knee", "ankle"))
+        hip, knee, ankle = (np.asarray(heads[f"{side}_{j}"], dtype=np.float64) for j in ("hip", "knee", "ankle"))
         leg += 0.5 * (np.linalg.norm(knee - hip) + np.linalg.norm(ankle - knee))
-    if leg <= 0:
+    return float(leg)
+
+
+def guess_unit(leg: float) -> tuple[float, str]:
+    """``(metres per unit, name)`` making a leg of ``leg`` units human-sized: centimetres, metres or
+    inches when one of them gives a leg within 1.6x of 0.85 m, else the factor giving 0.85 m."""
+    if not leg > 0:
         return 1.0, "m"
     best = min(_UNITS, key=lambda u: abs(np.log(leg * _UNITS[u] / TYPICAL_LEG_M)))
     if abs(np.log(leg * _UNITS[best] / TYPICAL_LEG_M)) < np.log(1.6):

@@ -1,0 +1,236 @@
+"""Real rigs through the rig maps and the retargeting, in real Blender:
+
+* a Bandai capture imported with Blender's own BVH importer (``import_anim.bvh``),
+* the same armature with Mixamo (``mixamorig:``) and Unreal-mannequin bone names,
+* the Mixamo one after a round trip through Blender's own FBX exporter and importer
+  (``io_scene_fbx``, Automatic Bone Orientation: bone rolls no longer world-aligned).
+
+For each: the clip read from the rig sits on the SMPL-X version of the same motion (the BVH read by
+the bpy-free core), a no-edit round trip gives the source back (per bone < 1 degree, per joint
+< 1 cm; in fact the F-curves are copied), and an edit made by the engine on the rig reproduces
+the engine's edit of the SMPL-X version within 2 cm per joint, with the bones the edit did not
+touch (``joint_Root``) keeping their source keys.
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from motionrefit_addon.blender import compat  # noqa: E402
+from motionrefit_addon.blender.rig_retarget import (detect_humanoid, read_rig_action, rig_motion,  # noqa: E402
+                                                    write_rig_action)
+from motionrefit_addon.core.engine import edit  # noqa: E402
+from motionrefit_addon.core.fk import joint_positions, keypoints  # noqa: E402
+from motionrefit_addon.core.skeleton import JOINT_INDEX  # noqa: E402
+from motionrefit_addon.io.humanoid_bvh import load_humanoid_bvh  # noqa: E402
+
+pytestmark = pytest.mark.blender
+
+MIXAMO = {"Hips": "Hips", "Spine": "Spine", "Chest": "Spine2", "Neck": "Neck",
+          "Head": "Head"}
+UNREAL = {"joint_Root": "root", "Hips": "pelvis", "Spine": "spine_01", "Chest": "spine_03", "Neck": "neck_01",
+          "Head": "head"}
+for _side, _mix, _ue in (("L", "Left", "l"), ("R", "Right", "r")):
+    for _b, _m, _u in (("Shoulder", "Shoulder", "clavicle"), ("UpperArm", "Arm", "upperarm"),
+                       ("LowerArm", "ForeArm", "lowerarm"), ("Hand", "Hand", "hand"), ("UpperLeg", "UpLeg", "thigh"),
+                       ("LowerLeg", "Leg", "calf"), ("Foot", "Foot", "foot"), ("Toes", "ToeBase", "ball")):
+        MIXAMO[f"{_b}_{_side}"] = f"{_mix}{_m}"
+        UNREAL[f"{_b}_{_side}"] = f"{_u}_{_ue}"
+RIGS = {  # rig -> (bone names, prefix, family)
+    "bandai_bvh": (None, "", "bandai"),
+    "mixamo": (MIXAMO, "mixamorig:", "mixamo"),
+    "unreal": (UNREAL, "", "unreal"),
+    "mixamo_fbx": (MIXAMO, "mixamorig:", "mixamo"),
+}
+
+
+@pytest.fixture(scope="module")
+def walk_bvh(bandai_bvh) -> Path:
+    hits = [p for p in bandai_bvh if p.stem.startswith("dataset-1_walk_normal_")]
+    if not hits:
+        pytest.skip("no Bandai walk take")
+    return hits[0]
+
+
+def renamed_bvh(src: Path, dst: Path, names: dict | None, prefix: str) -> Path:
+    text = src.read_text()
+    if names is not None:
+        text = re.sub(r"^(\s*(?:ROOT|JOINT)\s+)(\S+)\s*$", lambda m: m.group(1) + (prefix + names[m.group(2)]
+                                                                       if m.group(2) in names else m.group(2)),
+                      text, flags=re.M)
+    dst.write_text(text)
+    return dst
+
+
+def skinned_mesh(obj):
+    """A small mesh skinned to every bone of ``obj`` (a character: FBX then stores a bind pose)."""
+    heads = [tuple(b.head_local) for b in obj.data.bones]
+    tails = [tuple(b.tail_local) for b in obj.data.bones]
+    verts = heads + tails
+    n = len(heads)
+    mesh = bpy.data.meshes.new("body")
+    mesh.from_pydata(verts, [(i, i + n) for i in range(n)], [])
+    skin = bpy.data.objects.new("body", mesh)
+    bpy.context.scene.collection.objects.link(skin)
+    skin.parent = obj
+    skin.modifiers.new("Armature", "ARMATURE").object = obj
+    for i, b in enumerate(obj.data.bones):
+        skin.vertex_groups.new(name=b.name).add([i, i + n], 1.0, "REPLACE")
+    return skin
+
+
+def make_rig(kind: str, walk: Path, tmp_path: Path):
+    """The armature object for ``kind`` (see RIGS), in the current (empty) file."""
+    names, prefix, _ = RIGS[kind]
+    bpy.ops.import_anim.bvh(filepath=str(walk), global_scale=0.01, update_scene_fps=True,
+                            update_scene_duration=True)
+    obj = bpy.context.active_object
+    if names is not None:  # rename in Blender: the action's F-curves follow
+        for old, new in names.items():
+            obj.data.bones[old].name = prefix + new
+    if kind.startswith("mixamo"):  # Mixamo has no bone above the hips: drop the (still) joint_Root
+        bpy.ops.object.mode_set(mode="EDIT")
+        bones = obj.data.edit_bones
+        bones[prefix + "Hips"].parent = None
+        bones.remove(bones["joint_Root"])
+        head = bones[prefix + "Head"]
+        top = bones.new(prefix + "HeadTop_End")  # an unmapped bone with its own animation
+        top.head, top.tail, top.parent = head.tail, head.tail + (head.tail - head.head), head
+        bpy.ops.object.mode_set(mode="OBJECT")
+        pb = obj.pose.bones[prefix + "HeadTop_End"]
+        pb.rotation_mode = "XYZ"
+        for f, angle in ((1, 0.0), (60, 0.4), (120, -0.3), (195, 0.1)):
+            pb.rotation_euler = (angle, 0.0, 0.5 * angle)
+            pb.keyframe_insert("rotation_euler", frame=f)
+    if kind == "mixamo_fbx":
+        path = tmp_path / "mixamo.fbx"
+        scene = bpy.context.scene  # bake exactly the action's frames at exactly 30 fps
+        scene.frame_start, scene.frame_end = (int(v) for v in compat.assigned_action(obj).frame_range)
+        scene.render.fps_base = 1.0
+        skin = skinned_mesh(obj)
+        bpy.ops.object.select_all(action="DESELECT")
+        obj.select_set(True)
+        skin.select_set(True)
+        bpy.context.view_layer.objects.active = obj
+        bpy.ops.export_scene.fbx(filepath=str(path), use_selection=True, add_leaf_bones=False, bake_anim=True,
+                                 bake_anim_use_all_actions=False, bake_anim_use_nla_strips=False,
+                                 bake_anim_simplify_factor=0.0)
+        bpy.ops.wm.read_homefile(use_empty=True)
+        bpy.ops.import_scene.fbx(filepath=str(path), automatic_bone_orientation=True)
+        bpy.context.scene.render.fps, bpy.context.scene.render.fps_base = 30, 1.0  # the take's rate
+        obj = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+        bone = obj.data.bones[prefix + "LeftArm"]
+        assert abs(np.array(bone.matrix_local)[:3, :3] - np.eye(3)).max() > 0.5  # rolls not world-aligned
+    return obj
+
+
+def smplx_version(kind: str, walk: Path, tmp_path: Path):
+    """The same motion read by the bpy-free core from a BVH with the rig's bone names."""
+    names, prefix, _ = RIGS[kind]
+    path = renamed_bvh(walk, tmp_path / f"{kind}.bvh", names, prefix)
+    return load_humanoid_bvh(path, generic=True)[0]
+
+
+def evaluated_joints(obj, state, frames) -> np.ndarray:
+    """``(F, 22, 3)`` Blender's evaluated bone heads of the mapped body joints (model space, metres);
+    spine2 (absent on Bandai-like rigs) half-way between spine1 and spine3."""
+    m = state.motion
+    joints = [j for j in state.match.bones if JOINT_INDEX[j] < 22]
+    out = np.full((len(frames), 22, 3), np.nan)
+    scene = bpy.context.scene
+    for k, f in enumerate(frames):
+        scene.frame_set(int(f))
+        for j in joints:
+            head = np.array(obj.pose.bones[state.match.bones[j]].head)
+            out[k, JOINT_INDEX[j]] = m.origin + m.scale * (m.to_model @ head)
+    if "spine2" not in state.match.bones:
+        out[:, JOINT_INDEX["spine2"]] = 0.5 * (out[:, JOINT_INDEX["spine1"]] + out[:, JOINT_INDEX["spine3"]])
+    return out
+
+
+def rigid_align(a: np.ndarray, b: np.ndarray):
+    """``(R, t)`` with ``b ~ a @ R.T + t`` (least squares over all points)."""
+    pa, pb = a.reshape(-1, 3), b.reshape(-1, 3)
+    ca, cb = pa.mean(0), pb.mean(0)
+    u, _, vt = np.linalg.svd((pa - ca).T @ (pb - cb))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return R, cb - ca @ R.T
+
+
+def bone_angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per frame and bone, the angle between two ``(F, B, 3, 3)`` rotation sets."""
+    rel = np.swapaxes(a, -1, -2) @ b
+    cos = (np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+@pytest.mark.parametrize("kind", list(RIGS))
+def test_real_rig_is_detected(kind, walk_bvh, tmp_path):
+    obj = make_rig(kind, walk_bvh, tmp_path)
+    match = detect_humanoid(obj)
+    _, prefix, family = RIGS[kind]
+    assert match.complete and match.family == family and match.prefix == prefix, match.report()
+
+
+@pytest.mark.parametrize("kind", list(RIGS))
+def test_no_edit_round_trip_gives_the_source_back(kind, walk_bvh, tmp_path):
+    obj = make_rig(kind, walk_bvh, tmp_path)
+    source = compat.assigned_action(obj)
+    clip, state = read_rig_action(obj)
+    # the clip is the SMPL-X version of the same motion (up to where the rig was placed)
+    ref = smplx_version(kind, walk_bvh, tmp_path)
+    a, b = keypoints(ref)[:, :22], keypoints(clip)[:, :22]
+    R, t = rigid_align(a, b)
+    assert np.abs(a @ R.T + t - b).max() < 0.01
+    frames = clip.frame_numbers
+    before = evaluated_joints(obj, state, frames)
+    assert np.abs(before - joint_positions(clip)[:, :22]).max() < 0.01
+    action = write_rig_action(obj, state, clip, "round trip")
+    assert compat.assigned_action(obj) is action and source.name in bpy.data.actions
+    after = evaluated_joints(obj, state, frames)
+    assert np.abs(after - before).max() < 0.01
+    back = rig_motion(obj, state.match, action, (int(frames[0]), int(frames[-1])))
+    assert bone_angles_deg(back.basis_rot, state.motion.basis_rot).max() < 1.0
+
+
+@pytest.mark.parametrize("kind", list(RIGS))
+def test_edit_on_the_rig_reproduces_the_smplx_edit(kind, walk_bvh, tmp_path):
+    obj = make_rig(kind, walk_bvh, tmp_path)
+    source = compat.assigned_action(obj)
+    clip, state = read_rig_action(obj)
+    ref = smplx_version(kind, walk_bvh, tmp_path)
+    kwargs = dict(seed=3, clean_feet=False)  # the shipped model (a random one bends spine2, which Bandai lacks)
+    edited_rig = edit(clip, "raise the left arm", **kwargs)
+    edited_ref = edit(ref.with_(start_frame=clip.start_frame), "raise the left arm", **kwargs)
+    action = write_rig_action(obj, state, edited_rig, "edited")
+    got = evaluated_joints(obj, state, clip.frame_numbers)
+    # the rig shows its own edit (the clip's joints) ...
+    assert np.abs(got - joint_positions(edited_rig)[:, :22]).max() < 0.01
+    # ... which is the SMPL-X version's edit, placed like the rig, scaled for proportions
+    src_ref, src_rig = joint_positions(ref)[:, :22], joint_positions(clip)[:, :22]
+    R, t = rigid_align(src_ref, src_rig)
+    scale = clip.skeleton.bone_lengths[:22].sum() / ref.skeleton.bone_lengths[:22].sum()
+    want = joint_positions(edited_ref)[:, :22] @ R.T + t
+    moved = np.abs(joint_positions(edited_ref)[:, :22] - src_ref).max()
+    assert moved > 0.02  # the edit did something
+    assert np.abs(got - want).max() < 0.02 * max(scale, 1.0)
+    # bones the edit did not touch keep their source keys (the root above the hips)
+    root = {"bandai_bvh": "joint_Root", "unreal": "root"}.get(kind, "mixamorig:HeadTop_End")
+    src_curves = {(fc.data_path, fc.array_index): fc for fc in compat.action_fcurves(source, obj)}
+    checked = 0
+    for fc in compat.action_fcurves(action, obj):
+        if fc.data_path.startswith(f'pose.bones["{root}"]'):
+            checked += 1
+            old = src_curves[(fc.data_path, fc.array_index)]
+            n = len(old.keyframe_points)
+            a, b = np.empty(2 * n, np.float32), np.empty(2 * len(fc.keyframe_points), np.float32)
+            old.keyframe_points.foreach_get("co", a)
+            fc.keyframe_points.foreach_get("co", b)
+            assert np.array_equal(a, b)
+    assert checked >= 3
