@@ -124,8 +124,16 @@ def smplx_armatures() -> list:
                   key=lambda o: o.name)
 
 
+def humanoid_armatures() -> list:
+    """Armatures that are not SMPL-X but whose bones a rig map recognises (Mixamo, Unreal, ...)."""
+    from .rig_retarget import is_humanoid_armature
+    return sorted((o for o in bpy.data.objects if o.type == "ARMATURE" and not is_smplx_armature(o)
+                   and is_humanoid_armature(o)), key=lambda o: o.name)
+
+
 def pick_armature(object_name: str | None = None):
-    """The armature named ``object_name``, else the file's only SMPL-X armature."""
+    """The armature named ``object_name``, else the file's only SMPL-X armature, else its only other
+    humanoid armature (recognised through the rig maps)."""
     if object_name:
         obj = bpy.data.objects.get(object_name)
         if obj is None:
@@ -134,12 +142,19 @@ def pick_armature(object_name: str | None = None):
         if obj.type != "ARMATURE":
             obj = obj.parent if obj.parent is not None and obj.parent.type == "ARMATURE" else obj
         if obj.type != "ARMATURE" or not is_smplx_armature(obj):
-            raise BlendInputError(f"{object_name!r} is not an SMPL-X armature (it needs the 55 SMPL-X bone names)")
+            from .rig_retarget import detect_humanoid
+            if obj.type == "ARMATURE" and detect_humanoid(obj).complete:
+                return obj
+            raise BlendInputError(f"{object_name!r} is neither an SMPL-X armature (it needs the 55 SMPL-X bone names) "
+                                  "nor a humanoid rig the rig maps recognise"
+                                  + (":\n" + detect_humanoid(obj).report() if obj.type == "ARMATURE" else ""))
         return obj
-    found = smplx_armatures()
+    found = smplx_armatures() or humanoid_armatures()
     if not found:
         raise BlendInputError("the file has no SMPL-X armature (an armature with the SMPL-X bone names: "
-                              "pelvis, left_hip, ..., right_wrist); create one with the SMPL-X add-on or "
+                              "pelvis, left_hip, ..., right_wrist) and no other humanoid armature the rig maps "
+                              "recognise (Mixamo, Unreal, Auto-Rig Pro deform bones, BVH imports; see "
+                              "motionrefit_addon/rigmaps/); create one with the SMPL-X add-on or "
                               "`python -m motionrefit_addon import-bvh`")
     if len(found) > 1:
         raise BlendInputError("the file has several SMPL-X armatures (" + ", ".join(o.name for o in found)
@@ -168,14 +183,23 @@ def read_blend_clip(object_name: str | None = None, action_name: str | None = No
     """``(obj, action, Clip)`` from the current file."""
     obj = pick_armature(object_name)
     action = pick_action(obj, action_name)
-    return obj, action, read_action(obj, action)
+    if is_smplx_armature(obj):
+        return obj, action, read_action(obj, action)
+    from .rig_retarget import read_rig_action
+    return obj, action, read_rig_action(obj, action)[0]
 
 
 def add_edited_action(obj, source_action, clip: Clip, instruction: str):
     """Key ``clip`` as a new action on ``obj`` (assigned; the source is kept with a fake user) and
     store the edit settings as the ``motionrefit`` custom property group, like the UI does."""
     source_name = source_action.name if source_action is not None else obj.name
-    action = write_action(obj, clip, edited_action_name(source_name, instruction))
+    if is_smplx_armature(obj):
+        action = write_action(obj, clip, edited_action_name(source_name, instruction))
+    else:  # any other humanoid: back onto the rig's own bones (the source read again gives the mapping)
+        from .rig_retarget import read_rig_action, write_rig_action
+        _, state = read_rig_action(obj, source_action, (clip.start_frame, clip.start_frame + clip.num_frames - 1))
+        action = write_rig_action(obj, state, clip, edited_action_name(source_name, instruction),
+                                  source_action=source_action)
     meta = {"instruction": instruction, "source_action": source_name, "object": obj.name,
             "frames": list(clip.meta["frames"]) if clip.meta.get("frames") else "all",
             "frame_start": int(clip.start_frame), "frame_count": int(clip.num_frames), "fps": float(clip.fps)}

@@ -37,7 +37,7 @@ from .action_io import (_channels, _curve_map, _quaternions_to_mode, _read_rotat
                         _sample_curves)
 from .rig import RigError, object_scale_rotation, scene_fps, scene_of
 
-__all__ = ["detect_humanoid", "rig_motion", "read_rig_action", "write_rig_action", "bone_order"]
+__all__ = ["detect_humanoid", "is_humanoid_armature", "rig_motion", "read_rig_action", "write_rig_action", "bone_order"]
 
 
 def bone_order(obj) -> list:
@@ -62,6 +62,14 @@ def detect_humanoid(obj, rig_map="auto") -> RigMatch:
     bones = obj.data.bones
     parents = {b.name: (b.parent.name if b.parent is not None else None) for b in bones}
     return detect_rig_map([b.name for b in bones], parents, rig_map=rig_map)
+
+
+def is_humanoid_armature(obj) -> bool:
+    """True if a rig map recognises every required joint of armature ``obj``."""
+    try:
+        return detect_humanoid(obj).complete
+    except RigError:
+        return False
 
 
 def _frame_range(action) -> tuple[int, int]:
