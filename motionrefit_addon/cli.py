@@ -9,16 +9,18 @@ Subcommands (``--help`` on each)::
 
     edit INPUT --instruction TEXT -o OUTPUT [--frames A:B] [--seed N] [--steps N] [--guidance W]
          [--coordinator L] [--object NAME] [--action NAME] [--in-place] [--no-clean-feet] [--keep-root-path] [--weights DIR]
+         [--rig-map FILE|auto|FAMILY]
     batch JOBS.json [--workers N | --cluster ADDRESS] [--skip-existing] [--part K/N] [--weights DIR]
     export-usd INPUT.blend -o OUT.usda [--object NAME] [--action NAME]
-    import-bvh IN.bvh -o OUT.blend
+    import-bvh IN.bvh -o OUT.blend [--rig-map FILE|auto|FAMILY]
     demo --out DIR [--seconds S] [--instruction TEXT] [--steps N] [--weights DIR]
     bench [--seconds 10] [--fps 30] [--steps N] [--weights DIR] [--reference-checkpoint PATH]
           [--reference-windows N] [--no-reference]
 
 Inputs: ``.blend`` (the named or only SMPL-X armature and its assigned or named action), ``.bvh``
-(a BVH on the SMPL-X tree, e.g. written by this tool, reads back directly; a Bandai-Namco-style
-BVH is retargeted onto the neutral skeleton) or ``.npz`` (AMASS-style SMPL-X); frames of .bvh and
+(a BVH on the SMPL-X tree, e.g. written by this tool, reads back directly; any other humanoid
+skeleton -- Bandai Namco, CMU, Mixamo, Unreal names, ... -- is retargeted through the rig maps,
+``--rig-map``) or ``.npz`` (AMASS-style SMPL-X); frames of .bvh and
 .npz inputs are numbered from 1, as Blender's importers place them. Outputs by
 extension: ``.blend`` (the edited action added next to the source; an input .blend is never
 overwritten unless ``--in-place``), ``.usd/.usda/.usdc``, ``.bvh``, ``.npz``. Every output is
@@ -118,6 +120,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--no-clean-feet", action="store_true", help="skip the foot-contact cleanup")
     p.add_argument("--keep-root-path", action="store_true",
                    help="keep the original's path over the ground (the edit still sets pelvis height, facing and body)")
+    p.add_argument("--rig-map", default="auto", metavar="FILE|auto|FAMILY",
+                   help="bone map for a .bvh input that is not on the SMPL-X tree: auto (detect by joint names; "
+                        "default), a family (mixamo, unreal, cmu, bandai, ...) or a JSON map file")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress output")
     _add_sampler_options(p)
 
@@ -148,8 +153,10 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 
     p = sub.add_parser("import-bvh", help="a .blend with the neutral rig animated by a BVH",
                        description="Retarget IN.bvh onto the neutral SMPL-X rig and save OUT.blend.")
-    p.add_argument("input", help="input .bvh (SMPL-X tree or Bandai-Namco style)")
+    p.add_argument("input", help="input .bvh (SMPL-X tree or any humanoid skeleton the rig maps recognise)")
     p.add_argument("-o", "--output", required=True, help="output .blend")
+    p.add_argument("--rig-map", default="auto", metavar="FILE|auto|FAMILY",
+                   help="bone map: auto (detect by joint names; default), a family (mixamo, cmu, ...) or a JSON map file")
 
     p = sub.add_parser("demo", help="build a demo clip, edit it headless, write .blend + .usda",
                        description="Writes DIR/demo_source.blend, DIR/demo_edited.blend and DIR/demo_edited.usda "
@@ -233,7 +240,8 @@ class Loaded:
     action_name: str | None = None
 
 
-def load_input(path: str | Path, object_name: str | None = None, action_name: str | None = None) -> Loaded:
+def load_input(path: str | Path, object_name: str | None = None, action_name: str | None = None,
+               rig_map: str | None = "auto") -> Loaded:
     path = Path(path)
     kind = _suffix(path)
     if kind not in INPUT_SUFFIXES:
@@ -243,7 +251,7 @@ def load_input(path: str | Path, object_name: str | None = None, action_name: st
     if kind != ".blend" and (object_name or action_name):
         raise UsageError("--object/--action only apply to .blend inputs")
     if kind == ".bvh":
-        return Loaded(load_bvh_clip(path), "bvh", path.stem)
+        return Loaded(load_bvh_clip(path, rig_map), "bvh", path.stem)
     if kind == ".npz":
         from .io.npz import read_npz
         return Loaded(read_npz(path).with_(start_frame=FIRST_FILE_FRAME), "npz", path.stem)
@@ -311,6 +319,7 @@ class Job:
     in_place: bool = False
     clean_feet: bool = True
     keep_root_path: bool = False
+    rig_map: str = "auto"         # bone map for a non-SMPL-X .bvh input (see load_bvh_clip)
 
 
 @dataclass
@@ -324,7 +333,7 @@ class JobResult:
 
 def make_job(input: str | Path, instruction: str, output: str | Path | None, *, frames=None, seed=0, steps=None,
              guidance=None, coordinator=None, object=None, action=None, in_place=False, clean_feet=True,
-             keep_root_path=False, base: Path | None = None) -> Job:
+             keep_root_path=False, base: Path | None = None, rig_map: str | None = "auto") -> Job:
     """Validate one job's arguments (raises :class:`UsageError`)."""
     def resolve(p):
         p = Path(os.path.expanduser(str(p)))
@@ -355,7 +364,7 @@ def make_job(input: str | Path, instruction: str, output: str | Path | None, *, 
         raise UsageError("--object/--action only apply to .blend inputs")
     return Job(src, instruction, dst, parse_frames(frames), int(seed), None if steps is None else int(steps),
                None if guidance is None else float(guidance), None if coordinator is None else float(coordinator),
-               object, action, bool(in_place), bool(clean_feet), bool(keep_root_path))
+               object, action, bool(in_place), bool(clean_feet), bool(keep_root_path), rig_map or "auto")
 
 
 def _progress_printer(label: str, quiet: bool):
@@ -377,7 +386,7 @@ def run_job(job: Job, weights=None, quiet: bool = False) -> JobResult:
 
     t0 = time.perf_counter()
     try:
-        loaded = load_input(job.input, job.object, job.action)
+        loaded = load_input(job.input, job.object, job.action, job.rig_map)
         editor = engine.get_editor(weights)
         edited = editor.edit(loaded.clip, job.instruction, job.frames, seed=job.seed, steps=job.steps,
                              guidance=job.guidance, coordinator_strength=job.coordinator,
@@ -423,7 +432,7 @@ def cmd_edit(args) -> int:
     job = make_job(_input_or_open_file(args.input), args.instruction, args.output, frames=args.frames, seed=args.seed,
                    steps=args.steps, guidance=args.guidance, coordinator=args.coordinator, object=args.object,
                    action=args.action, in_place=args.in_place, clean_feet=not args.no_clean_feet,
-                   keep_root_path=args.keep_root_path)
+                   keep_root_path=args.keep_root_path, rig_map=args.rig_map)
     result = run_job(job, args.weights, args.quiet)
     if not result.ok:
         print(f"error: {result.message}", file=sys.stderr)
@@ -494,7 +503,7 @@ def cmd_import_bvh(args) -> int:
         raise CliError(f"{args.input}: no such file")
     from .io.bvh import BvhError
     try:
-        clip = load_bvh_clip(args.input)
+        clip = load_bvh_clip(args.input, args.rig_map)
     except BvhError as exc:
         raise CliError(_one_line(exc)) from exc
     blend_io.build_rig_file(clip, Path(args.input).stem)

@@ -138,3 +138,31 @@ def test_units_are_guessed_from_the_leg(takes, tmp_path):
     hip, knee, ankle = (JOINT_INDEX[n] for n in ("left_hip", "left_knee", "left_ankle"))
     leg = clip.skeleton.bone_lengths[knee] + clip.skeleton.bone_lengths[ankle]
     assert 0.7 < leg < 0.9
+
+
+def test_cli_rig_map_option(takes, tmp_path, capsys):
+    """``edit --rig-map``: auto detection, a family name, and a user map file for custom bone names."""
+    from motionrefit_addon.cli import run
+    from motionrefit_addon.core.rigmap import save_rig_map
+
+    tiny = Path(__file__).resolve().parents[1] / "engine" / "data" / "tiny_weights"
+    mixamo = rename_bvh(takes[0], tmp_path / "mixamo.bvh", BANDAI_TO_MIXAMO, "mixamorig:")
+    custom_names = {k: f"bone{i}" for i, k in enumerate(BANDAI_TO_MIXAMO)}
+    custom = rename_bvh(takes[0], tmp_path / "custom.bvh", custom_names)
+    args = ["-i", "raise the left arm", "--weights", tiny, "--steps", "1", "-q"]
+    for src, rig_map in ((mixamo, "auto"), (mixamo, "mixamo")):
+        assert run(["edit", src, "-o", tmp_path / "a.npz", "--rig-map", rig_map, *args]) == 0, capsys.readouterr().err
+    assert run(["edit", custom, "-o", tmp_path / "b.npz", *args]) == 1
+    err = capsys.readouterr().err
+    assert "custom.bvh" in err and "left_elbow" in err
+    # a map naming the custom bones (joint -> bone, as the mapping panel/preset saves it)
+    by_joint = {"pelvis": "Hips", "spine1": "Spine", "spine3": "Chest", "neck": "Neck", "head": "Head"}
+    for side, s in (("left", "L"), ("right", "R")):
+        for joint, bone in (("hip", "UpperLeg"), ("knee", "LowerLeg"), ("ankle", "Foot"), ("foot", "Toes"),
+                            ("collar", "Shoulder"), ("shoulder", "UpperArm"), ("elbow", "LowerArm"), ("wrist", "Hand")):
+            by_joint[f"{side}_{joint}"] = f"{bone}_{s}"
+    path = save_rig_map({j: custom_names[b] for j, b in by_joint.items()}, tmp_path / "my_rig.json")
+    assert run(["edit", custom, "-o", tmp_path / "c.npz", "--rig-map", path, *args]) == 0, capsys.readouterr().err
+    from motionrefit_addon.io.npz import read_npz
+    a, c = read_npz(tmp_path / "a.npz"), read_npz(tmp_path / "c.npz")
+    assert a.num_frames == c.num_frames
