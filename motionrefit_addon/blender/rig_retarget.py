@@ -37,7 +37,7 @@ from .action_io import (_channels, _curve_map, _quaternions_to_mode, _read_rotat
                         _sample_curves)
 from .rig import RigError, object_scale_rotation, scene_fps, scene_of
 
-__all__ = ["detect_humanoid", "is_humanoid_armature", "rig_motion", "read_rig_action", "write_rig_action", "bone_order"]
+__all__ = ["detect_humanoid", "is_humanoid_armature", "write_rigify_fk_action", "RIGIFY_FK_LEVELS", "rig_motion", "read_rig_action", "write_rig_action", "bone_order"]
 
 
 def bone_order(obj) -> list:
@@ -258,3 +258,138 @@ def write_rig_action(obj, state: Retarget, clip: Clip, name: str, *, source_acti
     if assign:
         writer.assign(obj)
     return action
+
+
+# --------------------------------------------------------------------------------------
+# Control rigs (Rigify): write where the rig is animated
+# --------------------------------------------------------------------------------------
+#: Rigify human: ORG bone (without ``ORG-``) -> the control that moves it in FK mode, by level
+#: (the ORG bones of one level do not depend on each other's controls, so a level is solved at once).
+RIGIFY_FK_LEVELS = (
+    (("spine", "torso"),),
+    (("spine.003", "chest"), ("thigh.L", "thigh_fk.L"), ("thigh.R", "thigh_fk.R")),
+    (("spine.004", "neck"), ("shoulder.L", "shoulder.L"), ("shoulder.R", "shoulder.R"),
+     ("shin.L", "shin_fk.L"), ("shin.R", "shin_fk.R")),
+    (("spine.006", "head"), ("upper_arm.L", "upper_arm_fk.L"), ("upper_arm.R", "upper_arm_fk.R"),
+     ("foot.L", "foot_fk.L"), ("foot.R", "foot_fk.R")),
+    (("forearm.L", "forearm_fk.L"), ("forearm.R", "forearm_fk.R")),
+    (("hand.L", "hand_fk.L"), ("hand.R", "hand_fk.R")),
+)
+RIGIFY_FK_CONTROLS = tuple(pair for level in RIGIFY_FK_LEVELS for pair in level)
+#: Rigify's IK/FK switches (1.0 = FK) on the limbs' parent bones.
+RIGIFY_IK_FK = ("upper_arm_parent.L", "upper_arm_parent.R", "thigh_parent.L", "thigh_parent.R")
+
+
+def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, source_action=None, passes: int = 1,
+                           assign: bool = True):
+    """Key ``clip`` on a generated Rigify rig's FK controls (``torso``, ``chest``, ``neck``, ``head``,
+    ``shoulder.*``, ``*_fk.*``) as a NEW action, with the limbs switched to FK (``IK_FK`` = 1) over the
+    clip's frames, so the ``ORG-`` bones (and the ``DEF-`` bones that follow them) take the clip's pose.
+
+    Per frame the controls are solved level by level (:data:`RIGIFY_FK_LEVELS`, parents first)
+    against Blender's own evaluation of the rig (``passes`` sweeps; each sets a control so that its
+    ORG bone lands on the target, as the rig's constraints carry it); every other curve (fingers, face, IK controls, tweaks) is copied from
+    the source action. Limit: ``ORG-spine.001/.002`` follow Rigify's own interpolation between
+    ``torso`` and ``chest`` (the ``spine_fk``/tweak controls are left as they are), so an edit that
+    bends the lower spine differently is met only approximately above the waist (3.7 cm at worst on
+    the test's edit; the limbs are then placed from where the chest is).
+    Cost: one evaluation of the rig per level and frame (about 0.1-0.4 s a frame for the human rig)."""
+    if source_action is None:
+        source_action = bpy.data.actions.get(state.motion.meta.get("action", "")) or compat.assigned_action(obj)
+    motion = state.motion
+    pose_bones = obj.pose.bones
+    prefix = state.match.prefix
+    pairs = [(prefix + org, ctrl) for org, ctrl in RIGIFY_FK_CONTROLS
+             if prefix + org in pose_bones and ctrl in pose_bones]
+    if len(pairs) < len(RIGIFY_FK_CONTROLS):
+        missing = sorted({c for o, c in RIGIFY_FK_CONTROLS} - {c for _, c in pairs})
+        raise RigError(f"Armature '{obj.name}' lacks the Rigify FK controls {', '.join(missing)}: regenerate it "
+                       "from the human meta-rig, or bake the edit onto its DEF- bones")
+    from ..core.retarget import world_transforms
+    rot, loc, _ = clip_to_rig(state, clip)
+    wr, wp = world_transforms(motion.rest_local, motion.parents, rot, loc)
+    target = {org: np.concatenate([np.concatenate([wr[:, motion.index(org)], wp[:, motion.index(org), :, None]], -1),
+                                   np.tile([[[0.0, 0.0, 0.0, 1.0]]], (motion.num_frames, 1, 1))], 1)
+              for org, _ in pairs}
+    frames = np.arange(motion.start_frame, motion.start_frame + motion.num_frames)
+    scene = scene_of(obj)
+    layer = bpy.context.view_layer
+    keep_frame = scene.frame_current
+    modes = {ctrl: pose_bones[ctrl].rotation_mode for _, ctrl in pairs}
+    values = {ctrl: [] for _, ctrl in pairs}
+    locations = {ctrl: [] for _, ctrl in pairs}
+    saved_switch = {b: pose_bones[b].get("IK_FK") for b in RIGIFY_IK_FK if b in pose_bones}
+    try:
+        for k, f in enumerate(frames):
+            scene.frame_set(int(f))
+            for b in saved_switch:
+                pose_bones[b]["IK_FK"] = 1.0
+            for _ in range(max(1, passes)):
+                for level in RIGIFY_FK_LEVELS:
+                    layer.update()
+                    for org, ctrl in level:
+                        org = prefix + org
+                        a_org = np.array(pose_bones[org].matrix, dtype=np.float64)
+                        a_ctl = np.array(pose_bones[ctrl].matrix, dtype=np.float64)
+                        pb = pose_bones[ctrl]
+                        pb.matrix = _mathutils_matrix(target[org][k] @ np.linalg.inv(a_org) @ a_ctl)
+                        if ctrl != "torso":
+                            pb.location = (0.0, 0.0, 0.0)
+            layer.update()
+            for _, ctrl in pairs:
+                pb = pose_bones[ctrl]
+                prop = _rotation_property(pb)[0]
+                values[ctrl].append(tuple(getattr(pb, prop)))
+                locations[ctrl].append(tuple(pb.location))
+    finally:
+        for b, v in saved_switch.items():
+            if v is not None:
+                pose_bones[b]["IK_FK"] = v
+        scene.frame_set(keep_frame)
+    written = {ctrl for _, ctrl in pairs}
+    if source_action is not None:
+        source_action.use_fake_user = True
+    writer = compat.FCurveWriter(name)
+    switch_paths = {f'pose.bones["{b}"]["IK_FK"]' for b in saved_switch}
+    for fc in (compat.action_fcurves(source_action, obj) if source_action is not None else ()):
+        bone, prop = _bone_of(fc.data_path)
+        if (bone in written and prop in ("location", "rotation_quaternion", "rotation_euler", "rotation_axis_angle")) \
+                or fc.data_path in switch_paths:
+            continue
+        group = fc.group.name if getattr(fc, "group", None) is not None else (bone or "Object")
+        _copy_fcurve(fc, writer.new(fc.data_path, fc.array_index, group))
+    co = np.empty(2 * len(frames), dtype=np.float32)
+    co[0::2] = frames
+    ipos = np.full(len(frames), compat.interpolation_value("LINEAR"), dtype=np.int32)
+
+    def key(path, index, group, vals):
+        fc = writer.new(path, index, group)
+        co[1::2] = vals
+        fc.keyframe_points.add(len(frames))
+        fc.keyframe_points.foreach_set("co", co)
+        fc.keyframe_points.foreach_set("interpolation", ipos)
+        fc.update()
+
+    for _, ctrl in pairs:
+        prop = _rotation_property(pose_bones[ctrl])[0]
+        vals = np.array(values[ctrl])
+        if modes[ctrl] == "QUATERNION":
+            vals = _quaternions_to_mode(vals, None, "QUATERNION")
+        for c in range(vals.shape[1]):
+            key(compat.bone_data_path(ctrl, prop), c, ctrl, vals[:, c])
+        if ctrl == "torso":
+            locs = np.array(locations[ctrl])
+            for c in range(3):
+                key(compat.bone_data_path(ctrl, "location"), c, ctrl, locs[:, c])
+    for b in saved_switch:
+        key(f'pose.bones["{b}"]["IK_FK"]', 0, b, np.ones(len(frames)))
+    action = writer.action
+    action.use_fake_user = True
+    if assign:
+        writer.assign(obj)
+    return action
+
+
+def _mathutils_matrix(m: np.ndarray):
+    from mathutils import Matrix
+    return Matrix(m.tolist())

@@ -275,21 +275,16 @@ def rigify_file(tmp_path_factory) -> Path:
     return path
 
 
-def test_rigify_rig_is_read_from_its_org_bones(rigify_file):
-    """Detection picks the ORG- bones (the final pose), and a pose keyed on the FK controls reads
-    back where Blender puts the joints (A-pose rest, rolled bones, spine.005 folded in)."""
-    bpy.ops.wm.open_mainfile(filepath=str(rigify_file))
-    rig = bpy.data.objects["rig"]
-    match = detect_humanoid(rig)
-    assert match.complete and match.family == "rigify" and match.prefix == "ORG-", match.report()
-    assert match.bones["neck"] == "ORG-spine.004" and match.bones["head"] == "ORG-spine.006"
-    rng = np.random.default_rng(5)
+def key_rigify_fk_motion(rig, frames=(1, 24, 48), seed=5):
+    """A source motion keyed the way animators key Rigify in FK: the FK controls, torso and chest,
+    neck, head and shoulders (limbs switched to FK), plus a finger control the edit must leave alone."""
+    rng = np.random.default_rng(seed)
     for side in ("L", "R"):
         for limb in ("upper_arm", "thigh"):
-            rig.pose.bones[f"{limb}_parent.{side}"]["IK_FK"] = 1.0  # FK
+            rig.pose.bones[f"{limb}_parent.{side}"]["IK_FK"] = 1.0
     controls = [f"{b}_fk.{s}" for b in ("upper_arm", "forearm", "hand", "thigh", "shin", "foot") for s in "LR"]
-    controls += ["torso", "chest", "neck", "head", "shoulder.L", "shoulder.R"]
-    for f in (1, 20, 40):
+    controls += ["torso", "chest", "neck", "head", "shoulder.L", "shoulder.R", "f_index.01.L"]
+    for f in frames:
         for name in controls:
             pb = rig.pose.bones[name]
             pb.rotation_mode = "QUATERNION"
@@ -297,13 +292,59 @@ def test_rigify_rig_is_read_from_its_org_bones(rigify_file):
             pb.keyframe_insert("rotation_quaternion", frame=f)
         rig.pose.bones["torso"].location = tuple(rng.uniform(-0.2, 0.2, 3))
         rig.pose.bones["torso"].keyframe_insert("location", frame=f)
+
+
+def world_rotations(obj, bones, frames) -> np.ndarray:
+    scene = bpy.context.scene
+    out = np.empty((len(frames), len(bones), 3, 3))
+    for k, f in enumerate(frames):
+        scene.frame_set(int(f))
+        for i, b in enumerate(bones):
+            out[k, i] = np.array(obj.pose.bones[b].matrix)[:3, :3]
+    return out
+
+
+def test_rigify_rig_round_trip_and_edit_on_its_fk_controls(rigify_file):
+    """Detection picks the ORG- bones (the final pose); the pose is read from Blender's evaluation
+    (A-pose rest, rolled bones, spine.005 folded in); writing goes onto the FK controls with the
+    limbs switched to FK: no edit gives the source pose back, an engine edit is reproduced."""
+    from motionrefit_addon.blender.rig_retarget import write_rigify_fk_action
+
+    bpy.ops.wm.open_mainfile(filepath=str(rigify_file))
+    rig = bpy.data.objects["rig"]
+    match = detect_humanoid(rig)
+    assert match.complete and match.family == "rigify" and match.prefix == "ORG-", match.report()
+    assert match.bones["neck"] == "ORG-spine.004" and match.bones["head"] == "ORG-spine.006"
+    key_rigify_fk_motion(rig)
+    source = compat.assigned_action(rig)
     clip, state = read_rig_action(rig)  # ORG bones have constraints: Blender's evaluated pose is read
-    assert clip.num_frames == 40
-    got = evaluated_joints(rig, state, clip.frame_numbers)
-    err = np.abs(got - joint_positions(clip)[:, :22])
-    err[:, JOINT_INDEX["spine2"]] = 0.0  # Rigify has spine.002 (no virtual joint): compared like the others below
-    assert err.max() < 0.01
-    assert np.abs(got[:, JOINT_INDEX["spine2"]] - joint_positions(clip)[:, JOINT_INDEX["spine2"]]).max() < 0.01
+    assert clip.num_frames == 48
+    frames = clip.frame_numbers
+    src = evaluated_joints(rig, state, frames)
+    assert np.abs(src - joint_positions(clip)[:, :22]).max() < 0.01
     # the skeleton is the rig's own size, in the SMPL-X T-pose (arms along +-x although the rest is an A-pose)
     arm = clip.skeleton.offsets[JOINT_INDEX["left_elbow"]]
     assert arm[0] > 0.2 and abs(arm[1]) < 1e-9
+    org = [match.bones[j] for j in match.bones if JOINT_INDEX[j] < 22]
+    src_rot = world_rotations(rig, org, frames)
+
+    write_rigify_fk_action(rig, state, clip, "round trip", source_action=source)
+    assert np.abs(evaluated_joints(rig, state, frames) - src).max() < 0.01
+    assert bone_angles_deg(world_rotations(rig, org, frames), src_rot).max() < 1.0
+
+    edited = edit(clip, "raise the left arm", seed=3, clean_feet=False)
+    action = write_rigify_fk_action(rig, state, edited, "edited", source_action=source)
+    got = evaluated_joints(rig, state, frames)
+    assert np.abs(joint_positions(edited)[:, :22] - joint_positions(clip)[:, :22]).max() > 0.02
+    err = np.abs(got - joint_positions(edited)[:, :22]).max(axis=(0, 2))
+    # Legs and pelvis exactly; above the waist within 4 cm: ORG-spine.001/.002 follow Rigify's own
+    # torso-chest interpolation (the spine FK/tweak controls are not written yet), see the README.
+    legs = [JOINT_INDEX[f"{s}_{j}"] for s in ("left", "right") for j in ("hip", "knee", "ankle", "foot")]
+    assert err[[0] + legs].max() < 0.01 and err.max() < 0.04
+    curves = {(fc.data_path, fc.array_index): fc for fc in compat.action_fcurves(action, rig)}
+    assert curves[('pose.bones["upper_arm_parent.L"]["IK_FK"]', 0)].evaluate(10) == 1.0
+    finger = [fc for fc in compat.action_fcurves(source, rig) if '"f_index.01.L"' in fc.data_path]
+    assert finger
+    for fc in finger:  # a bone the edit does not drive keeps its source keys
+        new = curves[(fc.data_path, fc.array_index)]
+        assert [tuple(k.co) for k in new.keyframe_points] == [tuple(k.co) for k in fc.keyframe_points]
