@@ -127,8 +127,10 @@ def smplx_armatures() -> list:
 def humanoid_armatures() -> list:
     """Armatures that are not SMPL-X but whose bones a rig map recognises (Mixamo, Unreal, ...)."""
     from .rig_retarget import is_humanoid_armature
-    return sorted((o for o in bpy.data.objects if o.type == "ARMATURE" and not is_smplx_armature(o)
-                   and is_humanoid_armature(o)), key=lambda o: o.name)
+    found = sorted((o for o in bpy.data.objects if o.type == "ARMATURE" and not is_smplx_armature(o)
+                    and is_humanoid_armature(o)), key=lambda o: o.name)
+    animated = [o for o in found if o.animation_data is not None and o.animation_data.action is not None]
+    return animated or found  # e.g. a Rigify rig and its (unanimated) meta-rig: the rig
 
 
 def pick_armature(object_name: str | None = None):
@@ -149,7 +151,12 @@ def pick_armature(object_name: str | None = None):
                                   "nor a humanoid rig the rig maps recognise"
                                   + (":\n" + detect_humanoid(obj).report() if obj.type == "ARMATURE" else ""))
         return obj
-    found = smplx_armatures() or humanoid_armatures()
+    found = smplx_armatures()
+    if not found:
+        found = humanoid_armatures()
+        if len(found) > 1:
+            raise BlendInputError("the file has no SMPL-X armature but several humanoid ones ("
+                                  + ", ".join(o.name for o in found) + "): choose one with --object NAME")
     if not found:
         raise BlendInputError("the file has no SMPL-X armature (an armature with the SMPL-X bone names: "
                               "pelvis, left_hip, ..., right_wrist) and no other humanoid armature the rig maps "

@@ -8,7 +8,8 @@
   (the same sampling as the SMPL-X reader), or, with ``evaluate=True`` (rigs whose bones are
   driven by constraints), from Blender's evaluated pose frame by frame; returns the Clip and the
   :class:`~..core.retarget.Retarget` that writes it back.
-* :func:`write_rig_action` keys an (edited) clip as a NEW action on the rig's own bones: only
+* :func:`write_rig_action` keys an (edited) clip as a NEW action on the rig's own bones (a
+  generated Rigify rig: on its FK controls, :func:`write_rigify_fk_action`): only
   bones whose pose changed get new keys (every frame, in the bone's rotation mode; the pelvis
   bone also its location); every other F-curve -- unmapped bones (fingers, face, props, twist
   and helper bones, folded spine bones, ``root``) and mapped bones the edit left alone -- is
@@ -131,8 +132,6 @@ def rig_motion(obj, match: RigMatch, action=None, frame_range=None, *, evaluate:
             basis_rot[:, i] = _orthonormal(local[..., :3, :3])
             basis_loc[:, i] = local[..., :3, 3]
     else:
-        if compat.assigned_action(obj) is not action and obj.animation_data is None:
-            obj.animation_data_create()
         paths = set()
         for n in names:
             paths.add(compat.bone_data_path(n, _rotation_property(pose_bones[n])[0]))
@@ -209,6 +208,13 @@ def write_rig_action(obj, state: Retarget, clip: Clip, name: str, *, source_acti
                      interpolation: str = "LINEAR"):
     """Key ``clip`` (read from this rig by :func:`read_rig_action`, possibly edited) as a NEW action
     ``name`` on the rig's own bones and return it (see the module docstring)."""
+    if state.match.family == "rigify" and "torso" in obj.pose.bones:  # a generated Rigify rig: its controls
+        return write_rigify_fk_action(obj, state, clip, name, source_action=source_action, assign=assign)
+    driven = [b for b in state.mapped_bones if len(obj.pose.bones[b].constraints)]
+    if driven:
+        raise RigError(f"Armature '{obj.name}': the bones {', '.join(driven[:4])}{', ...' if len(driven) > 4 else ''} "
+                       "are driven by constraints, so keys on them would not play; writing onto a control rig is "
+                       "supported for Rigify only: bake the motion onto the deform skeleton first")
     if source_action is None:
         source_action = bpy.data.actions.get(state.motion.meta.get("action", "")) or compat.assigned_action(obj)
     motion = state.motion

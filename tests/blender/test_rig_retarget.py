@@ -348,3 +348,29 @@ def test_rigify_rig_round_trip_and_edit_on_its_fk_controls(rigify_file):
     for fc in finger:  # a bone the edit does not drive keeps its source keys
         new = curves[(fc.data_path, fc.array_index)]
         assert [tuple(k.co) for k in new.keyframe_points] == [tuple(k.co) for k in fc.keyframe_points]
+
+
+def test_cli_edits_a_rigify_blend_on_its_fk_controls(rigify_file, tmp_path, capsys):
+    """``edit shot.blend`` on a Rigify character: the new action keys the FK controls (limbs in FK),
+    the ORG bones follow it inside ``--frames`` and keep the source pose outside."""
+    from motionrefit_addon.cli import run
+
+    bpy.ops.wm.open_mainfile(filepath=str(rigify_file))
+    rig = bpy.data.objects["rig"]
+    key_rigify_fk_motion(rig)
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
+    clip, state = read_rig_action(rig)
+    before = evaluated_joints(rig, state, clip.frame_numbers)
+    tiny = Path(__file__).resolve().parents[1] / "engine" / "data" / "tiny_weights"
+    rc = run(["edit", tmp_path / "shot.blend", "-i", "raise the left arm", "-o", tmp_path / "out.blend",
+              "--weights", tiny, "--steps", "1", "--frames", "12:36", "-q"])
+    assert rc == 0, capsys.readouterr().err
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "out.blend"))
+    rig = bpy.data.objects["rig"]
+    paths = {fc.data_path for fc in compat.action_fcurves(compat.assigned_action(rig), rig)}
+    assert 'pose.bones["upper_arm_parent.L"]["IK_FK"]' in paths and 'pose.bones["hand_fk.L"].rotation_quaternion' in paths
+    assert not any(p.startswith('pose.bones["ORG-') for p in paths)
+    after = evaluated_joints(rig, state, clip.frame_numbers)
+    outside = (clip.frame_numbers < 12) | (clip.frame_numbers > 36)
+    assert np.abs(after[outside] - before[outside]).max() < 0.01
+    assert np.abs(after[~outside] - before[~outside]).max() > 0.01
