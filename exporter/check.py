@@ -56,7 +56,7 @@ def run_checks(weights: Path, checkpoints: Path | None = None, *, latency: bool 
 
         ck_path, why = _find_checkpoint(manifest, checkpoints)
         if ck_path is None:
-            for role in ("denoiser", "coordinator"):
+            for role in ("denoiser", "part_head", "coordinator"):
                 if manifest.has(role):
                     rows.append((role, "SKIP", why))
         else:
@@ -75,6 +75,14 @@ def run_checks(weights: Path, checkpoints: Path | None = None, *, latency: bool 
                 p = networks.denoiser_parity(den, manifest.path("denoiser"), schedule)
                 rows.append(("denoiser", "PASS" if p.ok else "FAIL", p.row()))
                 failed |= not p.ok
+            if manifest.has("part_head"):
+                if den.part_head is None:
+                    rows.append(("part_head", "FAIL", "the manifest lists a part head but the checkpoint's denoiser has none"))
+                    failed = True
+                else:
+                    p = networks.part_head_parity(den, manifest.path("part_head"))
+                    rows.append(("part_head", "PASS" if p.ok else "FAIL", p.row()))
+                    failed |= not p.ok
             if manifest.has("coordinator"):
                 p = networks.coordinator_parity(coord, manifest.path("coordinator"), schedule)
                 rows.append(("coordinator", "PASS" if p.ok else "FAIL", p.row()))

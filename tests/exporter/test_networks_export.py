@@ -175,7 +175,7 @@ def test_a_denoiser_only_folder_serves_the_evaluation(tiny_checkpoint, tmp_path)
     assert find_weights(tmp_path / "absent", folder) == {"no_mcm": folder}
 
 
-def test_part_head_exports_with_the_denoiser(tmp_path):
+def test_part_head_exports_with_the_denoiser(tmp_path, weights_copy, capsys):
     """A model-v2 checkpoint (denoiser with a part head): part_head.onnx joins the denoiser, matches torch,
     and the manifest lists the role and the parts' order."""
     import json
@@ -194,8 +194,8 @@ def test_part_head_exports_with_the_denoiser(tmp_path):
     ck_dir = tmp_path / "ck"
     save_checkpoint({"config": cfg, "denoiser": den.state_dict(), "coordinator": coord.state_dict(),
                      "normalizer": TINY_NORMALIZER, "step": 3}, ck_dir)
-    out = tmp_path / "w"
-    assert export_from_checkpoint(ck_dir, out, ["denoiser"])
+    out = weights_copy                     # the shipped text encoder beside the new networks
+    assert export_from_checkpoint(ck_dir, out, ["denoiser", "coordinator"])
     manifest = load_manifest(out, required=("denoiser", "part_head"))
     assert json.loads((out / "manifest.json").read_text())["constants"]["edit_parts"] == list(EDIT_PARTS)
     text = np.random.default_rng(0).standard_normal((3, 384)).astype(np.float32)
@@ -204,3 +204,7 @@ def test_part_head_exports_with_the_denoiser(tmp_path):
         want = torch.sigmoid(den.eval().part_logits(torch.from_numpy(text))).numpy()
     np.testing.assert_allclose(got, want, atol=1e-5)
     assert got.shape == (3, len(EDIT_PARTS))
+    capsys.readouterr()
+    assert main(["check", "--weights", str(out), "--checkpoints", str(ck_dir)]) == 0
+    rows = {line.split()[0]: line.split()[1] for line in capsys.readouterr().out.splitlines() if line.strip()}
+    assert rows["part_head"] == "PASS"
