@@ -8,14 +8,17 @@
 Subcommands (``--help`` on each)::
 
     edit INPUT --instruction TEXT -o OUTPUT [--frames A:B] [--seed N] [--steps N] [--guidance W]
-         [--coordinator L] [--object NAME] [--action NAME] [--in-place] [--no-clean-feet] [--keep-root-path] [--weights DIR]
-         [--rig-map FILE|auto|FAMILY]
+         [--root-guidance W] [--coordinator L] [--object NAME] [--action NAME] [--in-place] [--no-clean-feet]
+         [--keep-root-path] [--weights DIR] [--rig-map FILE|auto|FAMILY]
     batch JOBS.json [--workers N | --cluster ADDRESS] [--skip-existing] [--part K/N] [--weights DIR]
     export-usd INPUT.blend -o OUT.usda [--object NAME] [--action NAME]
     import-bvh IN.bvh -o OUT.blend [--rig-map FILE|auto|FAMILY]
     demo --out DIR [--seconds S] [--instruction TEXT] [--steps N] [--weights DIR]
-    bench [--seconds 10] [--fps 30] [--steps N] [--weights DIR] [--reference-checkpoint PATH]
-          [--reference-windows N] [--no-reference]
+
+The edit settings of ``edit``, ``batch`` and ``demo`` become one
+:class:`~motionrefit_addon.core.settings.EditSettings` per edit, on the weights manifest's defaults
+(:data:`SETTING_OPTIONS` maps the options and batch keys to its fields); a bad value is an argument error
+(exit code 2 for ``edit``) naming the option. The speed benchmark is ``tools/bench.py`` (``make bench``).
 
 Inputs: ``.blend`` (the named or only SMPL-X armature and its assigned or named action), ``.bvh``
 (a BVH on the SMPL-X tree, e.g. written by this tool, reads back directly; any other humanoid
@@ -23,8 +26,8 @@ skeleton -- Bandai Namco, CMU, Mixamo, Unreal names, ... -- is retargeted throug
 ``--rig-map``) or ``.npz`` (AMASS-style SMPL-X); frames of .bvh and
 .npz inputs are numbered from 1, as Blender's importers place them. Outputs by
 extension: ``.blend`` (the edited action added next to the source; an input .blend is never
-overwritten unless ``--in-place``), ``.usd/.usda/.usdc``, ``.bvh``, ``.npz``. Every output is
-written to a temporary file and moved into place. Exit codes: 0 success, 1 the edit or a file
+overwritten unless ``--in-place``), and the writers of :data:`motionrefit_addon.io.formats.WRITERS`
+(``.usd/.usda/.usdc``, ``.bvh``, ``.npz``). Every output is written to a temporary file and moved into place. Exit codes: 0 success, 1 the edit or a file
 failed (message on stderr), 2 bad arguments, 130 interrupted (Ctrl+C).
 """
 from __future__ import annotations
@@ -39,12 +42,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+from .core.errors import Cancelled, EditError, InstructionError, SettingsError
+from .core.settings import EditSettings
+from .io.formats import WRITERS, write_clip
+
 INPUT_SUFFIXES = (".blend", ".bvh", ".npz")
-OUTPUT_SUFFIXES = (".blend", ".usd", ".usda", ".usdc", ".bvh", ".npz")
+OUTPUT_SUFFIXES = (".blend",) + tuple(WRITERS)
 #: Frame number of the first frame of a .bvh/.npz input (as Blender's importers place it).
 FIRST_FILE_FRAME = 1
-JOB_KEYS = {"input", "instruction", "output", "frames", "seed", "steps", "guidance", "coordinator",
-            "object", "action", "in_place", "clean_feet", "keep_root_path"}
+#: Edit settings: batch key -> (EditSettings field, command-line option).
+SETTING_OPTIONS = {"frames": ("frames", "--frames"), "seed": ("seed", "--seed"), "steps": ("steps", "--steps"),
+                   "guidance": ("guidance", "--guidance"), "root_guidance": ("root_guidance", "--root-guidance"),
+                   "coordinator": ("coordinator_strength", "--coordinator"),
+                   "clean_feet": ("clean_feet", "--no-clean-feet"),
+                   "keep_root_path": ("keep_root_path", "--keep-root-path")}
+#: Batch keys that are not edit settings: the files and where in them.
+FILE_KEYS = ("input", "instruction", "output", "object", "action", "in_place")
+JOB_KEYS = frozenset(FILE_KEYS) | frozenset(SETTING_OPTIONS)
+#: Options whose value may start with "-" (negative frame numbers): ``--frames -50:-10``.
+_NEGATIVE_VALUE_OPTIONS = ("--frames",)
 
 
 class UsageError(Exception):
@@ -71,32 +87,44 @@ def _prog() -> str:
     return "python -m motionrefit_addon"
 
 
-def parse_frames(text: str | Sequence[int] | None) -> tuple[int, int] | None:
-    """``"A:B"`` (or ``[A, B]``) -> ``(A, B)``, inclusive frame numbers; ``None`` passes through."""
-    if text is None:
-        return None
-    if isinstance(text, (list, tuple)):
-        if len(text) != 2:
-            raise UsageError(f"frames must be [first, last], got {text!r}")
-        a, b = text
-    else:
-        parts = str(text).replace("..", ":").split(":")
-        if len(parts) != 2:
-            raise UsageError(f"--frames must look like FIRST:LAST (e.g. 20:80), got {text!r}")
-        a, b = parts
+def parse_frames(text: str | Sequence[int] | None):
+    """``"A:B"`` (or ``"A..B"``) -> ``(A, B)``, inclusive frame numbers; ``None`` and pairs such as a batch
+    file's ``[A, B]`` pass through (:class:`EditSettings` checks them)."""
+    if text is None or not isinstance(text, str):
+        return text
+    parts = text.replace("..", ":").split(":")
+    if len(parts) != 2:
+        raise UsageError(f"--frames must look like FIRST:LAST (e.g. 20:80), got {text!r}")
     try:
-        a, b = int(a), int(b)
-    except (TypeError, ValueError):
+        return int(parts[0]), int(parts[1])
+    except ValueError:
         raise UsageError(f"--frames needs whole frame numbers FIRST:LAST, got {text!r}") from None
-    if a > b:
-        raise UsageError(f"--frames {a}:{b} is reversed: FIRST must not be after LAST")
-    return a, b
+
+
+def build_settings(editor, values: dict, *, batch: bool = False) -> EditSettings:
+    """One :class:`EditSettings` from the weights' defaults (``editor.settings``; ``editor=None``: the
+    fallback defaults, for checking a job before any weights are loaded) and ``values`` (batch keys,
+    :data:`SETTING_OPTIONS`; ``None`` = the default). A bad value is a :class:`UsageError` naming the option
+    (``--guidance``) or, with ``batch``, the job file's key (``"guidance"``)."""
+    fields = {}
+    names = {}
+    for key, value in values.items():
+        name, option = SETTING_OPTIONS[key]
+        fields[name] = parse_frames(value) if key == "frames" else value
+        names[name] = f'"{key}"' if batch else option
+    try:
+        return editor.settings(**fields) if editor is not None else EditSettings.from_defaults(None, **fields)
+    except SettingsError as exc:
+        raise UsageError(f"{names.get(exc.name, exc.name)}: {exc}") from None
 
 
 def _add_sampler_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (the result is deterministic for a seed)")
     p.add_argument("--steps", type=int, default=None, help="denoising steps (default: the weights' setting)")
     p.add_argument("--guidance", type=float, default=None, help="classifier-free guidance weight")
+    p.add_argument("--root-guidance", type=float, default=None, metavar="W",
+                   help="classifier-free guidance weight on the root (pelvis) channels (default: the weights' "
+                        "setting, else the same as --guidance)")
     p.add_argument("--coordinator", type=float, default=None, metavar="L",
                    help="body-part coordinator strength (0 turns it off)")
     p.add_argument("--weights", default=None, metavar="DIR", help="weights folder (default: the shipped weights)")
@@ -128,8 +156,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 
     p = sub.add_parser("batch", help="run a JSON list of edit jobs",
                        description="Run every job of JOBS.json (a list of objects with input, instruction, output "
-                                   "and optional frames, seed, steps, guidance, coordinator, object, action, in_place, "
-                                   "clean_feet, keep_root_path; or {\"defaults\": {...}, \"jobs\": [...]}). Relative paths are relative to the "
+                                   "and optional frames, seed, steps, guidance, root_guidance, coordinator, object, action, "
+                                   "in_place, clean_feet, keep_root_path; or {\"defaults\": {...}, \"jobs\": [...]}). Relative paths are relative to the "
                                    "JSON file's folder; absolute paths and '..' are honoured as written (the job file is "
                                    "trusted like a shell script), and an existing output is replaced (atomically; the "
                                    "result line says so; --skip-existing keeps it). \"input\" may be a glob or a list, "
@@ -166,23 +194,6 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--instruction", default="raise the left arm higher", help="the demo instruction")
     _add_sampler_options(p)
 
-    p = sub.add_parser("bench", help="speed benchmark: end to end on a 10 s, 30 fps clip",
-                       description="Times every stage of one edit of a procedural 10 s, 30 fps walk; the last "
-                                   "line printed is one JSON object (e2e_s, fit_s, peak_mb, ...).")
-    p.add_argument("--seconds", type=float, default=10.0)
-    p.add_argument("--fps", type=float, default=30.0)
-    p.add_argument("--instruction", default="raise the left arm higher")
-    p.add_argument("--repeats", type=int, default=1, help="timed edits (the fastest is reported)")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default 2)")
-    p.add_argument("--reference-checkpoint", default="auto", metavar="PATH",
-                   help="torch last.pt for the reference-loop row (torch eager, 100 DDPM steps, unbatched CFG); "
-                        "default: the checkpoint the weights were exported from (their manifest's export.checkpoint.path) "
-                        "if it and torch exist, else the row is skipped")
-    p.add_argument("--no-reference", action="store_true", help="skip the reference-loop row")
-    p.add_argument("--reference-windows", type=int, default=2, metavar="N",
-                   help="time only the first N windows of the reference loop and extrapolate per window "
-                        "(default 2: the full 10 s clip takes minutes in torch eager; 0 = all windows)")
-    _add_sampler_options(p)
     return parser
 
 
@@ -261,44 +272,27 @@ def load_input(path: str | Path, object_name: str | None = None, action_name: st
     return Loaded(clip.with_(meta={**clip.meta, "name": action.name}), "blend", action.name, obj.name, action.name)
 
 
-def _atomic_path(path: Path) -> Path:
-    from .core.atomic import temp_path
-    return temp_path(path)
-
-
-def write_output(loaded: Loaded, edited, output: str | Path, instruction: str) -> Path:
-    """Write ``edited`` to ``output`` by its extension (atomically)."""
+def write_output(loaded: Loaded, edited, output: str | Path) -> Path:
+    """Write ``edited`` (an engine result) to ``output`` by its extension (atomically)."""
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
     kind = _suffix(output)
-    name = f"{loaded.name} | {' '.join(instruction.split())}"
-    if kind in (".usd", ".usda", ".usdc"):
-        from .core.usd import write_usd_skel
-        return write_usd_skel(edited.with_(meta={**edited.meta, "name": name}), output)
-    if kind == ".npz":
-        from .io.npz import write_npz
-        return write_npz(edited, output)
-    if kind == ".bvh":
-        from .io.bvh import write_bvh
-        tmp = _atomic_path(output)
-        try:
-            write_bvh(edited, tmp)
-            os.replace(tmp, output)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
-        return output
     if kind == ".blend":
-        import bpy  # noqa: F401  (needed below)
         blend_io = _need_bpy("writing .blend files")
+        import bpy
+
+        from .blender.edited_action import write_edited_action
         if loaded.kind == "blend":
             obj = bpy.data.objects[loaded.obj_name]
             source = bpy.data.actions.get(loaded.action_name)
         else:
             obj, source = blend_io.build_rig_file(loaded.clip, loaded.name)
-        blend_io.add_edited_action(obj, source, edited, instruction)
+        write_edited_action(obj, source, edited)
         return blend_io.save_blend_atomic(output)
-    raise UsageError(f"output {output.name!r}: unsupported type; use one of {', '.join(OUTPUT_SUFFIXES)}")
+    if kind not in WRITERS:
+        raise UsageError(f"output {output.name!r}: unsupported type; use one of {', '.join(OUTPUT_SUFFIXES)}")
+    name = f"{loaded.name} | {' '.join(str(edited.meta.get('instruction', '')).split())}"
+    return write_clip(edited.with_(meta={**edited.meta, "name": name}), output)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -309,16 +303,10 @@ class Job:
     input: Path
     instruction: str
     output: Path
-    frames: tuple[int, int] | None = None
-    seed: int = 0
-    steps: int | None = None
-    guidance: float | None = None
-    coordinator: float | None = None
+    settings: EditSettings
     object: str | None = None
     action: str | None = None
     in_place: bool = False
-    clean_feet: bool = True
-    keep_root_path: bool = False
     rig_map: str = "auto"         # bone map for a non-SMPL-X .bvh input (see load_bvh_clip)
 
 
@@ -331,16 +319,24 @@ class JobResult:
     stats: dict = field(default_factory=dict)
 
 
-def make_job(input: str | Path, instruction: str, output: str | Path | None, *, frames=None, seed=0, steps=None,
-             guidance=None, coordinator=None, object=None, action=None, in_place=False, clean_feet=True,
-             keep_root_path=False, base: Path | None = None, rig_map: str | None = "auto") -> Job:
-    """Validate one job's arguments (raises :class:`UsageError`)."""
+def make_job(input: str | Path, instruction: str, output: str | Path | None, settings: EditSettings, *,
+             object=None, action=None, in_place=False, base: Path | None = None, rig_map: str | None = "auto") -> Job:
+    """Check one job's files and instruction (raises :class:`UsageError`); ``settings`` is already built
+    (:func:`build_settings`)."""
+    from .core.engine import check_instruction
+
     def resolve(p):
         p = Path(os.path.expanduser(str(p)))
         return p if p.is_absolute() or base is None else base / p
 
-    if not isinstance(instruction, str) or not instruction.strip():
-        raise UsageError("the instruction is empty: give --instruction 'what should change'")
+    try:
+        instruction = check_instruction(instruction)
+    except InstructionError as exc:
+        raise UsageError(str(exc)) from None
+    if not isinstance(input, (str, os.PathLike)):
+        raise UsageError(f"the input must be a file path, got {type(input).__name__} {input!r}")
+    if not isinstance(in_place, bool):
+        raise UsageError(f"in_place must be true or false, got {in_place!r}")
     src = resolve(input)
     if _suffix(src) not in INPUT_SUFFIXES:
         raise UsageError(f"input {src.name!r}: unsupported type; use one of {', '.join(INPUT_SUFFIXES)}")
@@ -358,13 +354,9 @@ def make_job(input: str | Path, instruction: str, output: str | Path | None, *, 
             raise UsageError(f"the output {dst} is the input: add --in-place to overwrite it, or choose another -o")
     if _suffix(dst) not in OUTPUT_SUFFIXES:
         raise UsageError(f"output {dst.name!r}: unsupported type; use one of {', '.join(OUTPUT_SUFFIXES)}")
-    if steps is not None and int(steps) < 1:
-        raise UsageError(f"--steps must be at least 1, got {steps}")
     if _suffix(src) != ".blend" and (object or action):
         raise UsageError("--object/--action only apply to .blend inputs")
-    return Job(src, instruction, dst, parse_frames(frames), int(seed), None if steps is None else int(steps),
-               None if guidance is None else float(guidance), None if coordinator is None else float(coordinator),
-               object, action, bool(in_place), bool(clean_feet), bool(keep_root_path), rig_map or "auto")
+    return Job(src, instruction, dst, settings, object, action, in_place, rig_map or "auto")
 
 
 def _progress_printer(label: str, quiet: bool):
@@ -380,25 +372,21 @@ def _progress_printer(label: str, quiet: bool):
     return show
 
 
-def run_job(job: Job, weights=None, quiet: bool = False) -> JobResult:
-    """Run one edit job; never raises for expected failures (returns ``ok=False`` with the message)."""
-    from .core import engine
-
+def run_job(job: Job, editor, quiet: bool = False) -> JobResult:
+    """Run one edit job with ``editor`` (:func:`core.engine.get_editor`); never raises for expected
+    failures (returns ``ok=False`` with the message)."""
     t0 = time.perf_counter()
     try:
         loaded = load_input(job.input, job.object, job.action, job.rig_map)
-        editor = engine.get_editor(weights)
-        edited = editor.edit(loaded.clip, job.instruction, job.frames, seed=job.seed, steps=job.steps,
-                             guidance=job.guidance, coordinator_strength=job.coordinator,
-                             progress=_progress_printer(job.input.name, quiet), clean_feet=job.clean_feet,
-                             keep_root_path=job.keep_root_path)
+        edited = editor.edit(loaded.clip, job.instruction, job.settings,
+                             progress=_progress_printer(job.input.name, quiet))
         replaced = job.output.exists() and not job.in_place
-        out = write_output(loaded, edited, job.output, job.instruction)
+        out = write_output(loaded, edited, job.output)
         stats = editor.stats.as_dict()
         return JobResult(job, True, time.perf_counter() - t0,
                          f"wrote {out} ({edited.num_frames} frames at {edited.fps:g} fps"
                          f"{'; replaced the file that was there' if replaced else ''})", stats)
-    except (engine.EditError, engine.Cancelled, CliError, UsageError, FileNotFoundError, ValueError, OSError) as exc:
+    except (EditError, Cancelled, CliError, UsageError, FileNotFoundError, ValueError, OSError) as exc:
         return JobResult(job, False, time.perf_counter() - t0, _one_line(exc))
     except Exception as exc:  # an unexpected bug: report it with the traceback, keep the batch going
         traceback.print_exc(file=sys.stderr)
@@ -428,12 +416,26 @@ def _input_or_open_file(value: str | None) -> str:
     return current
 
 
+def _setting_values(args) -> dict:
+    """The edit settings given on the command line, as batch keys (``None``: not given)."""
+    values = {"seed": args.seed, "steps": args.steps, "guidance": args.guidance,
+              "root_guidance": args.root_guidance, "coordinator": args.coordinator}
+    for key in ("frames", "keep_root_path"):
+        if hasattr(args, key):
+            values[key] = getattr(args, key) or None
+    if getattr(args, "no_clean_feet", False):
+        values["clean_feet"] = False
+    return values
+
+
 def cmd_edit(args) -> int:
-    job = make_job(_input_or_open_file(args.input), args.instruction, args.output, frames=args.frames, seed=args.seed,
-                   steps=args.steps, guidance=args.guidance, coordinator=args.coordinator, object=args.object,
-                   action=args.action, in_place=args.in_place, clean_feet=not args.no_clean_feet,
-                   keep_root_path=args.keep_root_path, rig_map=args.rig_map)
-    result = run_job(job, args.weights, args.quiet)
+    from .core import engine
+
+    editor = engine.get_editor(args.weights)
+    settings = build_settings(editor, _setting_values(args))
+    job = make_job(_input_or_open_file(args.input), args.instruction, args.output, settings, object=args.object,
+                   action=args.action, in_place=args.in_place, rig_map=args.rig_map)
+    result = run_job(job, editor, args.quiet)
     if not result.ok:
         print(f"error: {result.message}", file=sys.stderr)
         return 1
@@ -480,7 +482,7 @@ def cmd_export_usd(args) -> int:
         raise UsageError("export-usd writes .usd, .usda or .usdc")
     blend_io = _need_bpy("export-usd")
     from .blender.action_io import read_action
-    from .core.usd import write_usd_skel
+    from .io.usd import write_usd_skel
     try:
         blend_io.open_blend(args.input)
         obj = blend_io.pick_armature(args.object)
@@ -513,15 +515,17 @@ def cmd_import_bvh(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    from .blender.edited_action import write_edited_action
     from .core import engine
-    from .core.usd import write_usd_skel
     from .demo import walk_clip
+    from .io.usd import write_usd_skel
 
     blend_io = _need_bpy("demo (it writes .blend files)")
     out = Path(args.out)
     timings = {}
     t = time.perf_counter()
     editor = engine.get_editor(args.weights)      # first: fail before writing anything
+    settings = build_settings(editor, _setting_values(args))
     timings["load networks"] = time.perf_counter() - t
     out.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
@@ -530,12 +534,10 @@ def cmd_demo(args) -> int:
     blend_io.save_blend_atomic(out / "demo_source.blend")
     timings["build source"] = time.perf_counter() - t
     t = time.perf_counter()
-    edited = editor.edit(source, args.instruction, seed=args.seed, steps=args.steps, guidance=args.guidance,
-                         coordinator_strength=args.coordinator,
-                         progress=_progress_printer("demo", False))
+    edited = editor.edit(source, args.instruction, settings, progress=_progress_printer("demo", False))
     timings["edit"] = time.perf_counter() - t
     t = time.perf_counter()
-    blend_io.add_edited_action(obj, action, edited, args.instruction)
+    write_edited_action(obj, action, edited)
     blend_io.save_blend_atomic(out / "demo_edited.blend")
     write_usd_skel(edited.with_(meta={**edited.meta, "name": "demo_edited"}), out / "demo_edited.usda")
     timings["write outputs"] = time.perf_counter() - t
@@ -548,20 +550,23 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def cmd_bench(args) -> int:
-    from .bench import format_report, run_bench
-    report = run_bench(seconds=args.seconds, fps=args.fps, instruction=args.instruction, seed=args.seed,
-                       steps=args.steps, guidance=args.guidance, coordinator_strength=args.coordinator,
-                       weights=args.weights, repeats=args.repeats, threads=args.threads,
-                       reference_checkpoint=None if args.no_reference else args.reference_checkpoint,
-                       reference_windows=args.reference_windows)
-    print(format_report(report))
-    print(json.dumps(report["summary"], sort_keys=True))
-    return 0
-
-
 COMMANDS = {"edit": cmd_edit, "batch": cmd_batch, "export-usd": cmd_export_usd, "import-bvh": cmd_import_bvh,
-            "demo": cmd_demo, "bench": cmd_bench}
+            "demo": cmd_demo}
+
+
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """``--frames -50:-10`` -> ``--frames=-50:-10`` (argparse would take ``-50:-10`` for an option)."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        if argv[i] in _NEGATIVE_VALUE_OPTIONS and i + 1 < len(argv) and argv[i + 1].startswith("-") \
+                and argv[i + 1][1:2].isdigit():
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(argv[i])
+        i += 1
+    return out
 
 
 def run(argv: Sequence[str] | None = None) -> int:
@@ -571,7 +576,7 @@ def run(argv: Sequence[str] | None = None) -> int:
         argv = sys.argv[1:]
         if "--" in argv:
             argv = argv[argv.index("--") + 1:]
-    argv = [str(a) for a in argv]
+    argv = _join_negative_values([str(a) for a in argv])
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -583,10 +588,9 @@ def run(argv: Sequence[str] | None = None) -> int:
     if not args.command:
         parser.print_help()
         return 2
-    from .core.engine import Cancelled, EditError
     try:
         return int(COMMANDS[args.command](args) or 0)
-    except UsageError as exc:
+    except (UsageError, SettingsError) as exc:
         print(f"{parser.prog} {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except (CliError, EditError, Cancelled) as exc:

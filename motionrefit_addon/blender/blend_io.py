@@ -1,5 +1,6 @@
 """.blend files for the command line (``motionrefit_addon.cli``): open, pick the armature and
-action, add an edited action, build a file around the neutral rig, save atomically.
+action, build a file around the neutral rig, save atomically. (The edited action itself is written by
+:func:`.edited_action.write_edited_action`, the same writer the panel uses.)
 
 Runs wherever ``bpy`` runs: the PyPI ``bpy`` module (``python -m motionrefit_addon``) or Blender
 itself (``blender -b --command motionrefit``). Only :mod:`motionrefit_addon.cli` uses it.
@@ -20,20 +21,6 @@ from .rig import is_smplx_armature
 
 class BlendInputError(ValueError):
     """The .blend file has no (unique) SMPL-X armature or action matching the request."""
-
-
-EDIT_PROPERTY = "motionrefit"   # the same custom-property group the edit operator writes
-MAX_ID_NAME_BYTES = 63
-
-
-def edited_action_name(source_name: str, instruction: str) -> str:
-    """``"<source> | <instruction>"``, cut to Blender's 63-byte ID name limit (as the UI names it)."""
-    try:
-        from .operators import edit_action_name
-        return edit_action_name(source_name, instruction)
-    except ImportError:  # pragma: no cover - the operators ship with the add-on
-        name = f"{source_name} | {' '.join(instruction.split())}"
-        return name.encode("utf-8")[:MAX_ID_NAME_BYTES].decode("utf-8", errors="ignore")
 
 
 #: How a .blend file starts: uncompressed, gzip (Blender < 3.0) or zstd (3.0+) compressed.
@@ -194,31 +181,6 @@ def read_blend_clip(object_name: str | None = None, action_name: str | None = No
         return obj, action, read_action(obj, action)
     from .rig_retarget import read_rig_action
     return obj, action, read_rig_action(obj, action)[0]
-
-
-def add_edited_action(obj, source_action, clip: Clip, instruction: str):
-    """Key ``clip`` as a new action on ``obj`` (assigned; the source is kept with a fake user) and
-    store the edit settings as the ``motionrefit`` custom property group, like the UI does."""
-    source_name = source_action.name if source_action is not None else obj.name
-    if is_smplx_armature(obj):
-        action = write_action(obj, clip, edited_action_name(source_name, instruction))
-    else:  # any other humanoid: back onto the rig's own bones (the source read again gives the mapping)
-        from .rig_retarget import read_rig_action, write_rig_action
-        _, state = read_rig_action(obj, source_action, (clip.start_frame, clip.start_frame + clip.num_frames - 1))
-        action = write_rig_action(obj, state, clip, edited_action_name(source_name, instruction),
-                                  source_action=source_action)
-    meta = {"instruction": instruction, "source_action": source_name, "object": obj.name,
-            "frames": list(clip.meta["frames"]) if clip.meta.get("frames") else "all",
-            "frame_start": int(clip.start_frame), "frame_count": int(clip.num_frames), "fps": float(clip.fps)}
-    for key in ("seed", "steps", "guidance", "coordinator_strength", "model_version"):
-        value = clip.meta.get(key)
-        if isinstance(value, (str, bool, int, float)):
-            meta[key] = value
-    action[EDIT_PROPERTY] = meta
-    action.use_fake_user = True
-    if source_action is not None:
-        source_action.use_fake_user = True
-    return action
 
 
 def build_rig_file(source: Clip, source_name: str, rig_name: str = "SMPLX-neutral"):

@@ -6,10 +6,14 @@ Threading (``motionrefit.edit``): ``invoke`` reads every bpy input on the main t
 only numpy/onnxruntime, and polls it from a modal timer (progress into
 ``WindowManager.motionrefit_runtime``; ESC or the Cancel button sets the cancel event). The result is
 applied on the main thread: a **new** action assigned to the armature, named
-``"<source> | <instruction>"``, carrying the settings in its ``"motionrefit"`` custom property group.
+``"<source> | <instruction>"``, carrying the settings in its ``"motionrefit"`` custom property group
+(written by :func:`.edited_action.write_edited_action`, the same writer the command line uses).
 The source action is never modified and keeps a fake user. In background mode (``bpy.app.background``)
 ``invoke`` runs ``execute`` synchronously. A cancelled or failed edit changes nothing; if applying the
 result fails half way, everything it did is rolled back (:func:`apply_result`).
+
+The panel's values become one :class:`~motionrefit_addon.core.settings.EditSettings` in :func:`prepare_job`
+(on the main thread, on the weights manifest's defaults), which the worker passes unchanged to the engine.
 
 Undo: the operators are ``{'REGISTER', 'UNDO'}``, so Blender's undo restores the previous assignment.
 ``motionrefit.restore_source`` does the same explicitly (it reassigns the action that was active before
@@ -28,12 +32,10 @@ from bpy.props import EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
 from ..core.clip import Clip
-from .props import addon_preferences, frames_argument, sampler_arguments
+from ..core.settings import EditSettings
+from .edited_action import EDIT_PROPERTY, edit_metadata, edited_action_name, write_edited_action  # noqa: F401
+from .props import addon_preferences, edit_overrides
 
-#: Name of the custom property group stored on every action MotionReFit creates.
-EDIT_PROPERTY = "motionrefit"
-#: Blender ID names hold at most 63 bytes (UTF-8) on 4.2 .. 5.0.
-MAX_ID_NAME_BYTES = 63
 USD_EXTENSIONS = (".usd", ".usda", ".usdc")
 
 
@@ -44,24 +46,6 @@ class UserError(Exception):
 # --------------------------------------------------------------------------------------------
 # Helpers (main thread unless stated)
 # --------------------------------------------------------------------------------------------
-
-def edit_action_name(source_name: str, instruction: str) -> str:
-    """``"<source> | <instruction>"`` with whitespace collapsed, cut to Blender's 63-byte ID limit."""
-    name = f"{source_name} | {' '.join(instruction.split())}"
-    if len(name.encode("utf-8")) <= MAX_ID_NAME_BYTES:
-        return name
-    budget = MAX_ID_NAME_BYTES - len("\u2026".encode("utf-8"))
-    cut = name.encode("utf-8")[:budget].decode("utf-8", errors="ignore").rstrip()
-    return cut + "\u2026"
-
-
-def edit_metadata(action) -> dict | None:
-    """The ``"motionrefit"`` settings stored on an edited action, as a plain dict (``None`` if absent)."""
-    group = action.get(EDIT_PROPERTY) if action is not None else None
-    if group is None:
-        return None
-    return group.to_dict() if hasattr(group, "to_dict") else dict(group)
-
 
 def active_armature(context):
     """The active armature, or the armature parenting the active object (e.g. the SMPL-X mesh)."""
@@ -80,8 +64,8 @@ def _active_action(obj):
 
 def known_error_types() -> tuple[type, ...]:
     """Errors whose message is written for the user (reported as is, no traceback)."""
-    from ..core.engine import Cancelled, EditError
-    from ..core.usd import UsdUnavailableError
+    from ..core.errors import Cancelled, EditError
+    from ..io.usd import UsdUnavailableError
     from ..core.weights import WeightsError
     from .rig import RigError
     return (UserError, EditError, WeightsError, RigError, UsdUnavailableError, Cancelled)
@@ -100,7 +84,7 @@ def describe_error(exc: BaseException) -> str:
 
 
 def _is_cancellation(exc: BaseException) -> bool:
-    from ..core.engine import Cancelled
+    from ..core.errors import Cancelled
     return isinstance(exc, Cancelled)
 
 
@@ -108,10 +92,6 @@ def _weights_folder(context) -> str | None:
     prefs = addon_preferences(context)
     folder = bpy.path.abspath(prefs.weights_folder) if prefs is not None and prefs.weights_folder else ""
     return folder or None
-
-
-#: Settings copied from the engine's result ``meta`` onto the new action.
-RESULT_META_KEYS = ("seed", "steps", "guidance", "coordinator_strength", "model_version")
 
 
 # --------------------------------------------------------------------------------------------
@@ -126,8 +106,7 @@ class EditJob:
     action_name: str
     clip: Clip
     instruction: str
-    frames: tuple[int, int] | None
-    sampler: dict
+    settings: EditSettings
     quality: str = "STANDARD"
     weights_folder: str | None = None
     progress: float = 0.0
@@ -148,11 +127,8 @@ class EditJob:
         start = time.perf_counter()
         try:
             from ..core import engine
-            kwargs = dict(self.sampler)
-            if self.weights_folder:
-                kwargs["weights"] = self.weights_folder
-            self.result = engine.edit(self.clip, self.instruction, self.frames, progress=self._on_progress,
-                                      cancel=self.cancel_event, **kwargs)
+            self.result = engine.edit(self.clip, self.instruction, self.settings, weights=self.weights_folder,
+                                      progress=self._on_progress, cancel=self.cancel_event)
             self.progress, self.status = 1.0, "Done"
         except BaseException as exc:  # reported on the main thread
             self.error = exc
@@ -194,52 +170,18 @@ def prepare_job(context, weights_folder: str | None = None) -> EditJob:
     action = _active_action(obj)
     if action is None:
         raise UserError(f"'{obj.name}' has no action to edit: assign or import an animation first")
-    settings = context.scene.motionrefit
-    instruction = " ".join(settings.instruction.split())
+    panel = context.scene.motionrefit
+    instruction = " ".join(panel.instruction.split())
     if not instruction:
         raise UserError("Type an instruction first, e.g. \"raise the left arm higher\"")
-    try:
-        frames = frames_argument(settings)
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
+    weights_folder = weights_folder or _weights_folder(context)
+    from ..core.weights import load_manifest
+    defaults = load_manifest(weights_folder, verify=False).sampler_defaults  # verified when the edit loads it
+    settings = EditSettings.from_defaults(defaults, **edit_overrides(panel))
     from .action_io import read_action
     clip = read_action(obj, action)
     return EditJob(object_name=obj.name, action_name=action.name, clip=clip, instruction=instruction,
-                   frames=frames, sampler=sampler_arguments(settings), quality=settings.quality,
-                   weights_folder=weights_folder or _weights_folder(context))
-
-
-def _snapshot(obj) -> dict:
-    ad = obj.animation_data
-    state = {"actions": {a.as_pointer() for a in bpy.data.actions},
-             "had_animation_data": ad is not None,
-             "action": ad.action if ad is not None else None,
-             "fake_users": {a.as_pointer(): a.use_fake_user for a in bpy.data.actions}}
-    if ad is not None and hasattr(ad, "action_slot"):
-        state["slot_handle"] = ad.action_slot_handle if ad.action is not None else None
-    return state
-
-
-def _restore(obj, state: dict) -> None:
-    """Undo whatever :func:`apply_result` did to ``obj`` and ``bpy.data.actions``."""
-    ad = obj.animation_data
-    if ad is not None:
-        ad.action = state["action"]
-        handle = state.get("slot_handle")
-        if handle is not None and state["action"] is not None:
-            for slot in state["action"].slots:
-                if slot.handle == handle:
-                    ad.action_slot = slot
-                    break
-    for action in list(bpy.data.actions):
-        if action.as_pointer() not in state["actions"]:
-            bpy.data.actions.remove(action)
-    for action in bpy.data.actions:
-        flag = state["fake_users"].get(action.as_pointer())
-        if flag is not None and action.use_fake_user != flag:
-            action.use_fake_user = flag
-    if not state["had_animation_data"] and obj.animation_data is not None:
-        obj.animation_data_clear()
+                   settings=settings, quality=panel.quality, weights_folder=weights_folder)
 
 
 def apply_result(job: EditJob, result: Clip):
@@ -255,27 +197,8 @@ def apply_result(job: EditJob, result: Clip):
     if source is None:
         raise UserError(f"the action '{job.action_name}' was removed or renamed during the edit; "
                         "nothing was changed")
-    from .action_io import write_action
-    state = _snapshot(obj)
-    previous = state["action"]
-    try:
-        new_action = write_action(obj, result, edit_action_name(source.name, job.instruction))
-        meta = {"instruction": job.instruction, "source_action": source.name, "object": obj.name,
-                "previous_action": previous.name if previous is not None else "",
-                "quality": job.quality, "frames": list(job.frames) if job.frames else "all",
-                "frame_start": int(result.start_frame), "frame_count": int(result.num_frames),
-                "fps": float(result.fps), "seconds": round(float(job.seconds), 3)}
-        for key in RESULT_META_KEYS:
-            value = result.meta.get(key, job.sampler.get(key))
-            if isinstance(value, (str, bool, int, float)):
-                meta[key] = value
-        new_action[EDIT_PROPERTY] = meta
-        new_action.use_fake_user = True
-        source.use_fake_user = True
-    except BaseException:
-        _restore(obj, state)
-        raise
-    return new_action
+    return write_edited_action(obj, source, result,
+                               extra={"quality": job.quality, "seconds": round(float(job.seconds), 3)})
 
 
 # --------------------------------------------------------------------------------------------
@@ -500,7 +423,7 @@ def ensure_pxr() -> None:
                                f"python{sys.version_info[0]}.{sys.version_info[1]}", "site-packages")
         if os.path.isdir(os.path.join(bundled, "pxr")) and bundled not in sys.path:
             sys.path.append(bundled)
-    from ..core.usd import import_pxr
+    from ..io.usd import import_pxr
     import_pxr()
 
 
@@ -561,7 +484,7 @@ class MOTIONREFIT_OT_export_usd(bpy.types.Operator, ExportHelper):
             return {"CANCELLED"}
         try:
             ensure_pxr()
-            from ..core.usd import write_usd_skel
+            from ..io.usd import write_usd_skel
             from .action_io import read_action
             clips = []
             for action in actions:

@@ -57,27 +57,18 @@ class MOTIONREFIT_PG_settings(bpy.types.PropertyGroup):
                     "height, facing and the body); for arm or upper-body edits of a clip already placed in a shot")
 
 
-def sampler_arguments(settings: MOTIONREFIT_PG_settings) -> dict:
-    """Keyword arguments for ``core.engine.edit``: ``seed``, ``steps``, ``guidance``,
-    ``coordinator_strength`` (``None`` = the model's default), ``keep_root_path``."""
+def edit_overrides(settings: MOTIONREFIT_PG_settings) -> dict:
+    """What the panel sets on top of the model's defaults, as :class:`~motionrefit_addon.core.settings.EditSettings`
+    field names (``None`` = the model's default): ``frames`` (``None``: the whole action), ``seed``,
+    ``steps`` (from the quality preset), ``guidance`` and ``coordinator_strength`` (only with Custom
+    Guidance), ``keep_root_path``. Root guidance is not on the panel: it follows the model's default."""
     custom = bool(settings.use_custom_sampler)
-    return {"seed": int(settings.seed), "steps": QUALITY_STEPS[settings.quality],
+    ranged = settings.frame_mode == "RANGE"
+    return {"frames": (int(settings.frame_start), int(settings.frame_end)) if ranged else None,
+            "seed": int(settings.seed), "steps": QUALITY_STEPS[settings.quality],
             "guidance": float(settings.guidance) if custom else None,
             "coordinator_strength": float(settings.coordinator_strength) if custom else None,
             "keep_root_path": bool(settings.keep_root_path)}
-
-
-def frames_argument(settings: MOTIONREFIT_PG_settings) -> tuple[int, int] | None:
-    """``(a, b)`` inclusive frame numbers, or ``None`` for the whole action.
-
-    Raises ``ValueError`` when the range is reversed."""
-    if settings.frame_mode != "RANGE":
-        return None
-    first, last = int(settings.frame_start), int(settings.frame_end)
-    if last < first:
-        raise ValueError(f"the frame range ends (frame {last}) before it starts (frame {first}): "
-                         "set End to a frame after Start")
-    return first, last
 
 
 class MOTIONREFIT_PG_runtime(bpy.types.PropertyGroup):

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import bpy
 
-from .operators import active_armature, edit_metadata
+from .edited_action import edit_metadata
+from .operators import active_armature
 
 
 class MOTIONREFIT_PT_edit(bpy.types.Panel):
@@ -70,7 +71,8 @@ class MOTIONREFIT_PT_edit(bpy.types.Panel):
             if meta is not None:
                 box = layout.box()
                 box.label(text=f"\u201c{meta.get('instruction', '')}\u201d", icon="TEXT")
-                box.label(text=f"seed {meta.get('seed', '?')}, model {meta.get('model_version', '?')}")
+                seed = (meta.get("settings") or {}).get("seed", "?")
+                box.label(text=f"seed {seed}, model {meta.get('model_version', '?')}")
                 box.operator("motionrefit.restore_source", icon="LOOP_BACK")
         row = layout.row(align=True)
         op = row.operator("motionrefit.export_usd", text="Export USD", icon="EXPORT")

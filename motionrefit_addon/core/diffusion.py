@@ -11,8 +11,10 @@ Conventions
   to 0.999 ends at ``alpha_bar_T ~ 2e-7``, i.e. pure noise, so training and sampling start from the same place.
 * Prediction target: ``"x0"`` (the clean window) or ``"eps"`` (the noise); the shipped model's choice is
   stored in its config and the manifest, and :data:`DEFAULT_PREDICTION` is what training uses by default.
-* Sampling: deterministic DDIM (``eta = 0``) over a subset of the ``T`` steps (:meth:`ddim_timesteps`);
-  the last DDIM step goes to "t = -1" (``alpha_bar = 1``), i.e. returns the x0 estimate.
+* Sampling: the step rules (deterministic DDIM over a subset of the ``T`` steps, ancestral DDPM over all of
+  them) are the schedulers of :mod:`core.schedulers`; this module only defines the noise levels and the
+  conversions between ``x_t``, ``x0`` and ``eps`` that training, the schedulers and the reference loop share
+  (:func:`q_sample_from` / :func:`x0_from_eps_with` take the two square roots, so torch code uses them too).
 
 All arrays are float64 internally; callers may pass float32 features ``(..., 16, 84)``.
 """
@@ -24,7 +26,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 NUM_STEPS = 100           #: training diffusion steps T
-DEFAULT_SAMPLING_STEPS = 25
 DEFAULT_PREDICTION = "x0"
 PREDICTIONS = ("x0", "eps")
 
@@ -44,6 +45,16 @@ def linear_alpha_bar(num_steps: int, beta_start: float = 1e-4, beta_end: float =
     return np.cumprod(1.0 - np.linspace(beta_start, beta_end, num_steps, dtype=np.float64))
 
 
+def q_sample_from(x0, noise, sqrt_ab, sqrt_one_minus_ab):
+    """Forward process ``x_t = sqrt(ab) x0 + sqrt(1 - ab) noise`` for any array type (numpy or torch)."""
+    return sqrt_ab * x0 + sqrt_one_minus_ab * noise
+
+
+def x0_from_eps_with(x_t, eps, sqrt_ab, sqrt_one_minus_ab):
+    """The clean estimate ``x0 = (x_t - sqrt(1 - ab) eps) / sqrt(ab)`` for any array type (numpy or torch)."""
+    return (x_t - sqrt_one_minus_ab * eps) / sqrt_ab
+
+
 @dataclass(frozen=True)
 class NoiseSchedule:
     """A discrete noise schedule plus the conversions between x_t, x0 and eps.
@@ -56,6 +67,9 @@ class NoiseSchedule:
     alpha_bar: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
+        if isinstance(self.num_steps, bool) or not isinstance(self.num_steps, int) or self.num_steps < 1:
+            raise ValueError(f"the noise schedule's num_steps must be a whole number of at least 1, "
+                             f"got {self.num_steps!r}")
         if self.kind == "cosine":
             ab = cosine_alpha_bar(self.num_steps)
         elif self.kind == "linear":
@@ -72,7 +86,8 @@ class NoiseSchedule:
     @classmethod
     def from_dict(cls, d: dict | None) -> "NoiseSchedule":
         d = d or {}
-        return cls(num_steps=int(d.get("num_steps", NUM_STEPS)), kind=str(d.get("kind", "cosine")))
+        n = d.get("num_steps", NUM_STEPS)
+        return cls(num_steps=int(n) if isinstance(n, float) and n.is_integer() else n, kind=str(d.get("kind", "cosine")))
 
     # -- helpers ------------------------------------------------------------------------------
     def _ab(self, t, ndim: int) -> np.ndarray:
@@ -84,11 +99,16 @@ class NoiseSchedule:
     def q_sample(self, x0: np.ndarray, t, noise: np.ndarray) -> np.ndarray:
         """Forward process: ``x_t = sqrt(ab) x0 + sqrt(1-ab) noise``; ``t`` scalar or ``(B,)`` over x0's first axis."""
         ab = self._ab(t, np.ndim(x0))
-        return np.sqrt(ab) * x0 + np.sqrt(1.0 - ab) * noise
+        return q_sample_from(x0, noise, np.sqrt(ab), np.sqrt(1.0 - ab))
 
     def x0_from_eps(self, x_t: np.ndarray, t, eps: np.ndarray) -> np.ndarray:
         ab = self._ab(t, np.ndim(x_t))
-        return (x_t - np.sqrt(1.0 - ab) * eps) / np.sqrt(ab)
+        return x0_from_eps_with(x_t, eps, np.sqrt(ab), np.sqrt(1.0 - ab))
+
+    def sqrt_coefficients(self, t: int) -> tuple[float, float]:
+        """``(sqrt(ab[t]), sqrt(1 - ab[t]))`` as Python floats for one integer step (``-1``: ``(1, 0)``)."""
+        ab = 1.0 if t < 0 else float(self.alpha_bar[t])
+        return math.sqrt(ab), math.sqrt(1.0 - ab)
 
     def eps_from_x0(self, x_t: np.ndarray, t, x0: np.ndarray) -> np.ndarray:
         ab = self._ab(t, np.ndim(x_t))
@@ -101,16 +121,3 @@ class NoiseSchedule:
         if target == "eps":
             return self.x0_from_eps(x_t, t, prediction)
         raise ValueError(f"unknown prediction target {target!r}: use one of {PREDICTIONS}")
-
-    # -- DDIM ----------------------------------------------------------------------------------
-    def ddim_timesteps(self, steps: int = DEFAULT_SAMPLING_STEPS) -> np.ndarray:
-        """``steps`` integer steps from ``T-1`` down to ``0`` (evenly spaced, descending, unique)."""
-        if not 1 <= steps <= self.num_steps:
-            raise ValueError(f"sampling steps must be in 1..{self.num_steps}, got {steps}")
-        ts = np.round(np.linspace(self.num_steps - 1, 0, steps)).astype(np.int64)
-        return ts
-
-    def ddim_step(self, x0: np.ndarray, eps: np.ndarray, t_prev: int) -> np.ndarray:
-        """Deterministic DDIM update to step ``t_prev`` (``-1`` = clean): ``sqrt(ab') x0 + sqrt(1-ab') eps``."""
-        ab_prev = self._ab(t_prev, 0)
-        return np.sqrt(ab_prev) * x0 + np.sqrt(1.0 - ab_prev) * eps

@@ -14,9 +14,11 @@ Pipeline (all numpy + onnxruntime; the add-on never imports torch)::
 
 :class:`Editor` owns the onnxruntime sessions and the text encoder (created once from the weights
 manifest, :func:`core.weights.load_manifest`) and caches text embeddings; :func:`edit` uses a
-module-level default editor per weights folder. Every failure is an :class:`EditError` subclass
-with a message that says what is wrong and how to fix it; the input clip is never modified
-(clips are immutable). Cancelling raises :class:`Cancelled`.
+module-level default editor per weights folder. Every setting of an edit is one
+:class:`~core.settings.EditSettings` (``Editor.settings(...)`` builds it on the manifest's defaults),
+checked against the clip once and stored whole in the result's ``meta["settings"]``. Every failure is an
+:class:`EditError` subclass (:mod:`core.errors`) with a message that says what is wrong and how to fix
+it; the input clip is never modified (clips are immutable). Cancelling raises :class:`Cancelled`.
 """
 from __future__ import annotations
 
@@ -34,17 +36,12 @@ from .canonical import heading, yaw_matrix
 from .clip import Clip
 from .contacts import ContactSettings, clean_foot_contacts
 from .fk import keypoints as clip_keypoints
-from .resample import resample_keypoints, resampled_length
-from .windows import WINDOW
+from .resample import resample_keypoints
 
-try:  # the sampler's own exception, so one ``except Cancelled`` catches both
-    from .sampler import Cancelled
-except ImportError:  # pragma: no cover - the sampler ships with the add-on
-    class Cancelled(Exception):
-        """The edit was cancelled; nothing was modified."""
+from .errors import (Cancelled, ClipTooShortError, EditError, FrameRangeError, InstructionError,  # noqa: F401
+                     ModelOutputError, SettingsError, WeightsUnavailableError, cancel_check, raise_if_cancelled)
+from .settings import EditSettings, min_frames  # noqa: F401  (min_frames: part of this module's API)
 
-#: Seconds of model-rate motion one window needs: 16 frames at 10 fps span 1.5 s.
-MIN_SECONDS = (WINDOW - 1) / MODEL_FPS
 #: Soft weight of the original's full-rate detail: exp(-0.5 (change / DETAIL_SIGMA_M)^2).
 DETAIL_SIGMA_M = 0.05
 #: Time scale (s) turning a pelvis velocity change into a displacement for the detail weight.
@@ -56,82 +53,14 @@ DEFAULT_THREADS = 2
 ProgressFn = Callable[[float, str], None]
 
 
-# ----------------------------------------------------------------------------------------------
-# Errors
-# ----------------------------------------------------------------------------------------------
-class EditError(Exception):
-    """Base of every error :func:`edit` raises on purpose (the input is left untouched)."""
-
-
-class InstructionError(EditError, ValueError):
-    """The instruction is empty, blank or not text."""
-
-
-class ClipTooShortError(EditError, ValueError):
-    """The clip is shorter than one model window (16 frames at 10 fps = 1.5 s)."""
-
-
-class FrameRangeError(EditError, ValueError):
-    """``frames`` is malformed or lies (partly) outside the clip."""
-
-
-class WeightsUnavailableError(EditError):
-    """The network weights are missing, fail their sha256 check, or do not load."""
-
-
-class ModelOutputError(EditError):
-    """The networks produced non-finite numbers."""
-
-
-# ----------------------------------------------------------------------------------------------
-# Validation helpers (no weights needed)
-# ----------------------------------------------------------------------------------------------
 def check_instruction(instruction: Any) -> str:
     """The stripped instruction; :class:`InstructionError` if it is not a non-blank string."""
     if not isinstance(instruction, str):
-        raise InstructionError(f"the instruction must be text, got {type(instruction).__name__}")
+        raise InstructionError(f"the instruction must be text, got {type(instruction).__name__} {instruction!r}")
     text = instruction.strip()
     if not text:
         raise InstructionError("the instruction is empty: type what should change, e.g. 'raise the left arm higher'")
     return text
-
-
-def min_frames(fps: float) -> int:
-    """Frames a clip at ``fps`` needs to span one model window (1.5 s)."""
-    n = int(np.ceil(MIN_SECONDS * fps - 1e-6)) + 1
-    while resampled_length(n, fps, MODEL_FPS) < WINDOW:
-        n += 1
-    return n
-
-
-def check_length(clip: Clip) -> None:
-    if resampled_length(clip.num_frames, clip.fps, MODEL_FPS) < WINDOW:
-        need = min_frames(clip.fps)
-        raise ClipTooShortError(
-            f"the clip is too short to edit: {clip.num_frames} frames at {clip.fps:g} fps "
-            f"({clip.duration:.2f} s); the model needs at least {WINDOW} frames at {MODEL_FPS:g} fps = "
-            f"{MIN_SECONDS:g} s, i.e. {need} frames at {clip.fps:g} fps. Use a longer action or frame range.")
-
-
-def frame_indices(clip: Clip, frames) -> tuple[int, int] | None:
-    """``frames=(a, b)`` (inclusive, the clip's own frame numbers) -> ``(ia, ib)`` inclusive indices.
-
-    ``None`` means the whole clip. :class:`FrameRangeError` for anything malformed or outside."""
-    if frames is None:
-        return None
-    try:
-        a, b = frames
-        if isinstance(a, float) and not a.is_integer() or isinstance(b, float) and not b.is_integer():
-            raise TypeError
-        a, b = int(a), int(b)
-    except (TypeError, ValueError):
-        raise FrameRangeError(f"frames must be a pair of whole frame numbers (first, last), got {frames!r}") from None
-    first, last = clip.start_frame, clip.start_frame + clip.num_frames - 1
-    if a > b:
-        raise FrameRangeError(f"frame range {a}..{b} is reversed: the first frame must not come after the last")
-    if a < first or b > last:
-        raise FrameRangeError(f"frame range {a}..{b} lies outside the clip, which has frames {first}..{last}")
-    return a - first, b - first
 
 
 # ----------------------------------------------------------------------------------------------
@@ -300,24 +229,19 @@ class EditStats:
                 "max_contact_correction_m": self.max_contact_correction_m}
 
 
-def _cancel_check(cancel) -> Callable[[], bool]:
-    if cancel is None:
-        return lambda: False
-    if hasattr(cancel, "is_set"):
-        return cancel.is_set
-    if callable(cancel):
-        return lambda: bool(cancel())
-    raise TypeError("cancel must be a callable returning bool or a threading.Event")
-
-
 class Editor:
-    """The networks, loaded once: ``Editor(weights=None, threads=2).edit(clip, instruction, ...)``.
+    """The networks, loaded once: ``Editor(weights=None, threads=2).edit(clip, instruction, settings)``.
 
     ``weights``: a weights folder (``manifest.json`` + files; default: the add-on's shipped
     ``weights/``) or a loaded :class:`core.weights.Manifest`. Sessions use ``threads`` intra-op
     threads (bounded; inter-op 1). Raises :class:`WeightsUnavailableError` if the weights are
-    missing, altered (sha256), without a trained denoiser, or fail to load. ``text=False`` skips the
-    text encoder (callers that bring their own embeddings and call the network functions directly).
+    missing, altered (sha256), without a trained denoiser, fail to load, or their manifest's
+    constants or ``sampler_defaults`` are invalid. ``text=False`` skips the text encoder (callers that
+    bring their own embeddings and call the network functions directly).
+
+    ``default_settings``: the manifest's ``sampler_defaults`` as :class:`EditSettings`;
+    :meth:`settings` builds an edit's settings on top of them. ``scheduler``: the manifest's sampler kind
+    (``sampler_defaults.sampler``, default DDIM) over its noise schedule.
     """
 
     def __init__(self, weights: str | Path | Any | None = None, *, threads: int = DEFAULT_THREADS,
@@ -325,6 +249,7 @@ class Editor:
         from . import weights as W
         from .diffusion import NoiseSchedule
         from .normalize import Normalizer
+        from .schedulers import DEFAULT_SCHEDULER, make_scheduler
         from .text import TextEncoder
 
         try:
@@ -334,6 +259,27 @@ class Editor:
                     f"the weights in {manifest.folder} have no trained denoiser yet (model_version "
                     f"{manifest.model_version!r}): export one with `python -m exporter all --checkpoints DIR "
                     f"--out motionrefit_addon/weights` or install a release of the extension that ships it")
+        except W.WeightsError as exc:
+            raise WeightsUnavailableError(str(exc)) from exc
+        where = manifest.folder / W.MANIFEST_NAME
+        const = manifest.constants
+        try:
+            diffusion = dict(const["diffusion"])
+            self.prediction = str(diffusion.pop("prediction", "x0"))
+            self.schedule = NoiseSchedule.from_dict(diffusion)
+            self.scheduler = make_scheduler(manifest.sampler_defaults.get("sampler") or DEFAULT_SCHEDULER,
+                                            self.schedule)
+            self.normalizer = Normalizer.from_dict(const["normalizer"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise WeightsUnavailableError(f"{where}: invalid constants ({exc}); re-export the weights with "
+                                          f"`python -m exporter all` or reinstall the extension") from None
+        try:
+            self.default_settings = EditSettings.from_defaults(manifest.sampler_defaults)
+            self.default_settings.validate_steps(self.schedule.num_steps)
+        except SettingsError as exc:
+            raise WeightsUnavailableError(f"{where}: {exc}; fix sampler_defaults there or reinstall the "
+                                          f"extension's weights") from None
+        try:
             self.text_encoder = TextEncoder.from_manifest(manifest, threads=threads) if text else None
             self.denoiser = W.open_session(manifest.path("denoiser"), threads=threads)
             self.coordinator = (W.open_session(manifest.path("coordinator"), threads=threads)
@@ -341,14 +287,6 @@ class Editor:
         except W.WeightsError as exc:
             raise WeightsUnavailableError(str(exc)) from exc
         self.manifest = manifest
-        const = manifest.constants
-        self.normalizer = Normalizer.from_dict(const["normalizer"])
-        diffusion = dict(const["diffusion"])
-        self.prediction = str(diffusion.pop("prediction", "x0"))
-        self.schedule = NoiseSchedule.from_dict(diffusion)
-        self.defaults = {"steps": 25, "guidance": 2.0, "coordinator_strength": 0.0, "coordinator_steps": 5,
-                         "coordinator_t_max": None}   # None: the coordinator's training noise levels are unknown
-        self.defaults.update({k: v for k, v in manifest.sampler_defaults.items() if v is not None})
         self._denoiser_inputs = [i.name for i in self.denoiser.get_inputs()]
         self._coord_batch = None
         if self.coordinator is not None:
@@ -358,6 +296,14 @@ class Editor:
         self._lock = threading.Lock()
         self.stats = EditStats()
 
+    def settings(self, **overrides) -> EditSettings:
+        """:class:`EditSettings` on this model's defaults with ``overrides`` (field names; ``None`` = the
+        default). Raises :class:`SettingsError` naming a bad setting (``steps`` beyond the noise schedule's
+        training steps included)."""
+        settings = self.default_settings.replace(**{k: v for k, v in overrides.items() if v is not None})
+        settings.validate_steps(self.schedule.num_steps)
+        return settings
+
     @property
     def model_version(self) -> str:
         return self.manifest.model_version
@@ -365,7 +311,9 @@ class Editor:
     # -- network functions handed to the sampler -------------------------------------------------
     def embed(self, instruction: str) -> np.ndarray:
         """``(384,)`` float32 embedding of the (stripped) instruction, cached per text."""
-        text = check_instruction(instruction)
+        return self._embed_checked(check_instruction(instruction))
+
+    def _embed_checked(self, text: str) -> np.ndarray:
         if text not in self._text_cache:
             if self.text_encoder is None:
                 raise WeightsUnavailableError("this Editor was opened without its text encoder (text=False)")
@@ -398,32 +346,25 @@ class Editor:
         return score, grad
 
     # -- the edit ---------------------------------------------------------------------------------
-    def edit(self, clip: Clip, instruction: str, frames=None, *, seed: int = 0, steps: int | None = None,
-             guidance: float | None = None, coordinator_strength: float | None = None,
-             coordinator_steps: int | None = None, progress: ProgressFn | None = None, cancel=None,
-             clean_feet: bool = True, keep_root_path: bool = False) -> Clip:
-        """Edit ``clip`` by ``instruction``; see :func:`edit`."""
+    def edit(self, clip: Clip, instruction: str, settings: EditSettings | None = None, *,
+             progress: ProgressFn | None = None, cancel=None) -> Clip:
+        """Edit ``clip`` by ``instruction`` with ``settings`` (default: :attr:`default_settings`); see :func:`edit`."""
         from .sampler import edit_keypoints
 
         text = check_instruction(instruction)
         if not isinstance(clip, Clip):
             raise EditError(f"edit() needs a Clip, got {type(clip).__name__}")
-        check_length(clip)
-        indices = frame_indices(clip, frames)
-        is_cancelled = _cancel_check(cancel)
-        steps = int(self.defaults["steps"] if steps is None else steps)
-        guidance = float(self.defaults["guidance"] if guidance is None else guidance)
-        strength = float(self.defaults["coordinator_strength"] if coordinator_strength is None else coordinator_strength)
-        coord_steps = int(self.defaults["coordinator_steps"] if coordinator_steps is None else coordinator_steps)
-        if steps < 1:
-            raise EditError(f"steps must be at least 1, got {steps}")
-        if strength != 0.0 and self.coordinator is None:
-            strength = 0.0  # no coordinator shipped: plain classifier-free guidance
+        settings = self.default_settings if settings is None else settings
+        if not isinstance(settings, EditSettings):
+            raise TypeError(f"settings must be an EditSettings (Editor.settings(...)), got {type(settings).__name__}")
+        indices = settings.validate(clip, schedule_steps=self.schedule.num_steps)
+        if settings.coordinator_strength != 0.0 and self.coordinator is None:
+            settings = settings.replace(coordinator_strength=0.0)  # no coordinator shipped: plain guidance
+        is_cancelled = cancel_check(cancel)
         report = progress or (lambda fraction, stage: None)
 
         def checkpoint():
-            if is_cancelled():
-                raise Cancelled("motion edit cancelled")
+            raise_if_cancelled(is_cancelled)
 
         with self._lock:
             self.stats = stats = EditStats()
@@ -438,7 +379,7 @@ class Editor:
             stats.stages["keypoints_s"] = time.perf_counter() - t0
 
             t1 = time.perf_counter()
-            embedding = self.embed(text)
+            embedding = self._embed_checked(text)
             stats.stages["text_s"] = time.perf_counter() - t1
 
             def on_step(done: int, total: int) -> None:
@@ -447,26 +388,21 @@ class Editor:
             t2 = time.perf_counter()
             edited_model = edit_keypoints(
                 model_kp, embedding, self.denoise_fn,
-                self.coordinator_grad_fn if (self.coordinator is not None and strength != 0.0) else None,
-                self.normalizer, edit_frames=mask, seed=int(seed), steps=steps, guidance=guidance,
-                coordinator_strength=strength, coordinator_steps=coord_steps,
-                coordinator_t_max=self.defaults["coordinator_t_max"], progress=on_step,
-                cancel=is_cancelled, prediction=self.prediction, schedule=self.schedule)
+                self.coordinator_grad_fn if (self.coordinator is not None and settings.coordinator_strength != 0.0)
+                else None, self.normalizer, settings, edit_frames=mask, scheduler=self.scheduler,
+                prediction=self.prediction, progress=on_step, cancel=is_cancelled)
             stats.stages["sampler_s"] = time.perf_counter() - t2
-            stats.windows_sampled = stats.denoiser_calls // max(steps, 1)
+            stats.windows_sampled = stats.denoiser_calls // settings.steps
             if not np.isfinite(edited_model).all():
                 raise ModelOutputError("the edit produced non-finite keypoints; try another seed or reinstall the weights")
             checkpoint()
             report(0.9, "fitting")
-            result = self.reconstruct(clip, model_kp, edited_model, indices, clean_feet=clean_feet,
+            result = self.reconstruct(clip, model_kp, edited_model, indices, clean_feet=settings.clean_feet,
                                       full_keypoints=full, stats=stats, checkpoint=checkpoint,
-                                      keep_root_path=keep_root_path)
+                                      keep_root_path=settings.keep_root_path)
             stats.stages["total_s"] = time.perf_counter() - t0
         meta = dict(clip.meta)
-        meta.update({"instruction": text, "seed": int(seed), "steps": steps, "guidance": guidance,
-                     "coordinator_strength": strength, "model_version": self.model_version,
-                     "keep_root_path": bool(keep_root_path),
-                     "frames": None if frames is None else [int(frames[0]), int(frames[1])]})
+        meta.update({"instruction": text, "model_version": self.model_version, "settings": settings.as_dict()})
         report(1.0, "done")
         return result.with_(meta=meta)
 
@@ -542,35 +478,25 @@ def clear_editors() -> None:
         _EDITORS.clear()
 
 
-def edit(clip: Clip, instruction: str, frames=None, *, seed: int = 0, steps: int | None = None,
-         guidance: float | None = None, coordinator_strength: float | None = None,
-         progress: ProgressFn | None = None, cancel=None, weights=None, clean_feet: bool = True,
-         keep_root_path: bool = False) -> Clip:
+def edit(clip: Clip, instruction: str, settings: EditSettings | None = None, *, weights=None,
+         progress: ProgressFn | None = None, cancel=None) -> Clip:
     """Edit ``clip`` (any fps, any SMPL-X-tree skeleton) by a text ``instruction``; returns a new Clip.
 
-    * ``frames``: ``(first, last)`` inclusive, in the clip's own frame numbers (``clip.start_frame``
-      based): only those frames change, every frame outside is the original's keys exactly; ``None``
-      edits the whole clip.
-    * ``seed``: the result is deterministic for a seed. ``steps``/``guidance``/``coordinator_strength``
-      default to the weights manifest's ``sampler_defaults``.
+    * ``settings``: one :class:`~core.settings.EditSettings` (frame range, seed, steps, guidance, root
+      guidance, coordinator, clean feet, keep root path); build it on the model's defaults with
+      ``get_editor(weights).settings(seed=3, frames=(20, 80), ...)``; ``None``: the model's defaults.
+      ``frames=(first, last)`` is inclusive, in the clip's own frame numbers (``clip.start_frame``
+      based): only those frames change, every frame outside is the original's keys exactly. The result
+      is deterministic for a seed. ``keep_root_path``: the pelvis keeps the original's ground path
+      (:func:`hold_root_path`); the edit still sets its height, heading and the body around it.
     * ``progress(fraction in [0, 1], stage: str)`` is called as the edit advances; ``cancel`` is a
       callable returning True or a ``threading.Event`` (checked before every denoising step and
       between stages) and raises :class:`Cancelled`.
     * ``weights``: weights folder / Manifest / :class:`Editor` (default: the shipped weights).
-    * ``clean_feet``: pin planted feet of the result (default on).
-    * ``keep_root_path``: the pelvis keeps the original's ground path (:func:`hold_root_path`); the edit
-      still sets its height, heading and the body around it (default off: the model may change where
-      the character goes, e.g. a slower "old man" walk).
 
-    The result has the input's fps, skeleton and start_frame; ``meta`` records the instruction,
-    seed and settings. Errors: :class:`InstructionError`, :class:`ClipTooShortError`,
-    :class:`FrameRangeError`, :class:`WeightsUnavailableError`, :class:`ModelOutputError` (all
+    The result has the input's fps, skeleton and start_frame; ``meta`` records the instruction, the
+    model version and the settings that ran (``meta["settings"]``, :meth:`EditSettings.as_dict`).
+    Errors: :class:`InstructionError`, :class:`ClipTooShortError`, :class:`FrameRangeError`,
+    :class:`SettingsError`, :class:`WeightsUnavailableError`, :class:`ModelOutputError` (all
     :class:`EditError`)."""
-    check_instruction(instruction)
-    if isinstance(clip, Clip):
-        check_length(clip)
-        frame_indices(clip, frames)
-    editor = get_editor(weights)
-    return editor.edit(clip, instruction, frames, seed=seed, steps=steps, guidance=guidance,
-                       coordinator_strength=coordinator_strength, progress=progress, cancel=cancel,
-                       clean_feet=clean_feet, keep_root_path=keep_root_path)
+    return get_editor(weights).edit(clip, instruction, settings, progress=progress, cancel=cancel)

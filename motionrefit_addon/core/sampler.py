@@ -17,14 +17,19 @@ Per window (16 frames at :data:`~.axes.MODEL_FPS`, 2 clean context frames, see :
 1. the original window is canonicalised by its own first frame, the 2 context frames (the previous
    window's last two generated frames; the original's first two for window 0) by the first context frame;
    both are normalised to features;
-2. DDIM from ``N(0, I)`` over ``steps`` steps; each step: write the clean context into ``x_t``, one batch-2
-   call (cond + uncond), classifier-free guidance ``pred = cond + guidance * (cond - uncond)`` (so guidance 0
-   is the plain conditional model; the reference's ``eps_u + 3 (eps_c - eps_u)`` is guidance 2), x0 estimate
+2. from ``N(0, I)`` over the scheduler's ``steps`` steps (:mod:`.schedulers`; DDIM in the add-on); each step:
+   write the clean context into ``x_t``, one batch-2 call (cond + uncond), classifier-free guidance
+   ``pred = cond + w * (cond - uncond)`` per channel, ``w = guidance`` (so guidance 0 is the plain
+   conditional model; the reference's ``eps_u + 3 (eps_c - eps_u)`` is guidance 2) except on the 3 root
+   (pelvis) channels, where ``w = root_guidance`` when it is set, x0 estimate
    clamped to ``[-1, 1]``; in the final ``coordinator_steps`` steps ``x0 += coordinator_strength * grad`` of the
    natural probability (clamped again), but only at steps ``t <= coordinator_t_max`` (the noise levels the
    coordinator was trained at, ``coordinator.t_max`` of the training config; ``None``: every step);
-   context written back; DDIM update;
+   context written back; the scheduler's update (:meth:`.schedulers.Scheduler.step`);
 3. decode, map back to world with the context's frame, keep the 14 new frames.
+
+Every setting (seed, steps, guidance, root guidance, coordinator) comes in one
+:class:`~.settings.EditSettings`.
 
 Temporal edits: with ``edit_frames`` only the windows whose new frames touch the mask are sampled
 (progress indicators spread over those windows); every frame outside the mask is the original, exactly;
@@ -33,36 +38,40 @@ blend is no faster than the faster of the original and the edit (see :func:`blen
 """
 from __future__ import annotations
 
+import copy
 from typing import Callable
 
 import numpy as np
 
 from .canonical import window_frame
-from .diffusion import DEFAULT_PREDICTION, DEFAULT_SAMPLING_STEPS, NoiseSchedule
+from .diffusion import DEFAULT_PREDICTION
+from .errors import Cancelled, cancel_check, raise_if_cancelled
 from .normalize import FEATURES, Normalizer
+from .schedulers import DDIMScheduler, Scheduler
+from .settings import EditSettings
 from .skeleton import NUM_KEYPOINTS
 from .windows import CONTEXT, STRIDE, WINDOW, pad_to_windows, progress_indicators, window_starts
 
 TEXT_DIM = 384
-DEFAULT_GUIDANCE = 2.0
-DEFAULT_COORDINATOR_STRENGTH = 0.0
-DEFAULT_COORDINATOR_STEPS = 5
+#: Feature channels of the root (pelvis keypoint, x y z): the ones ``root_guidance`` weighs.
+ROOT_CHANNELS = 3
 MIN_RAMP, MAX_RAMP = 2, 8   #: cross-fade lengths (model frames) tried at the ends of a temporal edit
 
 DenoiseFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 CoordinatorGradFn = Callable[[np.ndarray, np.ndarray], tuple]
 
 
-class Cancelled(Exception):
-    """Raised by :func:`edit_keypoints` when its ``cancel`` flag is set (checked before every step)."""
+__all__ = ["Cancelled", "edit_keypoints", "sample_window", "blend_edit", "edited_windows", "guidance_weights"]
 
 
-def _is_cancelled(cancel) -> bool:
-    if cancel is None:
-        return False
-    if hasattr(cancel, "is_set"):
-        return bool(cancel.is_set())
-    return bool(cancel())
+def guidance_weights(settings: EditSettings):
+    """The classifier-free guidance weight ``w``: the scalar ``guidance``, or, when ``root_guidance`` differs
+    from it, ``(84,)`` float64 weights with ``root_guidance`` on the :data:`ROOT_CHANNELS` root channels."""
+    if settings.root_guidance is None or settings.root_guidance == settings.guidance:
+        return settings.guidance
+    w = np.full(FEATURES, settings.guidance, dtype=np.float64)
+    w[:ROOT_CHANNELS] = settings.root_guidance
+    return w
 
 
 def edited_windows(num_frames: int, edit_frames: np.ndarray | None) -> list[int]:
@@ -139,12 +148,12 @@ def blend_edit(original: np.ndarray, generated: np.ndarray, edit_frames: np.ndar
 
 def sample_window(original_window: np.ndarray, context: np.ndarray, text_embedding: np.ndarray,
                   progress_value: float, denoise_fn: DenoiseFn, coordinator_grad_fn: CoordinatorGradFn | None,
-                  normalizer: Normalizer, schedule: NoiseSchedule, rng: np.random.Generator, *,
-                  steps: int, guidance: float, coordinator_strength: float, coordinator_steps: int,
-                  prediction: str, coordinator_t_max: int | None = None, before_step: Callable[[], None] | None = None,
+                  normalizer: Normalizer, scheduler: Scheduler, rng: np.random.Generator, settings: EditSettings, *,
+                  prediction: str, before_step: Callable[[], None] | None = None,
                   after_step: Callable[[], None] | None = None) -> np.ndarray:
     """Generate one window. ``original_window (16,28,3)`` and ``context (2,28,3)`` are world keypoints
-    (metres, Y-up); returns the generated window ``(16,28,3)`` in world space (frames 0-1 = context)."""
+    (metres, Y-up); returns the generated window ``(16,28,3)`` in world space (frames 0-1 = context).
+    ``scheduler`` has had ``set_timesteps(settings.steps)``."""
     orig_canon = window_frame(original_window).to_canonical(original_window)
     frame = window_frame(context)
     orig_feat = normalizer.encode(orig_canon).astype(np.float64)                 # (16, 84)
@@ -155,7 +164,10 @@ def sample_window(original_window: np.ndarray, context: np.ndarray, text_embeddi
     orig_in = np.stack([orig_feat, orig_feat]).astype(np.float32)
     prog_in = np.full(2, progress_value, np.float32)
 
-    timesteps = schedule.ddim_timesteps(steps)
+    schedule = scheduler.schedule
+    timesteps = scheduler.timesteps
+    w = guidance_weights(settings)
+    strength, t_max = settings.coordinator_strength, settings.coordinator_t_max
     x = rng.standard_normal((WINDOW, FEATURES))
     x0 = x
     for i, t in enumerate(timesteps):
@@ -165,19 +177,17 @@ def sample_window(original_window: np.ndarray, context: np.ndarray, text_embeddi
         x_in = np.stack([x, x]).astype(np.float32)
         out = np.asarray(denoise_fn(x_in, orig_in, np.full(2, float(t), np.float32), text, prog_in),
                          dtype=np.float64)
-        pred = out[0] + guidance * (out[0] - out[1])
+        pred = out[0] + w * (out[0] - out[1])
         x0 = np.clip(schedule.x0_from_prediction(x, t, pred, prediction), -1.0, 1.0)
-        if (coordinator_grad_fn is not None and coordinator_strength != 0.0 and i >= len(timesteps) - coordinator_steps
-                and (coordinator_t_max is None or t <= coordinator_t_max)):
+        if (coordinator_grad_fn is not None and strength != 0.0 and i >= len(timesteps) - settings.coordinator_steps
+                and (t_max is None or t <= t_max)):
             x0[:CONTEXT] = ctx_feat
             _, grad = coordinator_grad_fn(x0[None].astype(np.float32), np.zeros(1, np.float32))
             grad = np.asarray(grad, dtype=np.float64).reshape(WINDOW, FEATURES)
             grad[:CONTEXT] = 0.0
-            x0 = np.clip(x0 + coordinator_strength * grad, -1.0, 1.0)
+            x0 = np.clip(x0 + strength * grad, -1.0, 1.0)
         x0[:CONTEXT] = ctx_feat
-        eps = schedule.eps_from_x0(x, t, x0)
-        t_prev = int(timesteps[i + 1]) if i + 1 < len(timesteps) else -1
-        x = schedule.ddim_step(x0, eps, t_prev)
+        x = scheduler.step(x0, t, x, rng)
         if after_step is not None:
             after_step()
     x0[:CONTEXT] = ctx_feat
@@ -185,42 +195,39 @@ def sample_window(original_window: np.ndarray, context: np.ndarray, text_embeddi
 
 
 def edit_keypoints(original: np.ndarray, text_embedding: np.ndarray, denoise_fn: DenoiseFn,
-                   coordinator_grad_fn: CoordinatorGradFn | None, normalizer: Normalizer, *,
-                   edit_frames: np.ndarray | None = None, seed: int = 0,
-                   steps: int = DEFAULT_SAMPLING_STEPS, guidance: float = DEFAULT_GUIDANCE,
-                   coordinator_strength: float = DEFAULT_COORDINATOR_STRENGTH,
-                   coordinator_steps: int = DEFAULT_COORDINATOR_STEPS,
-                   coordinator_t_max: int | None = None,
-                   progress: Callable[[int, int], None] | None = None, cancel=None,
-                   prediction: str = DEFAULT_PREDICTION, schedule: NoiseSchedule | None = None) -> np.ndarray:
+                   coordinator_grad_fn: CoordinatorGradFn | None, normalizer: Normalizer, settings: EditSettings, *,
+                   edit_frames: np.ndarray | None = None, scheduler: Scheduler | None = None,
+                   prediction: str = DEFAULT_PREDICTION, progress: Callable[[int, int], None] | None = None,
+                   cancel=None) -> np.ndarray:
     """Edit a keypoint sequence with the text instruction embedded as ``text_embedding (384,)``.
 
     ``original``: ``(F, 28, 3)`` world keypoints (metres, Y-up) at the model rate, ``F >= 16``.
+    ``settings``: seed, steps, guidance, root guidance and coordinator settings (its ``frames``,
+    ``clean_feet`` and ``keep_root_path`` belong to the engine and are not read here).
     ``edit_frames``: optional bool mask ``(F,)`` of the frames to edit (``None``: all).
-    ``coordinator_t_max``: coordinator guidance only at diffusion steps ``t <= coordinator_t_max`` (the
-    steps it was trained at; the weights manifest's ``sampler_defaults``); ``None``: no limit.
+    ``scheduler``: the step rule (default: DDIM on the default noise schedule); the sampler works on a copy.
     ``progress(done_steps, total_steps)`` is called after every denoising step; ``cancel`` (a callable
     returning bool, or an object with ``is_set()``) is checked before every step and raises
-    :class:`Cancelled`. Deterministic for ``seed``. Returns the edited ``(F, 28, 3)`` world keypoints.
+    :class:`Cancelled`. Deterministic for ``settings.seed``. Returns the edited ``(F, 28, 3)`` world keypoints.
     """
     original = np.asarray(original, dtype=np.float64)
     if original.ndim != 3 or original.shape[1:] != (NUM_KEYPOINTS, 3):
         raise ValueError(f"original must be (frames, {NUM_KEYPOINTS}, 3) keypoints, got {original.shape}")
+    if not isinstance(settings, EditSettings):
+        raise TypeError(f"settings must be an EditSettings, got {type(settings).__name__}")
     num_frames = original.shape[0]
-    if coordinator_strength != 0.0 and coordinator_grad_fn is None:
+    if settings.coordinator_strength != 0.0 and coordinator_grad_fn is None:
         raise ValueError("coordinator_strength is non-zero but no coordinator_grad_fn was given")
-    schedule = schedule or NoiseSchedule()
+    scheduler = copy.copy(scheduler) if scheduler is not None else DDIMScheduler()
+    scheduler.set_timesteps(settings.steps)
+    is_cancelled = cancel_check(cancel)
     todo = edited_windows(num_frames, edit_frames)
     padded = pad_to_windows(original)
     generated = padded.copy()
     pis = progress_indicators(len(todo))
-    rng = np.random.default_rng(seed)
-    total = len(todo) * steps
+    rng = np.random.default_rng(settings.seed)
+    total = len(todo) * len(scheduler.timesteps)
     done = 0
-
-    def before_step():
-        if _is_cancelled(cancel):
-            raise Cancelled("motion edit cancelled")
 
     def after_step():
         nonlocal done
@@ -231,10 +238,9 @@ def edit_keypoints(original: np.ndarray, text_embedding: np.ndarray, denoise_fn:
     for pi, k in zip(pis, todo):
         s = k * STRIDE
         window = sample_window(padded[s:s + WINDOW], generated[s:s + CONTEXT], text_embedding, float(pi),
-                               denoise_fn, coordinator_grad_fn, normalizer, schedule, rng, steps=steps,
-                               guidance=guidance, coordinator_strength=coordinator_strength,
-                               coordinator_steps=coordinator_steps, prediction=prediction,
-                               coordinator_t_max=coordinator_t_max, before_step=before_step, after_step=after_step)
+                               denoise_fn, coordinator_grad_fn, normalizer, scheduler, rng, settings,
+                               prediction=prediction, before_step=lambda: raise_if_cancelled(is_cancelled),
+                               after_step=after_step)
         generated[s + CONTEXT:s + WINDOW] = window[CONTEXT:]
 
     generated = generated[:num_frames]

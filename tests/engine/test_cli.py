@@ -1,5 +1,5 @@
 """The CLI (motionrefit_addon/cli.py) through run(argv) in-process and `python -m motionrefit_addon`
-subprocesses: argument errors, .npz/.bvh/.usda outputs, atomic writes, batch isolation, bench."""
+subprocesses: argument errors, .npz/.bvh/.usda outputs, atomic writes, batch isolation."""
 from __future__ import annotations
 
 import json
@@ -42,7 +42,7 @@ def _pm(*args, cwd=REPO, timeout=300):
 def test_help_and_usage_codes(capsys):
     assert run(["--help"]) == 0
     assert "edit" in capsys.readouterr().out
-    for sub in ("edit", "batch", "export-usd", "import-bvh", "demo", "bench"):
+    for sub in ("edit", "batch", "export-usd", "import-bvh", "demo"):
         assert run([sub, "--help"]) == 0
     assert run([]) == 2
     assert run(["frobnicate"]) == 2
@@ -196,40 +196,3 @@ def test_batch_all_ok_and_bad_json(inputs, tmp_path, tiny_weights, capsys):
     assert "not a readable JSON" in capsys.readouterr().err
     (tmp_path / "obj.json").write_text('{"jobs": 3}')
     assert run(["batch", tmp_path / "obj.json"]) == 1
-
-
-# ---------------------------------------------------------------------------------- bench
-def test_bench_last_line_is_json(tiny_weights, capsys):
-    assert run(["bench", "--seconds", "3", "--weights", tiny_weights, "--steps", "2", "--no-reference"]) == 0
-    out = capsys.readouterr().out
-    last = out.strip().splitlines()[-1]
-    summary = json.loads(last)
-    for key in ("e2e_s", "fit_s", "peak_mb", "sampler_s", "denoiser_calls", "reference_s", "speedup",
-                "reference_skipped", "reference_extrapolated"):
-        assert key in summary
-    assert summary["reference_s"] is None and summary["speedup"] is None
-    assert "reference loop: skipped" in out and summary["reference_skipped"]
-    assert summary["clip_frames"] == 91 and summary["denoiser_calls"] == summary["windows"] * 2 > 0
-    assert 0 < summary["fit_s"] < summary["e2e_s"]
-
-
-def test_bench_reference_row_skipped_without_checkpoint(tiny_weights, tmp_path, capsys):
-    missing = tmp_path / "nope.pt"
-    assert run(["bench", "--seconds", "3", "--weights", tiny_weights, "--steps", "2",
-                "--reference-checkpoint", str(missing)]) == 0
-    out = capsys.readouterr().out
-    summary = json.loads(out.strip().splitlines()[-1])
-    assert summary["reference_s"] is None and summary["speedup"] is None
-    assert str(missing) in summary["reference_skipped"] and "reference loop: skipped" in out
-
-
-def test_bench_reference_default_is_the_checkpoint_the_weights_came_from():
-    from types import SimpleNamespace
-
-    from motionrefit_addon.bench import REPO, exported_from
-
-    rel = SimpleNamespace(export={"checkpoint": {"path": "checkpoints/shipped/last.pt"}})
-    assert exported_from(rel) == REPO / "checkpoints" / "shipped" / "last.pt"
-    absolute = SimpleNamespace(export={"checkpoint": {"path": "/data/run7/last.pt"}})
-    assert str(exported_from(absolute)) == "/data/run7/last.pt"
-    assert exported_from(SimpleNamespace(export={})) is None

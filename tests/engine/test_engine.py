@@ -49,7 +49,8 @@ def test_edit_end_to_end(editor, walk6):
     assert fractions == sorted(fractions) and fractions[-1] == 1.0 and seen[-1][1] == "done"
     assert any(s == "denoising" for _, s in seen)
     # network calls: one batched cond+uncond call per step and window
-    steps = editor.defaults["steps"]
+    steps = editor.default_settings.steps
+    assert out.meta["settings"] == editor.default_settings.as_dict()    # the settings, stored whole
     assert editor.stats.denoiser_calls == editor.stats.windows_sampled * steps > 0
 
 
@@ -65,20 +66,20 @@ def test_hold_root_path_moves_only_along_the_ground():
 def test_keep_root_path_follows_the_original_over_the_ground(editor, walk6):
     """Random tiny weights wander off anywhere; with keep_root_path the pelvis keeps the walk's ground path
     (to the fit's and detail restoration's precision), and the body is still the edit."""
-    free = editor.edit(walk6, "raise the left arm higher", seed=4, clean_feet=False)
-    held = editor.edit(walk6, "raise the left arm higher", seed=4, clean_feet=False, keep_root_path=True)
+    free = editor.edit(walk6, "raise the left arm higher", editor.settings(seed=4, clean_feet=False))
+    held = editor.edit(walk6, "raise the left arm higher", editor.settings(seed=4, clean_feet=False, keep_root_path=True))
     pelvis = lambda c: joint_positions(c)[:, JOINT_INDEX["pelvis"]]   # noqa: E731
     off = lambda c: np.linalg.norm((pelvis(c) - pelvis(walk6))[:, [0, 2]], axis=-1)   # noqa: E731 (Y-up model space)
     assert off(free).max() > 0.05
     assert off(held).max() < 0.01
-    assert held.meta["keep_root_path"] is True and free.meta["keep_root_path"] is False
+    assert held.meta["settings"]["keep_root_path"] is True and free.meta["settings"]["keep_root_path"] is False
     assert not np.allclose(held.rotations, walk6.rotations)
 
 
 def test_edit_is_deterministic_per_seed(editor, walk6):
-    a = editor.edit(walk6, "wave", seed=3)
-    b = editor.edit(walk6, "wave", seed=3)
-    c = editor.edit(walk6, "wave", seed=4)
+    a = editor.edit(walk6, "wave", editor.settings(seed=3))
+    b = editor.edit(walk6, "wave", editor.settings(seed=3))
+    c = editor.edit(walk6, "wave", editor.settings(seed=4))
     np.testing.assert_array_equal(a.rotations, b.rotations)
     np.testing.assert_array_equal(a.root_positions, b.root_positions)
     assert not np.array_equal(a.rotations, c.rotations)
@@ -86,8 +87,8 @@ def test_edit_is_deterministic_per_seed(editor, walk6):
 
 def test_module_level_edit_reuses_editor(tiny_weights, walk6):
     first = engine.get_editor(tiny_weights)
-    out = engine.edit(walk6, "kick", weights=tiny_weights, steps=2)
-    assert engine.get_editor(tiny_weights) is first and out.meta["steps"] == 2
+    out = engine.edit(walk6, "kick", engine.get_editor(tiny_weights).settings(steps=2), weights=tiny_weights)
+    assert engine.get_editor(tiny_weights) is first and out.meta["settings"]["steps"] == 2
     assert "kick" in first._text_cache
 
 
@@ -107,7 +108,7 @@ def test_other_rate_and_skeleton(editor):
 
 def test_temporal_edit_copies_outside_exactly_and_seams_are_smooth(editor, walk6):
     first, last = 41, 130                                            # clip frame numbers (start_frame 1)
-    out = editor.edit(walk6, "raise the left arm higher", frames=(first, last))
+    out = editor.edit(walk6, "raise the left arm higher", editor.settings(frames=(first, last)))
     ia, ib = first - walk6.start_frame, last - walk6.start_frame
     np.testing.assert_array_equal(out.rotations[:ia], walk6.rotations[:ia])
     np.testing.assert_array_equal(out.rotations[ib + 1:], walk6.rotations[ib + 1:])
@@ -122,7 +123,7 @@ def test_temporal_edit_copies_outside_exactly_and_seams_are_smooth(editor, walk6
 
 
 def test_temporal_edit_range_shorter_than_a_window(editor, walk6):
-    out = editor.edit(walk6, "raise the left arm", frames=(90, 95))
+    out = editor.edit(walk6, "raise the left arm", editor.settings(frames=(90, 95)))
     np.testing.assert_array_equal(out.rotations[:89], walk6.rotations[:89])
     np.testing.assert_array_equal(out.rotations[95:], walk6.rotations[95:])
 
@@ -143,14 +144,14 @@ def test_clip_too_short(editor):
     msg = str(info.value)
     assert "16 frames at 10 fps" in msg and "1.5 s" in msg and "46 frames at 30 fps" in msg
     assert engine.min_frames(30.0) == 46 and engine.min_frames(24.0) == 37
-    editor.edit(walk_clip(1.5, 30.0), "raise the left arm", steps=1)  # exactly one window is fine
+    editor.edit(walk_clip(1.5, 30.0), "raise the left arm", editor.settings(steps=1))  # exactly one window is fine
 
 
 @pytest.mark.parametrize("frames,match", [((0, 50), "outside"), ((100, 400), "outside"), ((80, 40), "reversed"),
                                           (("a", 3), "pair"), ((1.5, 9), "pair"), (5, "pair")])
 def test_bad_frame_range(editor, walk6, frames, match):
     with pytest.raises(engine.FrameRangeError, match=match):
-        editor.edit(walk6, "raise the left arm", frames=frames)
+        editor.edit(walk6, "raise the left arm", editor.settings(frames=frames))
 
 
 def test_missing_weights(tmp_path, walk6):

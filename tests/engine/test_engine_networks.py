@@ -46,7 +46,7 @@ def test_engine_runs_the_exported_denoiser(network_weights, walk6):
     folder, args, reference = network_weights
     editor = engine.Editor(folder)
     np.testing.assert_allclose(editor.denoise_fn(*args), reference, atol=1e-4)
-    out = editor.edit(walk6, "raise the left arm higher", frames=(31, 150), steps=3)
+    out = editor.edit(walk6, "raise the left arm higher", editor.settings(frames=(31, 150), steps=3))
     assert out.num_frames == walk6.num_frames and np.isfinite(out.rotations).all()
     np.testing.assert_array_equal(out.rotations[:30], walk6.rotations[:30])
     np.testing.assert_array_equal(out.rotations[150:], walk6.rotations[150:])
@@ -75,16 +75,16 @@ def test_shipped_weights_edit_a_walk():
     editor = engine.Editor(manifest)
     clip = walk_clip(10.0, 30.0)
     t = time.perf_counter()
-    out = editor.edit(clip, "raise the left arm higher", seed=1)
+    out = editor.edit(clip, "raise the left arm higher", editor.settings(seed=1))
     seconds = time.perf_counter() - t
-    again = editor.edit(clip, "raise the left arm higher", seed=1)
+    again = editor.edit(clip, "raise the left arm higher", editor.settings(seed=1))
     np.testing.assert_array_equal(out.rotations, again.rotations)
     assert np.isfinite(out.rotations).all() and np.isfinite(out.root_positions).all()
     legs = [JOINT_INDEX[n] for n in ("left_knee", "right_knee", "left_ankle", "right_ankle")]
     leg_cm = np.median(np.linalg.norm(joint_positions(out)[:, legs] - joint_positions(clip)[:, legs], axis=-1)) * 100
     print(f"\nshipped weights {manifest.model_version!r}: 10 s clip edited in {seconds:.2f} s, "
           f"legs median change {leg_cm:.2f} cm, stats {editor.stats.as_dict()}")
-    part = editor.edit(clip, "raise the left arm higher", frames=(61, 180), seed=1)
+    part = editor.edit(clip, "raise the left arm higher", editor.settings(frames=(61, 180), seed=1))
     np.testing.assert_array_equal(part.rotations[:60], clip.rotations[:60])
     np.testing.assert_array_equal(part.rotations[180:], clip.rotations[180:])
     assert seconds < 120.0

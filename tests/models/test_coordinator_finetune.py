@@ -80,9 +80,10 @@ def test_velocity_features_flag_defaults_to_the_old_network():
 
 
 def test_sampler_guides_only_at_steps_up_to_t_max():
-    from motionrefit_addon.core.diffusion import NoiseSchedule
+    from motionrefit_addon.core.schedulers import DDIMScheduler
     from motionrefit_addon.core.normalize import Normalizer
     from motionrefit_addon.core.sampler import edit_keypoints
+    from motionrefit_addon.core.settings import EditSettings
     from tests.models.synthetic import synthetic_sequence
 
     from models.networks import Denoiser, DenoiserConfig, numpy_denoise_fn
@@ -98,15 +99,15 @@ def test_sampler_guides_only_at_steps_up_to_t_max():
 
     norm = Normalizer(np.array([-1.0, -0.1, -1.0]), np.array([1.0, 1.9, 1.0]))
     seq = synthetic_sequence(16, seed=3)
-    timesteps = NoiseSchedule().ddim_timesteps(10)                   # ... 44 33 22 11 0
+    timesteps = DDIMScheduler().set_timesteps(10)                   # ... 44 33 22 11 0
     kw = dict(steps=10, coordinator_strength=0.5, coordinator_steps=5)
-    edit_keypoints(seq, np.zeros(384, np.float32), den, counting, norm, **kw)
+    edit_keypoints(seq, np.zeros(384, np.float32), den, counting, norm, EditSettings(**kw))
     assert len(calls) == 5
     calls.clear()
-    gated = edit_keypoints(seq, np.zeros(384, np.float32), den, counting, norm, coordinator_t_max=20, **kw)
+    gated = edit_keypoints(seq, np.zeros(384, np.float32), den, counting, norm, EditSettings(coordinator_t_max=20, **kw))
     assert len(calls) == int((timesteps[-5:] <= 20).sum()) == 2
     calls.clear()
-    plain = edit_keypoints(seq, np.zeros(384, np.float32), den, counting, norm, coordinator_t_max=-1, **kw)
+    plain = edit_keypoints(seq, np.zeros(384, np.float32), den, counting, norm, EditSettings(coordinator_t_max=-1, **kw))
     assert not calls and not np.allclose(gated, plain)
 
 

@@ -34,19 +34,9 @@ def test_q_sample_and_conversions_round_trip():
         s.x0_from_prediction(x_t, t, eps, "v")
 
 
-def test_ddim_timesteps_and_oracle_sampling_recovers_x0():
-    s = NoiseSchedule()
-    ts = s.ddim_timesteps(25)
-    assert ts[0] == 99 and ts[-1] == 0 and len(ts) == 25 and np.all(np.diff(ts) < 0)
-    with pytest.raises(ValueError):
-        s.ddim_timesteps(0)
-    rng = np.random.default_rng(1)
-    target = rng.uniform(-1, 1, (16, 84))
-    x = rng.standard_normal((16, 84))
-    for i, t in enumerate(ts):           # a perfect x0 predictor: DDIM must land exactly on it
-        eps = s.eps_from_x0(x, t, target)
-        x = s.ddim_step(target, eps, int(ts[i + 1]) if i + 1 < len(ts) else -1)
-    np.testing.assert_allclose(x, target, atol=1e-9)
+def test_schedule_rejects_a_step_count_below_one():
+    with pytest.raises(ValueError, match="num_steps must be a whole number of at least 1, got -5"):
+        NoiseSchedule.from_dict({"num_steps": -5})
 
 
 def test_schedule_dict_round_trip():

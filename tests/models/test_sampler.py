@@ -10,6 +10,7 @@ from models.networks import (Coordinator, CoordinatorConfig, Denoiser, DenoiserC
 from motionrefit_addon.core.canonical import canonicalize  # noqa: E402
 from motionrefit_addon.core.normalize import Normalizer  # noqa: E402
 from motionrefit_addon.core.sampler import Cancelled, blend_edit, edit_keypoints, edited_windows  # noqa: E402
+from motionrefit_addon.core.settings import EditSettings  # noqa: E402
 from motionrefit_addon.core.windows import window_starts  # noqa: E402
 
 from tests.models.synthetic import SyntheticTripletSampler, synthetic_sequence  # noqa: E402
@@ -42,9 +43,9 @@ def _text(seed=0):
 def test_output_shape_context_and_determinism(nets, normalizer, motion):
     den, coord = nets
     kw = dict(steps=6, coordinator_strength=0.05, coordinator_steps=2)
-    a = edit_keypoints(motion, _text(), den, coord, normalizer, seed=7, **kw)
-    b = edit_keypoints(motion, _text(), den, coord, normalizer, seed=7, **kw)
-    c = edit_keypoints(motion, _text(), den, coord, normalizer, seed=8, **kw)
+    a = edit_keypoints(motion, _text(), den, coord, normalizer, EditSettings(seed=7, **kw))
+    b = edit_keypoints(motion, _text(), den, coord, normalizer, EditSettings(seed=7, **kw))
+    c = edit_keypoints(motion, _text(), den, coord, normalizer, EditSettings(seed=8, **kw))
     assert a.shape == motion.shape and np.all(np.isfinite(a))
     np.testing.assert_array_equal(a, b)
     assert np.abs(a - c).max() > 1e-3
@@ -67,10 +68,10 @@ def test_uncond_row_is_batched_and_zero_text_and_guidance_zero_is_conditional(ne
         out[1] = 123.0                                     # ignored when guidance == 0
         return out
 
-    ref = edit_keypoints(motion, _text(), spy, None, normalizer, seed=1, steps=5, guidance=0.0)
+    ref = edit_keypoints(motion, _text(), spy, None, normalizer, EditSettings(seed=1, steps=5, guidance=0.0))
     assert len(seen) == 3 * 5 and seen[:5] == [99.0, 74.0, 50.0, 25.0, 0.0]
     np.testing.assert_array_equal(
-        ref, edit_keypoints(motion, _text(), garbage_uncond, None, normalizer, seed=1, steps=5, guidance=0.0))
+        ref, edit_keypoints(motion, _text(), garbage_uncond, None, normalizer, EditSettings(seed=1, steps=5, guidance=0.0)))
 
     def pre_guided(x_t, original, t, text, progress):      # cond + 2 (cond - uncond), computed here
         out = den(x_t, original, t, text, progress)
@@ -78,19 +79,19 @@ def test_uncond_row_is_batched_and_zero_text_and_guidance_zero_is_conditional(ne
         return out
 
     np.testing.assert_allclose(
-        edit_keypoints(motion, _text(), den, None, normalizer, seed=1, steps=5, guidance=2.0),
-        edit_keypoints(motion, _text(), pre_guided, None, normalizer, seed=1, steps=5, guidance=0.0), atol=1e-5)
+        edit_keypoints(motion, _text(), den, None, normalizer, EditSettings(seed=1, steps=5, guidance=2.0)),
+        edit_keypoints(motion, _text(), pre_guided, None, normalizer, EditSettings(seed=1, steps=5, guidance=0.0)), atol=1e-5)
 
 
 def test_coordinator_guidance_changes_the_result_only_when_enabled(nets, normalizer, motion):
     den, coord = nets
-    plain = edit_keypoints(motion, _text(), den, None, normalizer, seed=2, steps=5)
-    off = edit_keypoints(motion, _text(), den, coord, normalizer, seed=2, steps=5, coordinator_strength=0.0)
-    on = edit_keypoints(motion, _text(), den, coord, normalizer, seed=2, steps=5, coordinator_strength=5.0)
+    plain = edit_keypoints(motion, _text(), den, None, normalizer, EditSettings(seed=2, steps=5))
+    off = edit_keypoints(motion, _text(), den, coord, normalizer, EditSettings(seed=2, steps=5, coordinator_strength=0.0))
+    on = edit_keypoints(motion, _text(), den, coord, normalizer, EditSettings(seed=2, steps=5, coordinator_strength=5.0))
     np.testing.assert_array_equal(plain, off)
     assert np.abs(plain - on).max() > 1e-4
     with pytest.raises(ValueError, match="coordinator_grad_fn"):
-        edit_keypoints(motion, _text(), den, None, normalizer, steps=2, coordinator_strength=1.0)
+        edit_keypoints(motion, _text(), den, None, normalizer, EditSettings(steps=2, coordinator_strength=1.0))
 
 
 def test_temporal_edit_keeps_frames_outside_and_skips_untouched_windows(nets, normalizer):
@@ -106,18 +107,18 @@ def test_temporal_edit_keeps_frames_outside_and_skips_untouched_windows(nets, no
         calls.append(1)
         return den(*args)
 
-    out = edit_keypoints(motion, _text(), counting, None, normalizer, edit_frames=mask, seed=0, steps=4)
+    out = edit_keypoints(motion, _text(), counting, None, normalizer, EditSettings(seed=0, steps=4), edit_frames=mask)
     assert len(calls) == len(todo) * 4
     np.testing.assert_array_equal(out[~mask], motion[~mask])
     assert np.abs(out[mask] - motion[mask]).max() > 1e-3
     speed = np.linalg.norm(np.diff(out, axis=0), axis=-1).max(-1)
-    full = edit_keypoints(motion, _text(), den, None, normalizer, seed=0, steps=4)
+    full = edit_keypoints(motion, _text(), den, None, normalizer, EditSettings(seed=0, steps=4))
     orig_speed = np.linalg.norm(np.diff(motion, axis=0), axis=-1).max(-1).max()
     gen_speed = np.linalg.norm(np.diff(full[31:50], axis=0), axis=-1).max(-1).max()
     # the cross-fades at frames 31 and 49 are no faster than the faster of the two motions
     assert speed[29:33].max() <= max(orig_speed, gen_speed) * 1.5
     with pytest.raises(ValueError, match="mask"):
-        edit_keypoints(motion, _text(), den, None, normalizer, edit_frames=mask[:10], steps=2)
+        edit_keypoints(motion, _text(), den, None, normalizer, EditSettings(steps=2), edit_frames=mask[:10])
 
 
 def test_blend_edit_ramp_limits_speed():
@@ -143,7 +144,7 @@ def test_blend_edit_ramp_limits_speed():
 def test_progress_and_cancel(nets, normalizer, motion):
     den, _ = nets
     reports = []
-    edit_keypoints(motion, _text(), den, None, normalizer, steps=3, progress=lambda d, t: reports.append((d, t)))
+    edit_keypoints(motion, _text(), den, None, normalizer, EditSettings(steps=3), progress=lambda d, t: reports.append((d, t)))
     assert reports == [(i, 9) for i in range(1, 10)]
 
     class Flag:
@@ -154,14 +155,14 @@ def test_progress_and_cancel(nets, normalizer, motion):
             return Flag.calls > 4
 
     with pytest.raises(Cancelled):
-        edit_keypoints(motion, _text(), den, None, normalizer, steps=3, cancel=Flag())
+        edit_keypoints(motion, _text(), den, None, normalizer, EditSettings(steps=3), cancel=Flag())
 
 
 def test_windows_are_canonicalised_so_world_placement_does_not_matter(nets, normalizer, motion):
     den, _ = nets
     from motionrefit_addon.core.canonical import WindowFrame
     moved = WindowFrame(np.array([3.0, 0.0, -2.0]), 1.1).to_world(motion)
-    a = edit_keypoints(motion, _text(), den, None, normalizer, seed=5, steps=4)
-    b = edit_keypoints(moved, _text(), den, None, normalizer, seed=5, steps=4)
+    a = edit_keypoints(motion, _text(), den, None, normalizer, EditSettings(seed=5, steps=4))
+    b = edit_keypoints(moved, _text(), den, None, normalizer, EditSettings(seed=5, steps=4))
     np.testing.assert_allclose(canonicalize(a)[0], canonicalize(b)[0], atol=1e-4)
     assert window_starts(44) == [0, 14, 28]

@@ -13,7 +13,9 @@ bpy = pytest.importorskip("bpy")
 
 from motionrefit_addon.blender import compat  # noqa: E402
 from motionrefit_addon.blender.action_io import read_action  # noqa: E402
-from motionrefit_addon.blender.operators import EDIT_PROPERTY, edit_action_name, edit_metadata  # noqa: E402
+from motionrefit_addon.blender.edited_action import (EDIT_PROPERTY, edit_metadata, edited_action_name,  # noqa: E402
+                                                     stored_settings)
+from motionrefit_addon.core.settings import EditSettings  # noqa: E402
 
 
 def fcurve_snapshot(action, obj) -> dict:
@@ -152,10 +154,13 @@ def test_edit_creates_new_action_and_keeps_source(rig_with_action, tiny_weights)
     new = obj.animation_data.action
     assert new.name == "Walk | raise the left arm" and new != source
     meta = edit_metadata(new)
-    assert meta["instruction"] == "raise the left arm" and meta["seed"] == 5 and meta["steps"] == 10
-    assert meta["source_action"] == "Walk" and meta["previous_action"] == "Walk" and meta["frames"] == "all"
+    settings = meta["settings"]                              # the EditSettings, stored whole
+    assert meta["instruction"] == "raise the left arm" and settings["seed"] == 5 and settings["steps"] == 10
+    assert meta["source_action"] == "Walk" and meta["previous_action"] == "Walk" and "frames" not in settings
     assert meta["model_version"] == "tiny-random-test" and meta["quality"] == "DRAFT"
-    assert {"guidance", "coordinator_strength", "fps", "frame_start", "frame_count"} <= set(meta)
+    assert {"guidance", "coordinator_strength", "clean_feet", "keep_root_path"} <= set(settings)
+    assert {"fps", "frame_start", "frame_count"} <= set(meta)
+    assert stored_settings(new) == EditSettings.from_dict(settings) and stored_settings(new).frames is None
     assert source.use_fake_user and new.use_fake_user
     after = fcurve_snapshot(source, obj)
     assert before.keys() == after.keys()
@@ -174,7 +179,9 @@ def test_range_edit_and_custom_sampler(rig_with_action, tiny_weights):
                       use_custom_sampler=True, guidance=1.5, coordinator_strength=0.0, seed=2)
     assert status == {"FINISHED"}
     meta = edit_metadata(obj.animation_data.action)
-    assert meta["frames"] == [20, 45] and meta["guidance"] == 1.5 and meta["coordinator_strength"] == 0.0
+    settings = meta["settings"]
+    assert list(settings["frames"]) == [20, 45] and settings["guidance"] == 1.5 and settings["coordinator_strength"] == 0.0
+    assert stored_settings(obj.animation_data.action).frames == (20, 45)
     original = read_action(obj, source)
     edited = read_action(obj, obj.animation_data.action)
     outside = np.r_[0:19, 45:original.num_frames]           # frames 1..19 and 46..60
@@ -259,12 +266,12 @@ def test_failure_while_storing_rolls_back(rig_with_action, tiny_weights):
     job.run()
     assert job.error is None
     state = scene_state(obj)
-    job.frames = (1, 2 ** 40)
+    good = job.result
+    broken = good.with_(meta={**good.meta, "settings": {**good.meta["settings"], "frames": [1, 2 ** 40]}})
     with pytest.raises((OverflowError, TypeError, ValueError)):
-        apply_result(job, job.result)
+        apply_result(job, broken)
     assert scene_state(obj) == state and not source.use_fake_user
-    job.frames = None
-    assert apply_result(job, job.result).name == "Walk | raise the left arm"
+    assert apply_result(job, good).name == "Walk | raise the left arm"
 
 
 def test_undo_and_back_to_source(rig_with_action, tiny_weights):
@@ -293,10 +300,10 @@ def MOTIONREFIT_OT_flags():
 
 
 def test_action_name_is_cut_to_blender_limit():
-    name = edit_action_name("A very long source action name", "walk " * 30)
+    name = edited_action_name("A very long source action name", "walk " * 30)
     assert len(name.encode("utf-8")) <= 63 and name.endswith("\u2026")
-    assert edit_action_name("Walk", "winke mit der rechten Hand") == "Walk | winke mit der rechten Hand"
-    long_unicode = edit_action_name("走る", "走る" * 40)
+    assert edited_action_name("Walk", "winke mit der rechten Hand") == "Walk | winke mit der rechten Hand"
+    long_unicode = edited_action_name("走る", "走る" * 40)
     assert len(long_unicode.encode("utf-8")) <= 63
 
 
@@ -518,4 +525,4 @@ def test_edit_with_the_shipped_weights(rig_with_action):
     else:
         assert bpy.ops.motionrefit.edit() == {"FINISHED"}
         meta = edit_metadata(obj.animation_data.action)
-        assert meta["model_version"] == manifest["model_version"] and meta["steps"] == 10
+        assert meta["model_version"] == manifest["model_version"] and meta["settings"]["steps"] == 10

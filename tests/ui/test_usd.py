@@ -1,4 +1,4 @@
-"""core/usd.py: UsdSkel stage written from Clips, read back with usd-core (no bpy)."""
+"""io/usd.py: UsdSkel stage written from Clips, read back with usd-core (no bpy)."""
 from __future__ import annotations
 
 import numpy as np
@@ -12,7 +12,7 @@ from motionrefit_addon.core import quaternion as Q  # noqa: E402
 from motionrefit_addon.core.axes import points_to_blender  # noqa: E402
 from motionrefit_addon.core.clip import Clip  # noqa: E402
 from motionrefit_addon.core.skeleton import JOINT_NAMES, PARENTS, neutral_skeleton  # noqa: E402
-from motionrefit_addon.core.usd import joint_paths, write_usd_skel  # noqa: E402
+from motionrefit_addon.io.usd import joint_paths, write_usd_skel  # noqa: E402
 
 
 def _random_clip(frames=12, fps=30.0, start=1, seed=0, name="Walk | raise left arm", scale=1.0):
@@ -100,7 +100,7 @@ def test_joint_paths_rejects_bad_order():
 
 def test_missing_pxr_is_a_clear_error(tmp_path, monkeypatch):
     import sys
-    from motionrefit_addon.core.usd import UsdUnavailableError
+    from motionrefit_addon.io.usd import UsdUnavailableError
     for name in [m for m in sys.modules if m == "pxr" or m.startswith("pxr.")]:
         monkeypatch.delitem(sys.modules, name)
     monkeypatch.setitem(sys.modules, "pxr", None)   # "import pxr" now fails as if usd-core were absent

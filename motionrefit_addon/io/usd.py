@@ -23,7 +23,9 @@ Conventions:
   ``timeCodesPerSecond == framesPerSecond == clip.fps``; the stage's start/end time codes
   span all clips.
 * ``clip.meta`` entries of plain types (str/int/float/bool) go into the SkelAnimation prim's
-  ``customData`` under ``motionrefit:<key>`` (instruction, seed, model version, ...).
+  ``customData`` under ``motionrefit:<key>`` (instruction, model version, ...); a dict entry (the edit's
+  ``settings``) becomes a nested dictionary ``motionrefit:settings`` with its plain-typed entries and
+  whole-number pairs (``frames``); ``None`` entries are left out.
 
 ``pxr`` is imported lazily: inside Blender its bundled USD is used, elsewhere ``usd-core``.
 """
@@ -36,10 +38,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import temp_path
-from .axes import BLENDER_FROM_MODEL
-from .clip import Clip
-from .skeleton import JOINT_NAMES
+from ..core.atomic import temp_path
+from ..core.axes import BLENDER_FROM_MODEL
+from ..core.clip import Clip
+from ..core.skeleton import JOINT_NAMES
 
 ROOT_PRIM = "/MotionReFit"
 
@@ -209,10 +211,23 @@ def _write_clip(stage, prim_path: str, clip: Clip, jnames: list[str], up: str, p
     prim.SetCustomDataByKey("motionrefit:fps", float(clip.fps))
     prim.SetCustomDataByKey("motionrefit:start_frame", int(clip.start_frame))
     for key, value in clip.meta.items():
-        if isinstance(value, np.generic):
-            value = value.item()
-        if isinstance(value, (str, bool, int, float)):
-            prim.SetCustomDataByKey(f"motionrefit:{_custom_key(key)}", value)
+        if isinstance(value, dict):
+            for sub, item in value.items():
+                _set_custom(prim, f"motionrefit:{_custom_key(key)}:{_custom_key(sub)}", item)
+        else:
+            _set_custom(prim, f"motionrefit:{_custom_key(key)}", value)
+
+
+def _set_custom(prim, keypath: str, value) -> None:
+    """One ``customData`` entry of a plain type (a ``:`` in ``keypath`` nests dictionaries)."""
+    from pxr import Vt
+
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, (str, bool, int, float)):
+        prim.SetCustomDataByKey(keypath, value)
+    elif isinstance(value, (list, tuple)) and value and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+        prim.SetCustomDataByKey(keypath, Vt.IntArray(list(value)))
 
 
 def _custom_key(key) -> str:
