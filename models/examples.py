@@ -102,7 +102,7 @@ def main(argv=None) -> None:
     print(f"weights: {editor.model_version}")
     print(f"{'example':<8} {'instruction':<28} {'clip':<36} {'L arm':>6} {'R arm':>6} {'legs':>6} {'torso':>6} {'root':>6}  (cm)")
     for i, (instr, src, clip) in enumerate(_clips(), 1):
-        edited = editor.edit(clip, instr, seed=args.seed)
+        edited = editor.edit(clip, instr, editor.settings(seed=args.seed))
         kp_o, kp_e = keypoints(clip), keypoints(edited)
         d = part_displacement_cm(kp_o, kp_e)
         print(f"{i:<8} {instr:<28} {src:<36} {d['left_arm']:6.1f} {d['right_arm']:6.1f} {d['legs']:6.1f} {d['torso']:6.1f} {d['root_xz']:6.1f}")

@@ -53,8 +53,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from motionrefit_addon.core.diffusion import PREDICTIONS, NoiseSchedule
+from motionrefit_addon.core.diffusion import PREDICTIONS, NoiseSchedule, q_sample_from, x0_from_eps_with
 from motionrefit_addon.core.normalize import Normalizer
+from motionrefit_addon.core.settings import (DEFAULT_COORDINATOR_STEPS, DEFAULT_COORDINATOR_STRENGTH, DEFAULT_GUIDANCE,
+                                             DEFAULT_STEPS)
 
 from .networks import CONTEXT, Coordinator, CoordinatorConfig, Denoiser, DenoiserConfig, count_parameters
 
@@ -102,7 +104,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "only": "all",                   # "coordinator": train only the coordinator (denoiser frozen,
                                          # copied unchanged), e.g. fine-tuning via --init-from
     },
-    "sampler": {"steps": 25, "guidance": 2.0, "coordinator_strength": 0.0, "coordinator_steps": 5},
+    # the sampler settings the export writes into the manifest's sampler_defaults (core.settings.EditSettings);
+    # root_guidance None: the root channels get the same guidance as the rest
+    "sampler": {"steps": DEFAULT_STEPS, "guidance": DEFAULT_GUIDANCE, "root_guidance": None,
+                "coordinator_strength": DEFAULT_COORDINATOR_STRENGTH, "coordinator_steps": DEFAULT_COORDINATOR_STEPS},
 }
 
 
@@ -444,7 +449,7 @@ class Trainer:
 
     def _q_sample(self, x0, t, noise):
         ab = self.alpha_bar.to(x0.device)[t][:, None, None]
-        return ab.sqrt() * x0 + (1 - ab).sqrt() * noise
+        return q_sample_from(x0, noise, ab.sqrt(), (1 - ab).sqrt())
 
     # -- losses --------------------------------------------------------------------------------
     def denoiser_outputs(self, net, batch: dict):
@@ -458,7 +463,7 @@ class Trainer:
         else:
             target = bt["noise"]
             ab = self.alpha_bar.to(self.device)[bt["t"]][:, None, None]
-            x0_hat = (x_t - (1 - ab).sqrt() * pred) / ab.sqrt()
+            x0_hat = x0_from_eps_with(x_t, pred, ab.sqrt(), (1 - ab).sqrt())
         return pred, target, x0_hat, bt["x0"]
 
     def denoiser_loss(self, net, batch: dict) -> torch.Tensor:

@@ -154,7 +154,7 @@ def main(argv=None) -> int:
     strength_choice = None
     base = nets.get("full")
     if strength is None and base is not None:
-        strength = float(base.sampler_defaults.get("coordinator_strength", 0.0))
+        strength = base.settings.coordinator_strength
         if strength == 0.0 and base.coordinator_grad_fn is not None and not args.quick:
             print("choosing the coordinator strength on validation body-part cases")
             val = load_test_sets(embed, args.cases, tasks=["body_part"], split="val")["body_part"]
@@ -166,10 +166,8 @@ def main(argv=None) -> int:
                 "coordinator_strength_full": strength,
                 "coordinator_strength_validation": strength_choice,
                 "checkpoints_found": {k: str(v) for k, v in ckpts.items()},
-                "models": {k: {key: n.sampler_defaults.get(key) for key in ("weights", "checkpoint", "model_version",
-                                                                          "step", "fixed_pairs_only")
-                               if n.sampler_defaults.get(key) is not None} for k, n in nets.items()},
-                "sampler": {k: n.sampler_defaults for k, n in nets.items()},
+                "models": {k: {key: v for key, v in n.provenance.items() if v is not None} for k, n in nets.items()},
+                "sampler": {k: n.settings.as_dict() for k, n in nets.items()},
                 "command": shlex.join(["python", "-m", "models.eval", *(sys.argv[1:] if argv is None else argv)])}
     issue: dict = {"sequence": {}, "window0": {}}
     data = {"settings": {**settings, "partial": True}, "evaluator": ev_meta, "issue11": issue}

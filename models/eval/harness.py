@@ -13,7 +13,8 @@ Methods (rows)
 
 Every generated row runs :func:`motionrefit_addon.core.sampler.edit_keypoints` (the add-on's loop) on the
 test case's original window, many cases in lock-step (:mod:`.lockstep`) so a denoising step is one
-batched network call. Run ``r`` uses seed ``1000 * r + case``.
+batched network call, with one :class:`~motionrefit_addon.core.settings.EditSettings` per row (the model's
+defaults plus the row's overrides, :func:`row_settings`). Run ``r`` uses seed ``1000 * r + case``.
 """
 from __future__ import annotations
 
@@ -27,6 +28,8 @@ from motionrefit_addon.core.canonical import canonicalize
 from motionrefit_addon.core.diffusion import NoiseSchedule
 from motionrefit_addon.core.normalize import Normalizer
 from motionrefit_addon.core.sampler import edit_keypoints
+from motionrefit_addon.core.schedulers import Scheduler
+from motionrefit_addon.core.settings import EditSettings
 from motionrefit_addon.core.skeleton import KEYPOINT_PARENTS, NUM_KEYPOINTS
 
 from . import metrics as M
@@ -61,15 +64,47 @@ class TestSet:
 
 @dataclass
 class Networks:
-    """A trained model as the sampler's batched numpy functions plus its settings."""
+    """A trained model as the sampler's batched numpy functions plus its default settings.
+
+    ``settings``: the model's own defaults (its manifest's or training config's ``sampler_defaults``);
+    ``provenance``: where it came from (``weights`` or ``checkpoint``, ``model_version``, ``step``,
+    ``fixed_pairs_only``) for the report."""
 
     label: str
     denoise_fn: Callable
     coordinator_grad_fn: Callable | None
     normalizer: Normalizer
-    schedule: NoiseSchedule
+    scheduler: Scheduler
     prediction: str
-    sampler_defaults: dict = field(default_factory=dict)
+    settings: EditSettings = field(default_factory=EditSettings)
+    provenance: dict = field(default_factory=dict)
+
+    @property
+    def schedule(self) -> NoiseSchedule:
+        return self.scheduler.schedule
+
+
+@dataclass
+class RowResult:
+    """One row of a task's table: ``status`` ``"ok"`` / ``"not trained"`` / ``"n/a: ..."``,
+    ``summary`` metric -> (mean, ci), the seconds it took and the settings it ran with."""
+
+    method: str
+    status: str
+    summary: dict | None = None
+    seconds: float = 0.0
+    settings: dict | None = None
+
+    @classmethod
+    def from_json(cls, d: dict) -> "RowResult":
+        """A row from its ``results.json`` form (:func:`models.eval.pipeline.to_jsonable`)."""
+        summary = {k: (v["mean"], v["ci95"]) for k, v in d.get("metrics", {}).items()} or None
+        return cls(d["method"], d["status"], summary, d.get("seconds", 0.0), d.get("settings"))
+
+
+def row_settings(nets: Networks, **overrides) -> EditSettings:
+    """The model's default settings with ``overrides`` (field names; ``None`` = the default)."""
+    return nets.settings.replace(**{k: v for k, v in overrides.items() if v is not None})
 
 
 def keypoints_moved_by(joints_mask: np.ndarray, soft_mask: np.ndarray | None = None) -> np.ndarray:
@@ -118,24 +153,25 @@ def inpainting_denoise_fn(denoise_fn: Callable, keep_keypoints: np.ndarray, sche
     return fn
 
 
-def generate(nets: Networks, test: TestSet, *, run: int, coordinator_strength: float, steps: int,
-             guidance: float, coordinator_steps: int, inpaint: bool = False) -> tuple[np.ndarray, int]:
-    """Edit every test case once; returns ``(edited (n, 16, 28, 3) canonical windows, batched calls)``."""
+def generate(nets: Networks, test: TestSet, *, run: int, settings: EditSettings,
+             inpaint: bool = False) -> tuple[np.ndarray, int]:
+    """Edit every test case once with ``settings`` (case ``i`` with seed ``1000 * run + i``); returns
+    ``(edited (n, 16, 28, 3) canonical windows, batched calls)``."""
     if inpaint and test.regen_keypoints is None:
         raise ValueError(f"task {test.task!r} has no body-part masks: the inpainting baseline needs them")
+    guided = bool(settings.coordinator_strength) and nets.coordinator_grad_fn is not None
+    if not guided:
+        settings = settings.replace(coordinator_strength=0.0)
 
     def job(i):
         def go(get):
             dfn = get("denoise")
             if inpaint:
                 dfn = inpainting_denoise_fn(dfn, ~test.regen_keypoints[i], nets.schedule, nets.prediction)
-            cfn = get("coord") if (coordinator_strength and nets.coordinator_grad_fn is not None) else None
+            cfn = get("coord") if guided else None
             out = edit_keypoints(test.original[i], test.text_emb[i], dfn, cfn, nets.normalizer,
-                                 seed=1000 * run + i, steps=steps, guidance=guidance,
-                                 coordinator_strength=coordinator_strength if cfn else 0.0,
-                                 coordinator_steps=coordinator_steps, prediction=nets.prediction,
-                                 coordinator_t_max=nets.sampler_defaults.get("coordinator_t_max"),
-                                 schedule=nets.schedule)
+                                 settings.replace(seed=1000 * run + i), scheduler=nets.scheduler,
+                                 prediction=nets.prediction)
             return canonicalize(out)[0]
         return go
 
@@ -173,11 +209,3 @@ def score(evaluator, test: TestSet, edited: np.ndarray, rng: np.random.Generator
 def summarise(runs: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
     """``{metric: (mean, 95% half-width)}`` over runs."""
     return {k: M.mean_ci95([r[k] for r in runs]) for k in runs[0]}
-
-
-def RowResult_from_json(d: dict):
-    """A :class:`models.eval.pipeline.RowResult` from its ``results.json`` form."""
-    from .pipeline import RowResult
-
-    summary = {k: (v["mean"], v["ci95"]) for k, v in d.get("metrics", {}).items()} or None
-    return RowResult(d["method"], d["status"], summary, d.get("seconds", 0.0), d.get("settings"))

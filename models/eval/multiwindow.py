@@ -27,13 +27,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from motionrefit_addon.core.axes import MODEL_FPS
-from motionrefit_addon.core.diffusion import DEFAULT_SAMPLING_STEPS
-from motionrefit_addon.core.sampler import DEFAULT_COORDINATOR_STEPS, DEFAULT_GUIDANCE
+from motionrefit_addon.core.settings import EditSettings
 from motionrefit_addon.core.windows import STRIDE, WINDOW
 
 from . import measures as X
 from . import metrics as M
-from .harness import Networks, TestSet, generate, score, summarise
+from .harness import Networks, TestSet, generate, row_settings, score, summarise
 
 #: windows per test case (3 windows = 44 frames = 4.4 s at 10 fps)
 WINDOWS = 3
@@ -198,12 +197,10 @@ def _distances(edited, target, source, real_moved: float) -> dict[str, float]:
             "Moved ÷ real": moved / real_moved if real_moved > 0 else float("nan")}
 
 
-def sampler_kwargs(net: Networks, steps: int | None = None, guidance: float | None = None) -> dict:
-    """The sampler settings a row runs with: the weights' own defaults unless given."""
-    d = net.sampler_defaults
-    return dict(steps=int(steps or d.get("steps") or DEFAULT_SAMPLING_STEPS),
-                guidance=float(guidance if guidance is not None else d.get("guidance", DEFAULT_GUIDANCE)),
-                coordinator_steps=int(d.get("coordinator_steps") or DEFAULT_COORDINATOR_STEPS))
+def sampler_settings(net: Networks, steps: int | None = None, guidance: float | None = None,
+                     **overrides) -> EditSettings:
+    """The settings a row runs with: the weights' own defaults unless given (``None`` = the default)."""
+    return row_settings(net, steps=steps, guidance=guidance, **overrides)
 
 
 @dataclass
@@ -245,15 +242,16 @@ def evaluate_sequences(evaluator, test: SequenceSet, nets: dict[str, Networks], 
                 seq_rows.append(RowResult(method, status))
                 w0_rows.append(RowResult(method, status))
                 continue
-            kw = sampler_kwargs(net, steps, guidance)
-            extra = dict(coordinator_strength=coordinator_strength if method == "full" else 0.0,
-                         inpaint=method == "mdm_bp")
+            row = sampler_settings(net, steps, guidance,
+                                   coordinator_strength=coordinator_strength if method == "full" else 0.0)
+            inpaint = method == "mdm_bp"
             runs_out = []
             for r in range(runs):
-                edited, _ = generate(net, test, run=r, **kw, **extra)
+                edited, _ = generate(net, test, run=r, settings=row, inpaint=inpaint)
                 runs_out.append(score_sequences(evaluator, test, edited, np.random.default_rng(r), cache))
             seconds = time.time() - t0
-            settings = {**kw, **extra, "windows": test.windows, "step": net.sampler_defaults.get("step")}
+            settings = {**row.as_dict(), "inpaint": inpaint, "windows": test.windows,
+                        "step": net.provenance.get("step")}
         per_run[method] = runs_out
         seq_rows.append(RowResult(method, "ok", summarise([s for s, _ in runs_out]), seconds, settings))
         w0_rows.append(RowResult(method, "ok", summarise([w for _, w in runs_out]), seconds, settings))
@@ -271,10 +269,10 @@ def evaluate_sides(test: SequenceSet, net: Networks, *, runs: int, coordinator_s
     if not test.sides:
         raise ValueError("the left/right cases need the side each instruction names (load_side_set)")
     real = 100.0 * float(X.side_correct(test.target, test.original, test.sides).mean())
-    kw = sampler_kwargs(net, steps, guidance)
+    row = sampler_settings(net, steps, guidance, coordinator_strength=coordinator_strength)
     shares, t0 = [], time.time()
     for r in range(runs):
-        edited, _ = generate(net, test, run=r, coordinator_strength=coordinator_strength, **kw)
+        edited, _ = generate(net, test, run=r, settings=row)
         shares.append(100.0 * float(X.side_correct(edited, test.original, test.sides).mean()))
     return {"edits": shares, "real": real, "cases": len(test), "left": test.sides.count("left"),
             "right": test.sides.count("right"), "seconds": round(time.time() - t0, 1), "windows": test.windows}

@@ -12,12 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from motionrefit_addon.core.canonical import canonicalize
-from motionrefit_addon.core.diffusion import NoiseSchedule
-from motionrefit_addon.core.normalize import Normalizer
+from motionrefit_addon.core.schedulers import make_scheduler
+from motionrefit_addon.core.settings import EditSettings
 
-from . import metrics as M
-from .harness import METHOD_TITLES, Networks, TestSet, generate, keypoints_moved_by, score, summarise
+from .harness import (METHOD_TITLES, Networks, RowResult, TestSet, generate, keypoints_moved_by,  # noqa: F401
+                      row_settings, score, summarise)
 
 REPO = Path(__file__).resolve().parents[2]
 EVALUATOR_PATH = Path(__file__).resolve().parent / "weights" / "evaluator.pt"
@@ -85,12 +84,13 @@ def load_networks(checkpoint: Path, label: str, threads: int = 2) -> Networks:
     torch.set_num_threads(threads)
     m = load_trained(checkpoint)
     coord_fn = numpy_coordinator_grad_fn(m.coordinator) if m.coordinator is not None else None
+    sampler = dict(m.config.get("sampler", {}))
+    settings = EditSettings.from_defaults(sampler | {"coordinator_t_max": m.config["coordinator"].get("t_max")})
     return Networks(label=label, denoise_fn=numpy_denoise_fn(m.denoiser), coordinator_grad_fn=coord_fn,
-                    normalizer=m.normalizer, schedule=m.schedule, prediction=m.prediction,
-                    sampler_defaults=dict(m.config.get("sampler", {})) | {
-                        "step": m.step, "checkpoint": str(checkpoint),
-                        "coordinator_t_max": m.config["coordinator"].get("t_max"),
-                        "fixed_pairs_only": bool(m.config["data"].get("fixed_pairs_only", False))})
+                    normalizer=m.normalizer, scheduler=make_scheduler(sampler.get("sampler") or "ddim", m.schedule),
+                    prediction=m.prediction, settings=settings,
+                    provenance={"step": m.step, "checkpoint": str(checkpoint),
+                                "fixed_pairs_only": bool(m.config["data"].get("fixed_pairs_only", False))})
 
 
 SHIPPED_WEIGHTS = REPO / "motionrefit_addon" / "weights"
@@ -108,13 +108,10 @@ def load_weights_networks(folder: Path, label: str, threads: int = 2) -> Network
     ck = dict(ed.manifest.export.get("checkpoint") or {})
     return Networks(label=label, denoise_fn=ed.denoise_fn,
                     coordinator_grad_fn=ed.coordinator_grad_fn if ed.coordinator is not None else None,
-                    normalizer=ed.normalizer, schedule=ed.schedule, prediction=ed.prediction,
-                    sampler_defaults={k: ed.defaults[k] for k in ("steps", "guidance", "coordinator_strength",
-                                                                   "coordinator_steps")} | {
-                        "step": ck.get("step"), "weights": _display(folder),
-                        "model_version": ed.model_version,
-                        "coordinator_t_max": ed.defaults.get("coordinator_t_max"),
-                        "fixed_pairs_only": bool(ck.get("fixed_pairs_only", False))})
+                    normalizer=ed.normalizer, scheduler=ed.scheduler, prediction=ed.prediction,
+                    settings=ed.default_settings,
+                    provenance={"step": ck.get("step"), "weights": _display(folder), "model_version": ed.model_version,
+                                "fixed_pairs_only": bool(ck.get("fixed_pairs_only", False))})
 
 
 def find_weights(full: Path = SHIPPED_WEIGHTS, no_mcm: Path = NO_MCM_WEIGHTS) -> dict[str, Path]:
@@ -193,19 +190,10 @@ def load_test_sets(embed, cases: int, seed: int = TEST_SEED, tasks=None, split: 
 
 
 # -- the table -------------------------------------------------------------------------------------------
-@dataclass
-class RowResult:
-    method: str
-    status: str                      # "ok" / "not trained" / "n/a: ..."
-    summary: dict | None = None      # metric -> (mean, ci)
-    seconds: float = 0.0
-    settings: dict | None = None
-
-
-def evaluate_task(evaluator, test: TestSet, nets: dict[str, Networks], *, runs: int, steps: int | None,
-                  guidance: float | None, coordinator_strength: float, coordinator_steps: int | None,
-                  log=print) -> list[RowResult]:
-    """All rows of one task's table."""
+def evaluate_task(evaluator, test: TestSet, nets: dict[str, Networks], *, runs: int, log=print,
+                  **overrides) -> list[RowResult]:
+    """All rows of one task's table. ``overrides``: :class:`EditSettings` fields set on top of each model's
+    defaults (``None`` = the default; the inpainting and no-coordinator rows run with strength 0)."""
     emb = {}
     rows = []
     t0 = time.time()
@@ -213,31 +201,30 @@ def evaluate_task(evaluator, test: TestSet, nets: dict[str, Networks], *, runs: 
     rows.append(RowResult("real", "ok", summarise(real), time.time() - t0))
     full = nets.get("full")
     specs = [
-        ("mdm_bp", full, dict(coordinator_strength=0.0, inpaint=True)),
-        ("no_mcm", nets.get("no_mcm"), dict(coordinator_strength=0.0)),
-        ("no_coord", full, dict(coordinator_strength=0.0)),
-        ("full", full, dict(coordinator_strength=coordinator_strength)),
+        ("mdm_bp", full, dict(coordinator_strength=0.0), True),
+        ("no_mcm", nets.get("no_mcm"), dict(coordinator_strength=0.0), False),
+        ("no_coord", full, dict(coordinator_strength=0.0), False),
+        ("full", full, {}, False),
     ]
-    for method, net, extra in specs:
+    for method, net, extra, inpaint in specs:
         if net is None:
             rows.append(RowResult(method, "not trained"))
             continue
-        if extra.get("inpaint") and test.regen_keypoints is None:
+        if inpaint and test.regen_keypoints is None:
             rows.append(RowResult(method, "n/a: no body-part mask for this task"))
             continue
         if method == "full" and net.coordinator_grad_fn is None:
             rows.append(RowResult(method, "not trained (checkpoint has no coordinator)"))
             continue
-        d = net.sampler_defaults
-        kw = dict(steps=steps or int(d.get("steps", 25)), guidance=guidance if guidance is not None else float(d.get("guidance", 2.0)),
-                  coordinator_steps=coordinator_steps or int(d.get("coordinator_steps", 5)))
+        settings = row_settings(net, **(overrides | extra))
         t0 = time.time()
         per_run = []
         for r in range(runs):
-            edited, _ = generate(net, test, run=r, **kw, **extra)
+            edited, _ = generate(net, test, run=r, settings=settings, inpaint=inpaint)
             per_run.append(score(evaluator, test, edited, np.random.default_rng(r), emb))
         rows.append(RowResult(method, "ok", summarise(per_run), time.time() - t0,
-                              {**kw, **extra, "checkpoint": d.get("checkpoint"), "step": d.get("step")}))
+                              {**settings.as_dict(), "inpaint": inpaint, "checkpoint": net.provenance.get("checkpoint"),
+                               "step": net.provenance.get("step")}))
         log(f"  {test.task:9s} {method:9s} {time.time() - t0:6.1f}s  "
             + "  ".join(f"{k}={v[0]:.3f}" for k, v in rows[-1].summary.items() if k in ("E2T R@1", "E2S AvgR", "FID", "FS")))
     return rows
@@ -275,13 +262,10 @@ STRENGTH_GRID = (0.0, 1.0, 4.0, 16.0, 64.0)
 def choose_coordinator_strength(evaluator, val: TestSet, nets: Networks, grid=STRENGTH_GRID, log=print) -> tuple[float, dict]:
     """The strength in ``grid`` with the lowest E2T AvgR on *validation* cases (one run; ties -> the smaller
     strength). Returns ``(strength, {strength: scores})``; the test split is never used for this choice."""
-    d = nets.sampler_defaults
-    kw = dict(steps=int(d.get("steps", 25)), guidance=float(d.get("guidance", 2.0)),
-              coordinator_steps=int(d.get("coordinator_steps", 5)))
     emb: dict = {}
     scores = {}
     for s in grid:
-        edited, _ = generate(nets, val, run=0, coordinator_strength=s, **kw)
+        edited, _ = generate(nets, val, run=0, settings=row_settings(nets, coordinator_strength=s))
         scores[s] = score(evaluator, val, edited, np.random.default_rng(0), emb)
         log(f"  val strength {s:g}: E2T AvgR {scores[s]['E2T AvgR']:.3f}  E2T R@1 {scores[s]['E2T R@1']:.1f}  FID {scores[s]['FID']:.2f}")
     best = min(grid, key=lambda s: (round(scores[s]["E2T AvgR"], 6), s))

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .harness import generate, score
+from .harness import generate, row_settings, score
 from .pipeline import TASK_TITLES
 
 STRENGTHS = (0.0, 1.0, 4.0, 16.0, 64.0)
@@ -20,25 +20,22 @@ def run_ablations(evaluator, test, nets, fig_dir: Path, runs: int = 2) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    d = nets.sampler_defaults
-    base = dict(steps=int(d.get("steps", 25)), guidance=float(d.get("guidance", 2.0)),
-                coordinator_steps=int(d.get("coordinator_steps", 5)))
     emb: dict = {}
     out = {"task": test.task, "runs": runs, "coordinator_strength": {}, "steps": {}}
 
     def mean_scores(**kw):
         per = []
         for r in range(runs):
-            edited, _ = generate(nets, test, run=r, **kw)
+            edited, _ = generate(nets, test, run=r, settings=row_settings(nets, **kw))
             per.append(score(evaluator, test, edited, np.random.default_rng(r), emb))
         return {k: float(np.mean([p[k] for p in per])) for k in per[0]}
 
     if nets.coordinator_grad_fn is not None:
         for s in STRENGTHS:
-            out["coordinator_strength"][s] = mean_scores(**base | {"coordinator_strength": s})
+            out["coordinator_strength"][s] = mean_scores(coordinator_strength=s)
     for n in STEPS:
         t0 = time.time()
-        out["steps"][n] = mean_scores(**base | {"steps": n, "coordinator_strength": 0.0})
+        out["steps"][n] = mean_scores(steps=n, coordinator_strength=0.0)
         out["steps"][n]["seconds"] = (time.time() - t0) / runs
     fig_dir.mkdir(parents=True, exist_ok=True)
     for key, xlabel, name in (("coordinator_strength", "coordinator strength", "ablation_coordinator_strength.png"),
@@ -190,13 +187,13 @@ def rerender(json_path: Path, md_path: Path, speed: dict | None = None) -> None:
     """Rebuild ``results.md`` from ``results.json`` (optionally with a new speed section) without re-running."""
     import json
 
-    from .harness import RowResult_from_json
+    from .harness import RowResult
     from .pipeline import markdown_table
 
     data = json.loads(json_path.read_text())
     if speed is not None:
         data["speed"] = speed
         json_path.write_text(json.dumps(data, indent=1))
-    tables = {t: markdown_table([RowResult_from_json(r) for r in rows]) for t, rows in data["tables"].items()}
+    tables = {t: markdown_table([RowResult.from_json(r) for r in rows]) for t, rows in data["tables"].items()}
     write_report(md_path, data["evaluator"], tables, data["tables"], data["settings"], data.get("ablations") or {},
                  data.get("speed"))

@@ -111,13 +111,13 @@ def edit_walks(net, clips, embed, *, run: int, instructions=tuple(ARM_INSTRUCTIO
     from motionrefit_addon.core.fk import keypoints as clip_keypoints
     from motionrefit_addon.core.sampler import edit_keypoints
 
-    from .multiwindow import sampler_kwargs
+    from .multiwindow import sampler_settings
 
-    d = net.sampler_defaults
-    kw = sampler_kwargs(net)
-    strength = float(d.get("coordinator_strength") or 0.0)
+    settings = sampler_settings(net)
+    strength = settings.coordinator_strength
     if net.coordinator_grad_fn is None:
         strength = 0.0
+        settings = settings.replace(coordinator_strength=0.0)
     prepared = [(cid, clip) + _model_rate(clip) for cid, clip in clips]
     emb = np.asarray(embed(list(instructions)), np.float32)
     jobs, keys = [], []
@@ -127,10 +127,8 @@ def edit_walks(net, clips, embed, *, run: int, instructions=tuple(ARM_INSTRUCTIO
 
             def job(get, model_kp=model_kp, e=emb[ti], seed=1000 * run + i):
                 return edit_keypoints(model_kp, e, get("denoise"), get("coord") if strength else None,
-                                      net.normalizer, seed=seed, steps=kw["steps"], guidance=kw["guidance"],
-                                      coordinator_strength=strength, coordinator_steps=kw["coordinator_steps"],
-                                      coordinator_t_max=d.get("coordinator_t_max"), prediction=net.prediction,
-                                      schedule=net.schedule)
+                                      net.normalizer, settings.replace(seed=seed), scheduler=net.scheduler,
+                                      prediction=net.prediction)
             jobs.append(job)
             keys.append((ci, text))
     fns = {"denoise": net.denoise_fn}

@@ -28,6 +28,8 @@ def copy_source_networks(shipped_constants, pelvis_drift: float = 0.0):
     ``pelvis_drift`` feature units on the pelvis's forward channel per frame: a model that changes nothing,
     or one that only drifts the root."""
     from models.eval.harness import Networks
+    from motionrefit_addon.core.schedulers import DDIMScheduler
+    from motionrefit_addon.core.settings import EditSettings
 
     normalizer, schedule, prediction = shipped_constants
     ramp = np.arange(16, dtype=np.float32)[:, None] * pelvis_drift
@@ -38,5 +40,5 @@ def copy_source_networks(shipped_constants, pelvis_drift: float = 0.0):
         return out
 
     assert prediction == "x0" and FEATURES == 84
-    return Networks("copy", denoise, None, normalizer, schedule, prediction,
-                    {"steps": 3, "guidance": 0.0, "coordinator_steps": 1, "coordinator_strength": 0.0})
+    return Networks("copy", denoise, None, normalizer, DDIMScheduler(schedule), prediction,
+                    EditSettings(steps=3, guidance=0.0, coordinator_steps=1, coordinator_strength=0.0))

@@ -43,6 +43,7 @@ def test_inpainting_keeps_unmasked_keypoints_equal_to_the_source():
     from motionrefit_addon.core.fk import keypoints
     from motionrefit_addon.core.normalize import Normalizer
     from motionrefit_addon.core.sampler import edit_keypoints
+    from motionrefit_addon.core.settings import EditSettings
     from motionrefit_addon.core.skeleton import neutral_skeleton
 
     torch.set_num_threads(1)
@@ -56,8 +57,7 @@ def test_inpainting_keeps_unmasked_keypoints_equal_to_the_source():
     regen = keypoints_moved_by(jm)
     for prediction in ("x0", "eps"):
         fn = inpainting_denoise_fn(dfn, ~regen, NoiseSchedule(), prediction)
-        out = edit_keypoints(src, rng.normal(size=384).astype(np.float32), fn, None, norm, seed=1, steps=5,
-                             prediction=prediction)
+        out = edit_keypoints(src, rng.normal(size=384).astype(np.float32), fn, None, norm, EditSettings(seed=1, steps=5), prediction=prediction)
         np.testing.assert_allclose(out[:, ~regen], src[:, ~regen], atol=1e-4)
         assert np.abs(out[2:, regen] - src[2:, regen]).max() > 1e-2
 

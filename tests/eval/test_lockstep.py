@@ -14,6 +14,7 @@ from motionrefit_addon.core.fk import keypoints  # noqa: E402
 from motionrefit_addon.core.clip import Clip  # noqa: E402
 from motionrefit_addon.core.normalize import Normalizer  # noqa: E402
 from motionrefit_addon.core.sampler import edit_keypoints  # noqa: E402
+from motionrefit_addon.core.settings import EditSettings  # noqa: E402
 from motionrefit_addon.core.skeleton import neutral_skeleton  # noqa: E402
 
 
@@ -36,10 +37,10 @@ def test_lockstep_matches_sequential_sampling():
     texts = np.random.default_rng(1).normal(size=(5, 384)).astype(np.float32)
     kw = dict(steps=6, guidance=2.0, coordinator_strength=0.5, coordinator_steps=2)
 
-    seq = [edit_keypoints(c, t, dfn, cfn, norm, seed=i, **kw) for i, (c, t) in enumerate(zip(clips, texts))]
+    seq = [edit_keypoints(c, t, dfn, cfn, norm, EditSettings(seed=i, **kw)) for i, (c, t) in enumerate(zip(clips, texts))]
 
     def job(i):
-        return lambda get: edit_keypoints(clips[i], texts[i], get("denoise"), get("coord"), norm, seed=i, **kw)
+        return lambda get: edit_keypoints(clips[i], texts[i], get("denoise"), get("coord"), norm, EditSettings(seed=i, **kw))
 
     out, calls = run_lockstep([job(i) for i in range(5)], {"denoise": dfn, "coord": cfn})
     for a, b in zip(seq, out):

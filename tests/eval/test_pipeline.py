@@ -57,7 +57,7 @@ def test_task_table_end_to_end(tmp_path, real_windows):
                    rng.normal(size=(n, 384)).astype(np.float32), keypoints_moved_by(jm))
     evaluator = RetrievalEvaluator(EvaluatorConfig(d_model=32, n_layers=1, latent=16))
     rows = evaluate_task(evaluator, test, nets, runs=2, steps=None, guidance=None, coordinator_strength=1.0,
-                         coordinator_steps=None, log=lambda *_: None)
+                         log=lambda *_: None)
     by = {r.method: r for r in rows}
     assert [r.method for r in rows] == ["real", "mdm_bp", "no_mcm", "no_coord", "full"]
     assert by["no_mcm"].status == "not trained"
@@ -81,14 +81,15 @@ def test_coordinator_strength_is_chosen_from_the_grid(tmp_path, real_windows):
     from models.evaluator import EvaluatorConfig, RetrievalEvaluator
     from models.networks import (Coordinator, CoordinatorConfig, Denoiser, DenoiserConfig,
                                  numpy_coordinator_grad_fn, numpy_denoise_fn)
-    from motionrefit_addon.core.diffusion import NoiseSchedule
     from motionrefit_addon.core.normalize import Normalizer
+    from motionrefit_addon.core.schedulers import DDIMScheduler
+    from motionrefit_addon.core.settings import EditSettings
 
     torch.set_num_threads(1)
     torch.manual_seed(1)
     nets = Networks("full", numpy_denoise_fn(Denoiser(DenoiserConfig(d_model=32, n_layers=1, n_heads=2))),
                     numpy_coordinator_grad_fn(Coordinator(CoordinatorConfig(d_model=32, n_layers=1, n_heads=2))),
-                    Normalizer((-1.5, -0.1, -1.0), (1.5, 2.0, 3.0)), NoiseSchedule(), "x0", {"steps": 3})
+                    Normalizer((-1.5, -0.1, -1.0), (1.5, 2.0, 3.0)), DDIMScheduler(), "x0", EditSettings(steps=3))
     w = real_windows[:32]
     val = TestSet("body_part", w, w[::-1].copy(), ["x"] * 32, np.random.default_rng(0).normal(size=(32, 384)).astype(np.float32))
     ev = RetrievalEvaluator(EvaluatorConfig(d_model=32, n_layers=1, latent=16))

@@ -61,6 +61,7 @@ def test_trained_model_follows_the_instruction_through_the_sampler(tiny_run):
     "raise the left arm" (and not for the other instructions); guidance strengthens the edit."""
     from models.networks import numpy_denoise_fn
     from motionrefit_addon.core.sampler import edit_keypoints
+    from motionrefit_addon.core.settings import EditSettings
     from motionrefit_addon.core.skeleton import KEYPOINT_NAMES
     from tests.models.synthetic import INSTRUCTIONS, synthetic_sequence
 
@@ -70,8 +71,7 @@ def test_trained_model_follows_the_instruction_through_the_sampler(tiny_run):
     wrist = KEYPOINT_NAMES.index("left_wrist")
 
     def wrist_height(instruction, guidance):
-        out = edit_keypoints(seq, synthetic_embed([instruction])[0], fn, None, model.normalizer, seed=0,
-                             steps=10, guidance=guidance)
+        out = edit_keypoints(seq, synthetic_embed([instruction])[0], fn, None, model.normalizer, EditSettings(seed=0, steps=10, guidance=guidance))
         return float((out[2:, wrist, 1] - out[2:, 0, 1]).mean())     # above the pelvis, metres
 
     raised = wrist_height("raise the left arm", 0.0)
