@@ -35,6 +35,7 @@ import numpy as np
 
 from motionrefit_addon.core.diffusion import NoiseSchedule
 from motionrefit_addon.core.normalize import Normalizer
+from motionrefit_addon.core.schedulers import DEFAULT_SCHEDULER
 from motionrefit_addon.core.weights import open_session
 
 from .text_encoder import median_ms, strip_metadata
@@ -335,7 +336,8 @@ def manifest_fields(ck: dict, ck_path: Path) -> dict[str, Any]:
         "constants": {"normalizer": Normalizer.from_dict(ck["normalizer"]).to_dict(),
                       "diffusion": diffusion},
         "sampler_defaults": {k: sampler[k] for k in ("steps", "guidance", "root_guidance", "coordinator_strength",
-                                                     "coordinator_steps") if k in sampler} | coordinator_t_max,
+                                                     "coordinator_steps") if k in sampler} | coordinator_t_max
+                            | {"sampler": sampler.get("sampler") or DEFAULT_SCHEDULER},
         "checkpoint": {"path": _display_path(ck_path), "sha256": sha256_of(ck_path), "step": int(ck.get("step", 0)),
                        "fixed_pairs_only": bool((cfg.get("data") or {}).get("fixed_pairs_only", False))},
     }

@@ -44,6 +44,7 @@ def test_manifest_after_network_export(exported):
     # the sampler section, plus the noise limit the coordinator was trained at (coordinator.t_max)
     defaults = dict(m.sampler_defaults)
     t_max = defaults.pop("coordinator_t_max", None)
+    assert defaults.pop("sampler") == "ddim"             # the manifest names the sampler kind
     assert defaults == ck["config"]["sampler"]
     assert t_max is None or 0 <= t_max < ck["config"]["diffusion"]["num_steps"]
     assert m.export["text_encoder"]["variant"]          # the text export info survived the merge
@@ -165,7 +166,7 @@ def test_a_denoiser_only_folder_serves_the_evaluation(tiny_checkpoint, tmp_path)
     nets = load_weights_networks(folder, "no_mcm", threads=1)
     assert nets.normalizer == Normalizer.from_dict(TINY_NORMALIZER) and nets.normalizer.root_relative
     assert nets.coordinator_grad_fn is None and nets.prediction == "x0"
-    assert nets.sampler_defaults["step"] == 7 and nets.sampler_defaults["fixed_pairs_only"] is False
+    assert nets.provenance["step"] == 7 and nets.provenance["fixed_pairs_only"] is False
     ck, _ = networks.load_checkpoint(tiny_checkpoint)
     den, _ = networks.build_networks(ck)
     arrays = networks.real_like_denoiser_inputs(2, 2, NoiseSchedule())
