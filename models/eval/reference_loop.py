@@ -4,7 +4,10 @@ What the public MotionReFit code does per 16-frame window (method notes §3-§5)
 noise schedule and windowing so that the benchmark's speed-up is a measured ratio on the same clip
 with the same weights:
 
-* ancestral **DDPM over all** ``T`` (100) steps, starting from ``N(0, I)``;
+* ancestral **DDPM over all** ``T`` (100) steps, starting from ``N(0, I)``: the step rule is the core's
+  :class:`~motionrefit_addon.core.schedulers.DDPMScheduler` (posterior mean and standard deviation), the
+  x0-from-eps conversion the core's :func:`~motionrefit_addon.core.diffusion.x0_from_eps_with`, the very
+  definitions training uses;
 * **unbatched** classifier-free guidance: a conditional and an unconditional forward call per step
   (batch 1 each), ``pred = cond + guidance * (cond - uncond)``;
 * x0 estimate clamped to ``[-1, 1]``, the 2 context frames re-written clean after every step;
@@ -23,8 +26,9 @@ import time
 import numpy as np
 
 from motionrefit_addon.core.canonical import window_frame
-from motionrefit_addon.core.diffusion import NoiseSchedule
+from motionrefit_addon.core.diffusion import NoiseSchedule, x0_from_eps_with
 from motionrefit_addon.core.normalize import Normalizer
+from motionrefit_addon.core.schedulers import DDPMScheduler
 from motionrefit_addon.core.windows import CONTEXT, STRIDE, WINDOW, pad_to_windows, progress_indicators, window_starts
 
 REFERENCE_STEPS = 100
@@ -44,14 +48,8 @@ def reference_edit(original: np.ndarray, text_embedding: np.ndarray, denoiser, c
     stats)`` with ``stats`` = ``{"denoiser_calls", "coordinator_calls", "windows", "seconds"}``."""
     import torch
 
-    schedule = schedule or NoiseSchedule()
-    ab = torch.tensor(np.array(schedule.alpha_bar), dtype=torch.float64)
-    T = len(ab)
-    ab_prev = torch.cat([torch.ones(1, dtype=torch.float64), ab[:-1]])
-    beta = 1.0 - ab / ab_prev
-    post_var = beta * (1.0 - ab_prev) / (1.0 - ab)
-    coef_x0 = beta * ab_prev.sqrt() / (1.0 - ab)
-    coef_xt = (1.0 - ab_prev) * (1.0 - beta).sqrt() / (1.0 - ab)
+    scheduler = DDPMScheduler(schedule or NoiseSchedule())
+    timesteps = scheduler.set_timesteps()
 
     denoiser.eval()
     if coordinator is not None:
@@ -75,7 +73,7 @@ def reference_edit(original: np.ndarray, text_embedding: np.ndarray, denoiser, c
         prog = torch.full((1,), float(pi))
         x = torch.randn((1, WINDOW, ctx.shape[-1]), generator=gen)
         x0 = x
-        for t in range(T - 1, -1, -1):
+        for t in (int(v) for v in timesteps):
             x[:, :CONTEXT] = ctx
             tt = torch.full((1,), float(t))
             with torch.no_grad():
@@ -84,14 +82,14 @@ def reference_edit(original: np.ndarray, text_embedding: np.ndarray, denoiser, c
             calls["denoiser_calls"] += 2
             pred = (cond + guidance * (cond - uncond)).double()
             xd = x.double()
-            x0 = pred if prediction == "x0" else (xd - (1 - ab[t]).sqrt() * pred) / ab[t].sqrt()
+            x0 = pred if prediction == "x0" else x0_from_eps_with(xd, pred, *scheduler.schedule.sqrt_coefficients(t))
             x0 = x0.clamp(-1.0, 1.0)
             x0[:, :CONTEXT] = ctx
-            mu = coef_x0[t] * x0 + coef_xt[t] * xd
+            mu = scheduler.posterior_mean(x0, t, xd)
             if t == 0:
                 x = x0.float()
                 break
-            sigma = post_var[t].sqrt()
+            sigma = scheduler.posterior_std(t)
             if coordinator is not None and coordinator_strength != 0.0 and t < coordinator_steps:
                 m = mu.float().detach().requires_grad_(True)
                 score = torch.sigmoid(coordinator(m, torch.zeros(1)))
@@ -109,19 +107,37 @@ def reference_edit(original: np.ndarray, text_embedding: np.ndarray, denoiser, c
     return out[:n], stats
 
 
-def load_torch_networks(checkpoint):
-    """``(denoiser, coordinator or None, normalizer, schedule, prediction)`` from a ``models.train`` ``last.pt``
-    (the weights the ONNX export was made from: ``denoiser`` holds the exported, EMA, weights)."""
+def load_torch_networks(source):
+    """``(denoiser, coordinator or None, normalizer, schedule, prediction)`` as torch modules, from either
+
+    * a weights folder (``manifest.json`` + ONNX, e.g. the shipped ``motionrefit_addon/weights``): the ONNX
+      networks evaluated in torch eager (:mod:`.onnx_torch`, checked against onnxruntime), so the reference
+      row runs the very weights the add-on runs, on a fresh clone; or
+    * a ``models.train`` ``last.pt``: the torch networks the ONNX export was made from (``denoiser`` holds the
+      exported, EMA, weights)."""
+    from pathlib import Path
+
+    if Path(source).is_dir():
+        from motionrefit_addon.core.weights import load_manifest
+
+        from .onnx_torch import coordinator_from_onnx, denoiser_from_onnx
+
+        manifest = load_manifest(source, required=("denoiser",))
+        diffusion = dict(manifest.constants["diffusion"])
+        prediction = str(diffusion.pop("prediction", "x0"))
+        coordinator = coordinator_from_onnx(manifest.path("coordinator")) if manifest.has("coordinator") else None
+        return (denoiser_from_onnx(manifest.path("denoiser")), coordinator,
+                Normalizer.from_dict(manifest.constants["normalizer"]), NoiseSchedule.from_dict(diffusion), prediction)
     from models.train import load_trained
 
-    m = load_trained(checkpoint)
+    m = load_trained(source)
     return m.denoiser, m.coordinator, m.normalizer, m.schedule, m.prediction
 
 
 def time_reference(checkpoint, original: np.ndarray, text_embedding: np.ndarray, *, threads: int = 1,
                    seed: int = 0, repeats: int = 1, coordinator_strength: float = REFERENCE_COORDINATOR_STRENGTH) -> dict:
     """The benchmark's "reference loop" row: edit ``original (F, 28, 3)`` (model rate, world metres) with the
-    checkpoint's torch weights the reference way, ``repeats`` times; returns ``{"seconds" (best of repeats),
+    torch weights of ``checkpoint`` (a weights folder or a ``last.pt``, :func:`load_torch_networks`) the reference way, ``repeats`` times; returns ``{"seconds" (best of repeats),
     "seconds_all", "denoiser_calls", "coordinator_calls", "windows", "threads", "torch"}``.
 
     Imports torch; call it only from the benchmark's reference row."""
