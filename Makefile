@@ -55,9 +55,10 @@ test-core: venv
 demo: venv
 	$(PY) -m motionrefit_addon demo --out demo_output
 
-## make bench: the speed benchmark (prints a table; last line is JSON); the torch reference loop runs on every window.
+## make bench: the speed benchmark (prints a table; last line is JSON); the torch reference loop runs on every
+## window, on the shipped weights evaluated in torch eager (no training checkpoint needed).
 bench: venv
-	$(PY) -m motionrefit_addon bench --reference-windows 0
+	$(PY) tools/bench.py --reference-windows 0
 
 ## make batch-bench: batch throughput, 200 jobs on 1 and 2 local workers and a 2-worker Dask cluster on 127.0.0.1.
 batch-bench: venv

@@ -1,7 +1,7 @@
 """Speed: the add-on's sampler (ONNX Runtime, batched CFG, DDIM) vs the reference-style loop (torch eager,
 100 DDPM steps, two unbatched calls per step) on the same clip with the same network weights.
 
-The add-on side is ``motionrefit_addon.bench.run_bench`` (its ``sampler_s`` stage and end-to-end time);
+The add-on side is ``tools/bench.py``'s ``run_bench`` (its ``sampler_s`` stage and end-to-end time);
 the reference side is :func:`models.eval.reference_loop.reference_row` on the bench's own clip (the
 procedural 10 s, 30 fps demo walk) and the instruction embedding the add-on computed. Both use 2 threads.
 """
@@ -12,7 +12,7 @@ import json
 
 def compare(checkpoint, *, instruction: str = "raise the left arm higher", seconds: float = 10.0,
             threads: int = 2, seed: int = 0, repeats: int = 1) -> dict:
-    from motionrefit_addon.bench import run_bench
+    from tools.bench import run_bench
     from motionrefit_addon.core.engine import Editor
     from motionrefit_addon.demo import walk_clip
 
