@@ -59,8 +59,9 @@ SETTING_OPTIONS = {"frames": ("frames", "--frames"), "seed": ("seed", "--seed"),
 #: Batch keys that are not edit settings: the files and where in them.
 FILE_KEYS = ("input", "instruction", "output", "object", "action", "in_place")
 JOB_KEYS = frozenset(FILE_KEYS) | frozenset(SETTING_OPTIONS)
-#: Options whose value may start with "-" (negative frame numbers): ``--frames -50:-10``.
-_NEGATIVE_VALUE_OPTIONS = ("--frames",)
+#: Options whose value may start with "-" (``--frames -50:-10``, ``--coordinator -1e9``): argparse would
+#: take such a value for an option; the command line joins them (``--frames=-50:-10``) before parsing.
+_NEGATIVE_VALUE_OPTIONS = ("--frames", "--seed", "--steps", "--guidance", "--root-guidance", "--coordinator")
 
 
 class UsageError(Exception):
@@ -555,12 +556,12 @@ COMMANDS = {"edit": cmd_edit, "batch": cmd_batch, "export-usd": cmd_export_usd, 
 
 
 def _join_negative_values(argv: list[str]) -> list[str]:
-    """``--frames -50:-10`` -> ``--frames=-50:-10`` (argparse would take ``-50:-10`` for an option)."""
+    """``--frames -50:-10`` -> ``--frames=-50:-10`` (see :data:`_NEGATIVE_VALUE_OPTIONS`)."""
     out: list[str] = []
     i = 0
     while i < len(argv):
         if argv[i] in _NEGATIVE_VALUE_OPTIONS and i + 1 < len(argv) and argv[i + 1].startswith("-") \
-                and argv[i + 1][1:2].isdigit():
+                and (argv[i + 1][1:2].isdigit() or argv[i + 1][1:2] == "."):
             out.append(f"{argv[i]}={argv[i + 1]}")
             i += 2
             continue

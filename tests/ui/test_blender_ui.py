@@ -173,6 +173,23 @@ def test_edit_creates_new_action_and_keeps_source(rig_with_action, tiny_weights)
     assert not rt.running and not rt.last_message_is_error and "Walk | raise the left arm" in rt.last_message
 
 
+def test_a_manifest_default_reaches_the_panel(rig_with_action, tiny_weights, tmp_path):
+    """The panel's Standard quality and default guidance are the manifest's sampler_defaults (the other entry
+    points: tests/engine/test_settings.py::test_a_manifest_default_reaches_cli_batch_eval_and_bench)."""
+    import json
+    import shutil
+
+    obj, _ = rig_with_action
+    folder = tmp_path / "weights"
+    shutil.copytree(tiny_weights, folder)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["sampler_defaults"].update(steps=3, guidance=1.25)
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    assert run_edit(folder, instruction="raise the left arm", quality="STANDARD", use_custom_sampler=False) == {"FINISHED"}
+    settings = stored_settings(obj.animation_data.action)
+    assert settings.steps == 3 and settings.guidance == 1.25
+
+
 def test_range_edit_and_custom_sampler(rig_with_action, tiny_weights):
     obj, source = rig_with_action
     status = run_edit(tiny_weights, instruction="wave", frame_mode="RANGE", frame_start=20, frame_end=45,
@@ -227,7 +244,7 @@ def test_failing_edit_leaves_scene_unchanged(rig_with_action, tiny_weights, tmp_
         expected = "outside the clip"
     elif case == "reversed range":
         settings.update(frame_mode="RANGE", frame_start=40, frame_end=20)
-        expected = "before it starts"
+        expected = "is reversed"
     elif case == "too short":
         from motionrefit_addon.blender.action_io import write_action
         from tests.ui.conftest import random_clip

@@ -80,6 +80,20 @@ def test_metadata_and_several_clips(tmp_path):
     assert stage.GetDefaultPrim().GetPath() == "/MotionReFit"
 
 
+def test_the_edit_settings_are_a_nested_dictionary(tmp_path):
+    from motionrefit_addon.core.settings import EditSettings
+
+    settings = EditSettings(frames=(3, 9), seed=4, root_guidance=None).as_dict()
+    clip = _random_clip()
+    clip = clip.with_(meta={**clip.meta, "settings": settings})
+    stage = Usd.Stage.Open(str(write_usd_skel(clip, tmp_path / "s.usda")))
+    anim = next(p for p in stage.Traverse() if p.IsA(UsdSkel.Animation))
+    stored = anim.GetCustomData()["motionrefit"]["settings"]
+    assert {k: (list(v) if k == "frames" else v) for k, v in stored.items()} == \
+        {k: v for k, v in settings.items() if v is not None}         # None (root_guidance) is left out
+    assert "root_guidance" not in stored and stored["steps"] == 25
+
+
 def test_errors_leave_no_file(tmp_path):
     a = _random_clip(fps=30.0)
     b = _random_clip(fps=24.0)
