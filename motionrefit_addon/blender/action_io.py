@@ -126,19 +126,13 @@ def _object_frame(obj, rig: RigInfo):
 # Rotation conversions (Blender rotation modes <-> quaternions)
 # --------------------------------------------------------------------------------------
 def euler_to_quaternion(euler: np.ndarray, order: str) -> np.ndarray:
-    """Blender Euler angles ``(..., 3)`` (radians, X/Y/Z angles) in ``order`` -> ``(..., 4)`` wxyz.
+    """Blender Euler angles ``(..., 3)`` (radians, X/Y/Z angles) in rotation mode ``order`` -> ``(..., 4)`` wxyz.
 
-    Blender's order ``"XYZ"`` rotates about X first, then Y, then Z: ``R = Rz Ry Rx``."""
+    Blender's mode ``"XYZ"`` rotates about X first, then Y, then Z: ``R = Rz Ry Rx``, i.e. the core's
+    :func:`~motionrefit_addon.core.quaternion.from_euler` with the axes reversed."""
     euler = np.asarray(euler, dtype=np.float64)
-    q = None
-    for axis_name in order:  # first axis applied first -> innermost factor
-        a = "XYZ".index(axis_name)
-        half = 0.5 * euler[..., a]
-        qa = np.zeros(euler.shape[:-1] + (4,))
-        qa[..., 0] = np.cos(half)
-        qa[..., 1 + a] = np.sin(half)
-        q = qa if q is None else Q.multiply(qa, q)
-    return q
+    outer_first = order[::-1]
+    return Q.from_euler(euler[..., ["XYZ".index(a) for a in outer_first]], outer_first)
 
 
 def axis_angle_to_quaternion(axis_angle: np.ndarray) -> np.ndarray:
@@ -154,17 +148,6 @@ def axis_angle_to_quaternion(axis_angle: np.ndarray) -> np.ndarray:
     return q
 
 
-def continuous_quaternions(q: np.ndarray) -> np.ndarray:
-    """Flip signs of ``q (F, ..., 4)`` along frames so neighbours have non-negative dot products
-    (vectorised: the flips are a running product of the neighbour signs)."""
-    q = np.array(q, dtype=np.float64, copy=True)
-    if len(q) < 2:
-        return q
-    signs = np.where(np.sum(q[1:] * q[:-1], axis=-1) < 0, -1.0, 1.0)
-    q[1:] *= np.cumprod(signs, axis=0)[..., None]
-    return q
-
-
 def _normalized_quaternions(q: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(q, axis=-1, keepdims=True)
     out = q / np.maximum(n, 1e-30)
@@ -175,7 +158,7 @@ def _normalized_quaternions(q: np.ndarray) -> np.ndarray:
 def _quaternions_to_mode(q: np.ndarray, mats: np.ndarray, mode: str) -> np.ndarray:
     """Per-frame rotations ``q (F,4)`` / ``mats (F,3,3)`` as values of Blender ``mode``
     (``(F,4)`` quaternion, ``(F,4)`` axis-angle or ``(F,3)`` Euler), continuous over time."""
-    q = continuous_quaternions(q)
+    q = Q.make_continuous(q, axis=0)
     if q[0, 0] < 0:
         q = -q
     if mode == "QUATERNION":
@@ -450,7 +433,7 @@ def read_action(obj, action=None, frame_range: tuple[int, int] | None = None, *,
     local[:, 0] = glob[:, 0]
     parents = np.array(PARENTS[1:])
     local[:, 1:] = np.swapaxes(glob[:, parents], -1, -2) @ glob[:, 1:]
-    rotations = continuous_quaternions(Q.from_matrix(local))
+    rotations = Q.make_continuous(Q.from_matrix(local), axis=0)
 
     pelvis = chain.index[rig.bone_names["pelvis"]]
     root = u * (t @ MODEL_FROM_BLENDER.T + s * T[:, pelvis] @ A.T)

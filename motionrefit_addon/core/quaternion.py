@@ -152,13 +152,29 @@ def slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray | float) -> np.ndarray:
 
 
 def make_continuous(q: np.ndarray, axis: int = 0) -> np.ndarray:
-    """Flip signs along ``axis`` (time) so consecutive quaternions have a non-negative dot product."""
-    q = np.array(q, dtype=np.float64, copy=True)
-    q = np.moveaxis(q, axis, 0)
-    for i in range(1, q.shape[0]):
-        flip = np.sum(q[i] * q[i - 1], axis=-1, keepdims=True) < 0
-        q[i] = np.where(flip, -q[i], q[i])
+    """Flip signs along ``axis`` (time) so consecutive quaternions have a non-negative dot product.
+
+    Vectorised: a quaternion's flip is the running product of the signs of its neighbours' dot products."""
+    q = np.moveaxis(np.array(q, dtype=np.float64, copy=True), axis, 0)
+    if q.shape[0] >= 2:
+        signs = np.where(np.sum(q[1:] * q[:-1], axis=-1) < 0, -1.0, 1.0)
+        q[1:] *= np.cumprod(signs, axis=0)[..., None]
     return np.moveaxis(q, 0, axis)
+
+
+def from_euler(angles: np.ndarray, order: str) -> np.ndarray:
+    """Euler angles ``(..., n)`` in radians, ``angles[..., k]`` about axis ``order[k]`` (e.g. ``"ZXY"``), to
+    wxyz quaternions ``(..., 4)`` with ``R = R_order[0] @ R_order[1] @ ...`` (the first axis outermost).
+
+    BVH channels are in this convention; a Blender rotation mode ``"XYZ"`` (X applied first: ``Rz Ry Rx``) is
+    ``from_euler(euler[..., [2, 1, 0]], "ZYX")``."""
+    angles = np.asarray(angles, dtype=np.float64)
+    q = identity(angles.shape[:-1])
+    for k, name in enumerate(order):
+        axis = np.zeros(3)
+        axis["XYZ".index(name)] = 1.0
+        q = multiply(q, from_axis_angle(angles[..., k:k + 1] * axis))
+    return q
 
 
 def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:

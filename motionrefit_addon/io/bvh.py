@@ -40,7 +40,6 @@ __all__ = ["BvhError", "BvhMotion", "read_bvh", "parse_bvh", "write_bvh", "bvh_t
 
 _ROT_CHANNELS = {"Xrotation": 0, "Yrotation": 1, "Zrotation": 2}
 _POS_CHANNELS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
-_AXES = np.eye(3)
 
 
 class BvhError(ValueError):
@@ -151,13 +150,8 @@ class BvhMotion:
 
 def euler_to_quaternions(angles_deg: np.ndarray, order: str) -> np.ndarray:
     """``(..., n)`` Euler angles in degrees for the axes in ``order`` (e.g. ``"ZXY"``) to wxyz
-    quaternions ``(..., 4)``: ``R = R_order[0] @ R_order[1] @ ...`` (first axis outermost)."""
-    angles = np.radians(np.asarray(angles_deg, dtype=np.float64))
-    q = Q.identity(angles.shape[:-1])
-    for k, axis in enumerate(order):
-        aa = angles[..., k:k + 1] * _AXES["XYZ".index(axis)]
-        q = Q.multiply(q, Q.from_axis_angle(aa))
-    return q
+    quaternions ``(..., 4)``: ``R = R_order[0] @ R_order[1] @ ...`` (first axis outermost; :func:`Q.from_euler`)."""
+    return Q.from_euler(np.radians(np.asarray(angles_deg, dtype=np.float64)), order)
 
 
 def quaternions_to_euler_zxy(q: np.ndarray) -> np.ndarray:
