@@ -24,9 +24,12 @@ The add-on's ``weights/`` folder holds ``manifest.json`` plus the files it names
                     :meth:`core.diffusion.NoiseSchedule.from_dict` takes plus ``prediction``
                     ``"x0"``/``"eps"``, or ``null`` before a denoiser is exported),
                     ``text_dim`` (384), ``text_max_tokens`` (128).
-``sampler_defaults`` ``{"steps", "guidance", "coordinator_strength", "coordinator_steps"}`` and, when
-                    the coordinator was trained at low noise only, ``coordinator_t_max`` (largest
-                    diffusion step it guides at) (``{}`` before a denoiser is exported).
+``sampler_defaults`` ``{"steps", "guidance", "coordinator_strength", "coordinator_steps"}``, optionally
+                    ``root_guidance`` (guidance on the pelvis channels; absent: as ``guidance``), when
+                    the coordinator was trained at low noise only ``coordinator_t_max`` (largest
+                    diffusion step it guides at), and ``sampler`` (the step rule, ``"ddim"`` or
+                    ``"ddpm"``, :mod:`core.schedulers`; absent: ``"ddim"``) (``{}`` before a denoiser
+                    is exported). They are the defaults of :class:`core.settings.EditSettings`.
 ``export``          optional free-form provenance (exporter variant, parity figures).
 
 :func:`load_manifest` checks the schema and every file's size and sha256 and raises
