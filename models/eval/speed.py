@@ -18,7 +18,7 @@ def compare(checkpoint, *, instruction: str = "raise the left arm higher", secon
 
     from .reference_loop import reference_row
 
-    bench = run_bench(seconds=seconds, instruction=instruction, seed=seed, repeats=repeats)
+    bench = run_bench(seconds=seconds, instruction=instruction, seed=seed, repeats=repeats, reference=False)
     s = bench["summary"]
     editor = Editor()
     text = editor.text_encoder.embed([instruction])[0]
