@@ -5,6 +5,7 @@ import pytest
 from motionrefit_addon.core.canonical import canonicalize
 from motionrefit_addon.core.normalize import ROOT_GROUND_CHANNELS, Normalizer
 from motionrefit_addon.core.sampler import edit_keypoints
+from motionrefit_addon.core.settings import EditSettings
 from tests.models.synthetic import synthetic_sequence
 
 
@@ -54,5 +55,5 @@ def test_sampler_with_an_identity_model_returns_the_original_under_the_velocity_
     def identity(x_t, original, t, text, progress):
         return original
 
-    out = edit_keypoints(seq, np.zeros(384, np.float32), identity, None, norm, steps=5, guidance=0.0, seed=0)
+    out = edit_keypoints(seq, np.zeros(384, np.float32), identity, None, norm, EditSettings(steps=5, guidance=0.0, seed=0))
     np.testing.assert_allclose(out, seq, atol=1e-4)
