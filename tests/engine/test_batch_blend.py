@@ -27,5 +27,5 @@ def test_blend_jobs_in_two_worker_processes(tmp_path, tiny_weights, capsys):
     assert names == ["take_01_kick_s0.blend", "take_01_kick_s1.blend", "take_01_wave_s0.blend", "take_01_wave_s1.blend"]
     bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "out" / "take_01_kick_s1.blend"), load_ui=False)
     edited = bpy.data.actions["take_01 | kick"]
-    assert edited["motionrefit"].to_dict()["seed"] == 1
+    assert edited["motionrefit"].to_dict()["settings"]["seed"] == 1
     assert set(a.name for a in bpy.data.actions) == {"take_01", "take_01 | kick"}

@@ -206,9 +206,10 @@ def test_cli_negative_frames_are_frames_not_an_option(walk_npz, tmp_path, tiny_w
 
 @pytest.mark.parametrize("key,value,needle", [
     ("guidance", "nan", "\"guidance\": guidance must be a number, got the text 'nan'"),
-    ("seed", 1.5, "\"seed\": seed must be a whole number, got float 1.5"),
+    ("seed", 1.5, "seeds must be whole numbers, got 1.5"),                  # batch.py expands seed lists itself
     ("coordinator", -1e9, "\"coordinator\": coordinator_strength must be at least 0"),
-    ("instruction", 42, "the instruction must be text, got int 42"),
+    ("root_guidance", float("inf"), "\"root_guidance\": root_guidance must be a finite number, got inf"),
+    ("instruction", 42, "instructions must be text"),
     ("frames", "40:20", "\"frames\": frame range 40..20 is reversed"),
     ("in_place", "no", "in_place must be true or false"),
 ])
@@ -217,10 +218,12 @@ def test_batch_bad_values_fail_that_job_with_a_clear_message(walk_npz, tmp_path,
     good = {"input": str(walk_npz), "instruction": "raise the arm", "output": "good.npz", "steps": 2}
     bad = {**good, "output": "bad.npz", key: value}
     jobs = tmp_path / "jobs.json"
-    jobs.write_text(json.dumps([bad, good]))
+    jobs.write_text(json.dumps([bad, good]).replace("Infinity", "1e999"))
     assert run(["batch", jobs, "--weights", tiny_weights, "-q"]) == 1
-    out = capsys.readouterr().out
-    assert "job 1/2: " + needle in out, out
+    rows = capsys.readouterr().out.splitlines()
+    failed = next(r for r in rows if r.startswith("1 "))
+    assert "FAILED" in failed and needle in failed, rows
+    assert any(r.startswith("2 ") and " ok " in r for r in rows), rows
     assert (tmp_path / "good.npz").is_file() and not (tmp_path / "bad.npz").exists()
 
 
