@@ -227,10 +227,10 @@ def validate(job: BatchJob) -> str | None:
     """The reason ``job`` cannot run (bad settings, unsupported file type), or ``None``. The settings are
     checked on the fallback defaults here (no weights loaded yet); :func:`execute` builds the job's
     :class:`~motionrefit_addon.core.settings.EditSettings` on the weights' own defaults."""
-    from . import cli
+    from . import jobs
     try:
         _cli_job(job, None)
-    except (cli.UsageError, TypeError, ValueError, OverflowError, OSError) as exc:
+    except (jobs.UsageError, TypeError, ValueError, OverflowError, OSError) as exc:
         return _one_line(exc)
     return None
 
@@ -238,26 +238,26 @@ def validate(job: BatchJob) -> str | None:
 def _cli_job(job: BatchJob, editor):
     """The CLI's job for ``job``: its settings as one EditSettings on ``editor``'s defaults (``None``: the
     fallback defaults), its files checked."""
-    from . import cli
+    from . import jobs
     s = job.settings
-    settings = cli.build_settings(editor, {k: s[k] for k in cli.SETTING_OPTIONS if k in s}, batch=True)
-    return cli.make_job(job.input, job.instruction, job.output, settings, object=s.get("object"),
+    settings = jobs.build_settings(editor, {k: s[k] for k in jobs.SETTING_OPTIONS if k in s}, batch=True)
+    return jobs.make_job(job.input, job.instruction, job.output, settings, object=s.get("object"),
                         action=s.get("action"), in_place=s.get("in_place", False))
 
 
 def execute(job: BatchJob, editor, worker: str = "", quiet: bool = True) -> Outcome:
     """Run ``job`` with ``editor`` (an :class:`engine.Editor`, or a weights folder/None); never raises
     for a failing edit (the :class:`Outcome` says what went wrong)."""
-    from . import cli
+    from . import jobs
     from .core import engine
     t0 = time.perf_counter()
     try:
         editor = engine.get_editor(editor)
         cjob = _cli_job(job, editor)
-    except (cli.UsageError, engine.EditError, TypeError, ValueError, OverflowError, OSError) as exc:
+    except (jobs.UsageError, engine.EditError, TypeError, ValueError, OverflowError, OSError) as exc:
         return Outcome(job.index, job.input, job.instruction, "failed", time.perf_counter() - t0, _one_line(exc),
                        job.output or "", worker)
-    r = cli.run_job(cjob, editor, quiet)
+    r = jobs.run_job(cjob, editor, quiet)
     return Outcome(job.index, job.input, job.instruction, "ok" if r.ok else "failed", r.seconds, r.message,
                    str(cjob.output), worker, dict(r.stats))
 

@@ -1,0 +1,273 @@
+"""Edit jobs for the command line and the batch runner: inputs read, one :class:`EditSettings` per job,
+outputs written (the ``.blend`` writer in the Blender layer, the others from :mod:`io.formats`).
+
+:mod:`motionrefit_addon.cli` (``edit``, ``demo``) and :mod:`motionrefit_addon.batch` (``batch``, worker
+processes, clusters) both build their jobs here, so neither imports the other's internals.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+from .core.errors import Cancelled, EditError, InstructionError, SettingsError
+from .core.settings import EditSettings
+from .io.formats import WRITERS, write_clip
+
+INPUT_SUFFIXES = (".blend", ".bvh", ".npz")
+OUTPUT_SUFFIXES = (".blend",) + tuple(WRITERS)
+#: Frame number of the first frame of a .bvh/.npz input (as Blender's importers place it).
+FIRST_FILE_FRAME = 1
+#: Edit settings: batch key -> (EditSettings field, command-line option).
+SETTING_OPTIONS = {"frames": ("frames", "--frames"), "seed": ("seed", "--seed"), "steps": ("steps", "--steps"),
+                   "guidance": ("guidance", "--guidance"), "root_guidance": ("root_guidance", "--root-guidance"),
+                   "coordinator": ("coordinator_strength", "--coordinator"),
+                   "clean_feet": ("clean_feet", "--no-clean-feet"),
+                   "keep_root_path": ("keep_root_path", "--keep-root-path")}
+#: Batch keys that are not edit settings: the files and where in them.
+FILE_KEYS = ("input", "instruction", "output", "object", "action", "in_place")
+JOB_KEYS = frozenset(FILE_KEYS) | frozenset(SETTING_OPTIONS)
+
+
+class UsageError(Exception):
+    """A problem with the arguments (exit code 2)."""
+
+
+class CliError(Exception):
+    """A problem with a file or the edit (exit code 1)."""
+
+
+# ----------------------------------------------------------------------------------------------
+def parse_frames(text: str | Sequence[int] | None):
+    """``"A:B"`` (or ``"A..B"``) -> ``(A, B)``, inclusive frame numbers; ``None`` and pairs such as a batch
+    file's ``[A, B]`` pass through (:class:`EditSettings` checks them)."""
+    if text is None or not isinstance(text, str):
+        return text
+    parts = text.replace("..", ":").split(":")
+    if len(parts) != 2:
+        raise UsageError(f"--frames must look like FIRST:LAST (e.g. 20:80), got {text!r}")
+    try:
+        return int(parts[0]), int(parts[1])
+    except ValueError:
+        raise UsageError(f"--frames needs whole frame numbers FIRST:LAST, got {text!r}") from None
+
+
+def build_settings(editor, values: dict, *, batch: bool = False) -> EditSettings:
+    """One :class:`EditSettings` from the weights' defaults (``editor.settings``; ``editor=None``: the
+    fallback defaults, for checking a job before any weights are loaded) and ``values`` (batch keys,
+    :data:`SETTING_OPTIONS`; ``None`` = the default). A bad value is a :class:`UsageError` naming the option
+    (``--guidance``) or, with ``batch``, the job file's key (``"guidance"``)."""
+    fields = {}
+    names = {}
+    for key, value in values.items():
+        name, option = SETTING_OPTIONS[key]
+        fields[name] = parse_frames(value) if key == "frames" else value
+        names[name] = f'"{key}"' if batch else option
+    try:
+        return editor.settings(**fields) if editor is not None else EditSettings.from_defaults(None, **fields)
+    except SettingsError as exc:
+        raise UsageError(f"{names.get(exc.name, exc.name)}: {exc}") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# Files
+# ----------------------------------------------------------------------------------------------
+def _suffix(path: str | Path) -> str:
+    return Path(path).suffix.lower()
+
+
+def _need_bpy(what: str):
+    try:
+        import bpy  # noqa: F401
+    except ImportError:
+        raise CliError(f"{what} needs Blender's Python module: run inside Blender (`blender -b --command "
+                       f"motionrefit ...`) or `pip install bpy` (see requirements/dev.txt)") from None
+    from .blender import blend_io
+    return blend_io
+
+
+def load_bvh_clip(path: str | Path, rig_map: str | None = "auto"):
+    """A Clip from a BVH: SMPL-X-tree BVHs directly, any other humanoid skeleton through the rig
+    maps (``rig_map``: ``"auto"``, a family name or a map file; see ``io/humanoid_bvh.py``)."""
+    from .io.bvh import BvhError, bvh_to_clip, read_bvh
+
+    motion = read_bvh(path)
+    if "pelvis" in motion.names and rig_map in (None, "auto"):
+        clip = bvh_to_clip(motion)
+    else:
+        from .core.rigmap import RigMapError
+        from .io.humanoid_bvh import load_humanoid_bvh
+        try:
+            clip = load_humanoid_bvh(path, rig_map, motion=motion)[0]
+        except RigMapError as exc:
+            from .io.bandai import BANDAI_TO_SMPLX
+            missing = list(dict.fromkeys(n for names in BANDAI_TO_SMPLX.values() for n in names
+                                         if n not in motion.names))
+            shown = ", ".join(motion.names[:8]) + (", ..." if motion.num_joints > 8 else "")
+            raise BvhError(f"{path}: this BVH skeleton ({motion.num_joints} joints: {shown}) is neither the SMPL-X "
+                           f"tree (no 'pelvis' joint) nor the Bandai Namco one (no {', '.join(missing[:4])}"
+                           f"{', ...' if len(missing) > 4 else ''}) nor another humanoid the rig maps know "
+                           f"({exc}); or retarget it onto an SMPL-X armature in Blender and edit that .blend, or "
+                           "export it as a BVH with SMPL-X joint names") from exc
+    # BVH stores the frame time with a few decimals (0.03333333 s): snap to the whole rate it means
+    fps = round(clip.fps) if abs(clip.fps - round(clip.fps)) < 1e-3 * clip.fps else clip.fps
+    return clip.with_(fps=float(fps), start_frame=FIRST_FILE_FRAME, meta={**clip.meta, "name": Path(path).stem})
+
+
+@dataclass
+class Loaded:
+    clip: Any
+    kind: str                     # "blend" | "bvh" | "npz"
+    name: str                     # the source action's (or file's) name
+    obj_name: str | None = None
+    action_name: str | None = None
+
+
+def load_input(path: str | Path, object_name: str | None = None, action_name: str | None = None,
+               rig_map: str | None = "auto") -> Loaded:
+    path = Path(path)
+    kind = _suffix(path)
+    if kind not in INPUT_SUFFIXES:
+        raise UsageError(f"input {path.name!r}: unsupported type; use one of {', '.join(INPUT_SUFFIXES)}")
+    if not path.is_file():
+        raise CliError(f"{path}: no such file")
+    if kind != ".blend" and (object_name or action_name):
+        raise UsageError("--object/--action only apply to .blend inputs")
+    if kind == ".bvh":
+        return Loaded(load_bvh_clip(path, rig_map), "bvh", path.stem)
+    if kind == ".npz":
+        from .io.npz import read_npz
+        return Loaded(read_npz(path).with_(start_frame=FIRST_FILE_FRAME), "npz", path.stem)
+    blend_io = _need_bpy("reading .blend files")
+    blend_io.open_blend(path)
+    obj, action, clip = blend_io.read_blend_clip(object_name, action_name)
+    return Loaded(clip.with_(meta={**clip.meta, "name": action.name}), "blend", action.name, obj.name, action.name)
+
+
+def write_output(loaded: Loaded, edited, output: str | Path) -> Path:
+    """Write ``edited`` (an engine result) to ``output`` by its extension (atomically)."""
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    kind = _suffix(output)
+    if kind == ".blend":
+        blend_io = _need_bpy("writing .blend files")
+        import bpy
+
+        from .blender.edited_action import write_edited_action
+        if loaded.kind == "blend":
+            obj = bpy.data.objects[loaded.obj_name]
+            source = bpy.data.actions.get(loaded.action_name)
+        else:
+            obj, source = blend_io.build_rig_file(loaded.clip, loaded.name)
+        write_edited_action(obj, source, edited)
+        return blend_io.save_blend_atomic(output)
+    if kind not in WRITERS:
+        raise UsageError(f"output {output.name!r}: unsupported type; use one of {', '.join(OUTPUT_SUFFIXES)}")
+    name = f"{loaded.name} | {' '.join(str(edited.meta.get('instruction', '')).split())}"
+    return write_clip(edited.with_(meta={**edited.meta, "name": name}), output)
+
+
+# ----------------------------------------------------------------------------------------------
+# Edit jobs (shared by `edit` and `batch`)
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class Job:
+    input: Path
+    instruction: str
+    output: Path
+    settings: EditSettings
+    object: str | None = None
+    action: str | None = None
+    in_place: bool = False
+    rig_map: str = "auto"         # bone map for a non-SMPL-X .bvh input (see load_bvh_clip)
+
+
+@dataclass
+class JobResult:
+    job: Job | None
+    ok: bool
+    seconds: float
+    message: str
+    stats: dict = field(default_factory=dict)
+
+
+def make_job(input: str | Path, instruction: str, output: str | Path | None, settings: EditSettings, *,
+             object=None, action=None, in_place=False, base: Path | None = None, rig_map: str | None = "auto") -> Job:
+    """Check one job's files and instruction (raises :class:`UsageError`); ``settings`` is already built
+    (:func:`build_settings`)."""
+    from .core.engine import check_instruction
+
+    def resolve(p):
+        p = Path(os.path.expanduser(str(p)))
+        return p if p.is_absolute() or base is None else base / p
+
+    try:
+        instruction = check_instruction(instruction)
+    except InstructionError as exc:
+        raise UsageError(str(exc)) from None
+    if not isinstance(input, (str, os.PathLike)):
+        raise UsageError(f"the input must be a file path, got {type(input).__name__} {input!r}")
+    if not isinstance(in_place, bool):
+        raise UsageError(f"in_place must be true or false, got {in_place!r}")
+    src = resolve(input)
+    if _suffix(src) not in INPUT_SUFFIXES:
+        raise UsageError(f"input {src.name!r}: unsupported type; use one of {', '.join(INPUT_SUFFIXES)}")
+    if in_place:
+        if _suffix(src) != ".blend":
+            raise UsageError("--in-place only works for .blend inputs")
+        dst = src if output is None else resolve(output)
+        if dst.resolve() != src.resolve():
+            raise UsageError("--in-place writes into the input .blend: leave out -o (or give the input path)")
+    else:
+        if output is None:
+            raise UsageError("give an output file with -o OUTPUT (or --in-place for a .blend input)")
+        dst = resolve(output)
+        if dst.resolve() == src.resolve():
+            raise UsageError(f"the output {dst} is the input: add --in-place to overwrite it, or choose another -o")
+    if _suffix(dst) not in OUTPUT_SUFFIXES:
+        raise UsageError(f"output {dst.name!r}: unsupported type; use one of {', '.join(OUTPUT_SUFFIXES)}")
+    if _suffix(src) != ".blend" and (object or action):
+        raise UsageError("--object/--action only apply to .blend inputs")
+    return Job(src, instruction, dst, settings, object, action, in_place, rig_map or "auto")
+
+
+def _progress_printer(label: str, quiet: bool):
+    if quiet:
+        return None
+    state = {"last": -1}
+
+    def show(fraction: float, stage: str) -> None:
+        pct = int(fraction * 100) // 10 * 10
+        if pct != state["last"]:
+            state["last"] = pct
+            print(f"  {label}: {pct:3d}% {stage}", file=sys.stderr, flush=True)
+    return show
+
+
+def run_job(job: Job, editor, quiet: bool = False) -> JobResult:
+    """Run one edit job with ``editor`` (:func:`core.engine.get_editor`); never raises for expected
+    failures (returns ``ok=False`` with the message)."""
+    t0 = time.perf_counter()
+    try:
+        loaded = load_input(job.input, job.object, job.action, job.rig_map)
+        edited = editor.edit(loaded.clip, job.instruction, job.settings,
+                             progress=_progress_printer(job.input.name, quiet))
+        replaced = job.output.exists() and not job.in_place
+        out = write_output(loaded, edited, job.output)
+        stats = editor.stats.as_dict()
+        return JobResult(job, True, time.perf_counter() - t0,
+                         f"wrote {out} ({edited.num_frames} frames at {edited.fps:g} fps"
+                         f"{'; replaced the file that was there' if replaced else ''})", stats)
+    except (EditError, Cancelled, CliError, UsageError, FileNotFoundError, ValueError, OSError) as exc:
+        return JobResult(job, False, time.perf_counter() - t0, _one_line(exc))
+    except Exception as exc:  # an unexpected bug: report it with the traceback, keep the batch going
+        traceback.print_exc(file=sys.stderr)
+        return JobResult(job, False, time.perf_counter() - t0, f"unexpected {type(exc).__name__}: {_one_line(exc)}")
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
