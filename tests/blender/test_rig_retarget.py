@@ -24,7 +24,7 @@ bpy = pytest.importorskip("bpy")
 from motionrefit_addon.blender import compat  # noqa: E402
 from motionrefit_addon.blender.rig_retarget import (detect_humanoid, read_rig_action, rig_motion,  # noqa: E402
                                                     write_rig_action)
-from motionrefit_addon.core.engine import edit  # noqa: E402
+from motionrefit_addon.core.engine import edit, get_editor  # noqa: E402
 from motionrefit_addon.core.fk import joint_positions, keypoints  # noqa: E402
 from motionrefit_addon.core.skeleton import JOINT_INDEX  # noqa: E402
 from motionrefit_addon.io.humanoid_bvh import load_humanoid_bvh  # noqa: E402
@@ -205,9 +205,9 @@ def test_edit_on_the_rig_reproduces_the_smplx_edit(kind, walk_bvh, tmp_path):
     source = compat.assigned_action(obj)
     clip, state = read_rig_action(obj)
     ref = smplx_version(kind, walk_bvh, tmp_path)
-    kwargs = dict(seed=3, clean_feet=False)  # the shipped model (a random one bends spine2, which Bandai lacks)
-    edited_rig = edit(clip, "raise the left arm", **kwargs)
-    edited_ref = edit(ref.with_(start_frame=clip.start_frame), "raise the left arm", **kwargs)
+    settings = get_editor().settings(seed=3, clean_feet=False)  # the shipped model (a random one bends spine2,
+    edited_rig = edit(clip, "raise the left arm", settings)       # which Bandai lacks)
+    edited_ref = edit(ref.with_(start_frame=clip.start_frame), "raise the left arm", settings)
     action = write_rig_action(obj, state, edited_rig, "edited")
     got = evaluated_joints(obj, state, clip.frame_numbers)
     # the rig shows its own edit (the clip's joints) ...
@@ -332,7 +332,7 @@ def test_rigify_rig_round_trip_and_edit_on_its_fk_controls(rigify_file):
     assert np.abs(evaluated_joints(rig, state, frames) - src).max() < 0.01
     assert bone_angles_deg(world_rotations(rig, org, frames), src_rot).max() < 1.0
 
-    edited = edit(clip, "raise the left arm", seed=3, clean_feet=False)
+    edited = edit(clip, "raise the left arm", get_editor().settings(seed=3, clean_feet=False))
     action = write_rigify_fk_action(rig, state, edited, "edited", source_action=source)
     got = evaluated_joints(rig, state, frames)
     assert np.abs(joint_positions(edited)[:, :22] - joint_positions(clip)[:, :22]).max() > 0.02
