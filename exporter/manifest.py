@@ -48,14 +48,23 @@ def update_manifest(
     constants: dict[str, Any] | None = None,
     sampler_defaults: dict[str, Any] | None = None,
     export_info: dict[str, Any] | None = None,
+    drop_roles: tuple[str, ...] = (),
+    replace_sampler_defaults: bool = False,
 ) -> Path:
     """Rewrite ``folder/manifest.json``: ``roles`` maps role -> file name (relative to ``folder``)
-    for the files just written; other roles of the old manifest are kept if their files exist.
-    ``constants``/``sampler_defaults``/``export_info`` are merged over the old values."""
+    for the files just written; other roles of the old manifest are kept if their files exist, except
+    ``drop_roles`` (their files are deleted: e.g. a part head that no longer belongs to the new denoiser).
+    ``constants``/``export_info`` are merged over the old values; ``sampler_defaults`` too, or replace them
+    (``replace_sampler_defaults``: a new denoiser brings all of its own, no stale key of the old one stays)."""
     folder = Path(folder)
     old = _read(folder)
     files: dict[str, str] = {}
     for role, entry in (old.get("files") or {}).items():
+        if role in drop_roles:
+            stale = folder / entry["path"]
+            if stale.is_file():
+                stale.unlink()
+            continue
         if role in ROLES and (folder / entry["path"]).is_file():
             files[role] = entry["path"]
     for role, rel in roles.items():
@@ -63,9 +72,10 @@ def update_manifest(
             raise ValueError(f"unknown role {role!r}; known roles: {', '.join(ROLES)}")
         files[role] = rel
     merged_constants = base_constants()
-    merged_constants.update({k: v for k, v in (old.get("constants") or {}).items() if k in ("normalizer", "diffusion")})
+    merged_constants.update({k: v for k, v in (old.get("constants") or {}).items()
+                             if k in ("normalizer", "diffusion", "edit_parts") and not (k == "edit_parts" and "part_head" in drop_roles)})
     merged_constants.update(constants or {})
-    defaults = dict(old.get("sampler_defaults") or {})
+    defaults = {} if replace_sampler_defaults else dict(old.get("sampler_defaults") or {})
     defaults.update(sampler_defaults or {})
     info = dict(old.get("export") or {})
     info.update(export_info or {})

@@ -389,7 +389,10 @@ def export_from_checkpoint(checkpoints: Path, out: Path, which: Sequence[str]) -
     for path in staged:  # only now replace the shipped files
         os.replace(path, path.with_suffix(""))
     info["checkpoint"] = fields["checkpoint"]
+    new_denoiser = "denoiser" in which
     update_manifest(out, roles, model_version=fields["model_version"], constants=fields["constants"],
-                    sampler_defaults=fields["sampler_defaults"], export_info=info)
+                    sampler_defaults=fields["sampler_defaults"], export_info=info,
+                    drop_roles=("part_head",) if new_denoiser and "part_head" not in roles else (),
+                    replace_sampler_defaults=new_denoiser)
     print(f"wrote {', '.join(str(out / r) for r in roles.values())} and {out / 'manifest.json'}")
     return True
