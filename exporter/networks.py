@@ -106,19 +106,22 @@ def _example_denoiser_inputs(batch: int = 2, seed: int = 0):
 
 def export_denoiser(denoiser, path: Path) -> Path:
     """Write ``denoiser`` (eval ``models.networks.Denoiser``) as ``path`` (float32, dynamic batch)."""
+    return _export_batched(denoiser.eval(), _example_denoiser_inputs(), list(DENOISER_INPUTS), ["prediction"], path,
+                           "MotionReFit denoiser (x_t, original, t, text, progress) -> prediction")
+
+
+def _export_batched(module, example: tuple, inputs: list[str], outputs: list[str], path: Path, doc: str) -> Path:
+    """Export ``module`` with dynamo, every input's and output's first axis a dynamic ``batch``."""
     import torch
 
     batch = torch.export.Dim("batch")
-    program = torch.onnx.export(
-        denoiser.eval(), _example_denoiser_inputs(), None,
-        input_names=list(DENOISER_INPUTS), output_names=["prediction"],
-        dynamic_shapes={name: {0: batch} for name in DENOISER_INPUTS},
-        dynamo=True, external_data=False, verbose=False,
-    )
+    program = torch.onnx.export(module, example, None, input_names=inputs, output_names=outputs,
+                                dynamic_shapes={name: {0: batch} for name in inputs},
+                                dynamo=True, external_data=False, verbose=False)
     model = program.model_proto
     for vi in list(model.graph.input) + list(model.graph.output):
         vi.type.tensor_type.shape.dim[0].dim_param = "batch"
-    _write(model, Path(path), "MotionReFit denoiser (x_t, original, t, text, progress) -> prediction")
+    _write(model, Path(path), doc)
     return Path(path)
 
 
@@ -173,16 +176,9 @@ def export_part_head(denoiser, path: Path) -> Path:
     """Write the part head (``text (B,384) -> parts (B,5)`` probabilities, dynamic batch) as ``path``."""
     import torch
 
-    batch = torch.export.Dim("batch")
     text = torch.randn(2, 384, generator=torch.Generator().manual_seed(0))
-    program = torch.onnx.export(_PartProbabilities(denoiser), (text,), None, input_names=["text"],
-                                output_names=["parts"], dynamic_shapes={"text": {0: batch}},
-                                dynamo=True, external_data=False, verbose=False)
-    model = program.model_proto
-    for vi in list(model.graph.input) + list(model.graph.output):
-        vi.type.tensor_type.shape.dim[0].dim_param = "batch"
-    _write(model, Path(path), "MotionReFit part head text -> probability that each edit part changes")
-    return Path(path)
+    return _export_batched(_PartProbabilities(denoiser), (text,), ["text"], ["parts"], path,
+                           "MotionReFit part head text -> probability that each edit part changes")
 
 
 def part_head_parity(denoiser, onnx_path: Path) -> NetworkParity:
