@@ -273,9 +273,12 @@ def rigify_file(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("rigify") / "rigify.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     yield path
-    # Rigify's load_post handler stays registered while the add-on is on and prints a traceback for later
-    # files in the same process (its 5.0 action-slot versioning on .blend files that are not Rigify's)
+    # Rigify's load_post handler (its 5.0 action-slot versioning) prints a traceback for every later file the
+    # process loads that is not Rigify's; disabling the add-on does not always unregister it, so remove it too
     addon_utils.disable("rigify", default_set=True)
+    for handler in list(bpy.app.handlers.load_post):
+        if "rigify" in (getattr(handler, "__module__", "") or ""):
+            bpy.app.handlers.load_post.remove(handler)
 
 
 def key_rigify_fk_motion(rig, frames=(1, 24, 48), seed=5):
