@@ -243,6 +243,16 @@ class _Batch:
     ground_fix: np.ndarray
     weight: np.ndarray
 
+    @classmethod
+    def of(cls, kind: str, orig: tuple, edit: tuple, *, instruction, progress, detail, source_id, target_id,
+           ground_fix: np.ndarray | None = None, weight: np.ndarray | None = None) -> "_Batch":
+        """One generator's batch: ``orig = (rot, root, kp)``, ``edit = (rot, root)``, every sample of ``kind``;
+        ``ground_fix`` defaults to none, ``weight`` to the full edit on every frame."""
+        m, frames = orig[0].shape[:2]
+        return cls(*orig, *edit, list(instruction), progress, [kind] * m, list(detail), list(source_id),
+                   list(target_id), np.zeros(m, dtype=bool) if ground_fix is None else ground_fix,
+                   np.ones((m, frames)) if weight is None else weight)
+
     @staticmethod
     def place(parts: list["_Batch"], orders: list[np.ndarray]) -> "_Batch":
         """One batch with ``parts[i]``'s samples at positions ``orders[i]`` (a partition of ``0..n-1``)."""
@@ -496,9 +506,6 @@ class TripletSampler:
         return used
 
     # -- generators -----------------------------------------------------------------------
-    def _empty_meta(self, m: int):
-        return np.zeros(m, dtype=bool), np.ones((m, self.length))
-
     def _speeds(self, m: int, rng: np.random.Generator) -> np.ndarray:
         """Per-sample playback speed of a source window: 1, or with ``speed_prob`` log-uniform in ``speed_range``."""
         speed = np.ones(m)
@@ -539,9 +546,9 @@ class TripletSampler:
             keeps = src_mask is not None and not np.any(src_mask.hard & masks[i].hard)
             instr.append(self.instructions.body_part(c, src_content, masks[i].part, name_part, rng, mention_source=keeps))
             detail.append(f"body_part:{c}:{masks[i].part}")
-        fix, weight = self._empty_meta(m)
-        return _Batch(s_rot, s_root, s_kp, e_rot, e_root, instr, W.progress(src_clip, src_start), ["body_part"] * m,
-                      detail, [labels[i].id for i in src_clip], [labels[i].id for i in tgt_clip], fix, weight)
+        return _Batch.of("body_part", (s_rot, s_root, s_kp), (e_rot, e_root), instruction=instr,
+                         progress=W.progress(src_clip, src_start), detail=detail,
+                         source_id=[labels[i].id for i in src_clip], target_id=[labels[i].id for i in tgt_clip])
 
     def _arm_pairs(self, m: int, rng: np.random.Generator) -> _Batch:
         """Real pairs: take A of one arm content, take B of another of the same group and style."""
@@ -557,10 +564,9 @@ class TripletSampler:
         instr = [self.instructions.body_part(t, s, self.masks.for_content(t).part, False, rng, mention_source=False)
                  for s, t, _ in picks]
         labels = self.corpus.labels
-        fix, weight = self._empty_meta(m)
-        return _Batch(a_rot, a_root, a_kp, b_rot, b_root, instr, W.progress(a_clip, a_start), ["body_part"] * m,
-                      [f"pair:{s}->{t}:{st}" for s, t, st in picks], [labels[i].id for i in a_clip],
-                      [labels[i].id for i in b_clip], fix, weight)
+        return _Batch.of("body_part", (a_rot, a_root, a_kp), (b_rot, b_root), instruction=instr,
+                         progress=W.progress(a_clip, a_start), detail=[f"pair:{s}->{t}:{st}" for s, t, st in picks],
+                         source_id=[labels[i].id for i in a_clip], target_id=[labels[i].id for i in b_clip])
 
     def _style(self, m: int, rng: np.random.Generator) -> _Batch:
         W = self.windows
@@ -595,9 +601,9 @@ class TripletSampler:
         labels = self.corpus.labels
         instr = [self.instructions.style(labels[x].style, labels[x].content, h, rng) for x, h in zip(x_clip, halves)]
         detail = [f"style:{labels[x].style}:{h or 'whole'}" for x, h in zip(x_clip, halves)]
-        fix, weight = self._empty_meta(m)
-        return _Batch(o_rot, o_root, o_kp, x_rot, x_root, instr, W.progress(n_clip, n_start), ["style"] * m, detail,
-                      [labels[i].id for i in n_clip], [labels[i].id for i in x_clip], fix, weight)
+        return _Batch.of("style", (o_rot, o_root, o_kp), (x_rot, x_root), instruction=instr,
+                         progress=W.progress(n_clip, n_start), detail=detail,
+                         source_id=[labels[i].id for i in n_clip], target_id=[labels[i].id for i in x_clip])
 
     def _adjust(self, m: int, rng: np.random.Generator, allow_time_warp: bool = True) -> _Batch:
         W = self.windows
@@ -643,8 +649,9 @@ class TripletSampler:
                      for i, c, s in zip(idx, clips, sides)]
             detail = [f"adjust:{name}:{s or '-'}:{A.AMOUNTS[amount_idx[i]]}" for i, s in zip(idx, sides)]
             ids = [labels[c].id for c in clips]
-            parts.append(_Batch(o_rot, o_root, o_kp, e_rot, e_root, instr, W.progress(clips, starts), ["adjust"] * k,
-                                detail, ids, ids, np.full(k, adj.ground_fix), np.ones((k, self.length))))
+            parts.append(_Batch.of("adjust", (o_rot, o_root, o_kp), (e_rot, e_root), instruction=instr,
+                                   progress=W.progress(clips, starts), detail=detail, source_id=ids, target_id=ids,
+                                   ground_fix=np.full(k, adj.ground_fix)))
             order.append(idx)
         return _Batch.place(parts, order)
 
@@ -673,8 +680,9 @@ class TripletSampler:
         instr = [self.instructions.temporal(s, w, rng) for s, w in zip(b.instruction, when)]
         progress = np.array([progress_indicators(int(kk))[int(i)] for kk, i in zip(K, k)])
         detail = [f"temporal:{w}:K{kk}:k{i}|{d}" for w, kk, i, d in zip(when, K, k, b.detail)]
-        return _Batch(b.orig_rot, b.orig_root, b.orig_kp, rot, root, instr, progress, ["temporal"] * m, detail,
-                      b.source_id, b.target_id, b.ground_fix, weight)
+        return _Batch.of("temporal", (b.orig_rot, b.orig_root, b.orig_kp), (rot, root), instruction=instr,
+                         progress=progress, detail=detail, source_id=b.source_id, target_id=b.target_id,
+                         ground_fix=b.ground_fix, weight=weight)
 
     # -- public -----------------------------------------------------------------------------
     def sample(self, n: int, rng: np.random.Generator) -> dict:
