@@ -448,6 +448,25 @@ def read_action(obj, action=None, frame_range: tuple[int, int] | None = None, *,
                        "pose, the object's transform and the unkeyed pose values for nan/inf)") from exc
 
 
+def key_bone_channels(writer, frames, channels, ipo: int) -> None:
+    """New F-curves in ``writer`` (``compat.FCurveWriter``), keyed in bulk: ``channels`` of
+    ``(bone, property, values (F, C))`` at ``frames (F,)``, one curve per component, interpolation ``ipo``."""
+    frames = np.asarray(frames)
+    co = np.empty(2 * len(frames), dtype=np.float32)
+    co[0::2] = frames
+    ipos = np.full(len(frames), ipo, dtype=np.int32)
+    for bone, prop, values in channels:
+        path = compat.bone_data_path(bone, prop)
+        for c in range(values.shape[1]):
+            fc = writer.new(path, c, bone)
+            co[1::2] = values[:, c]
+            points = fc.keyframe_points
+            points.add(len(frames))
+            points.foreach_set("co", co)
+            points.foreach_set("interpolation", ipos)
+            fc.update()
+
+
 def write_action(obj, clip: Clip, name: str, *, assign: bool = True, interpolation: str = "LINEAR",
                  rig: RigInfo | None = None):
     """Key ``clip`` on armature ``obj`` as a NEW action called ``name`` (Blender may add a
@@ -515,19 +534,7 @@ def write_action(obj, clip: Clip, name: str, *, assign: bool = True, interpolati
     if source is not None:
         source.use_fake_user = True
     writer = compat.FCurveWriter(name)
-    co = np.empty(2 * F, dtype=np.float32)
-    co[0::2] = clip.frame_numbers
-    ipos = np.full(F, ipo, dtype=np.int32)
-    for bone, prop, values in channels:
-        path = compat.bone_data_path(bone, prop)
-        for c in range(values.shape[1]):
-            fc = writer.new(path, c, bone)
-            co[1::2] = values[:, c]
-            points = fc.keyframe_points
-            points.add(F)
-            points.foreach_set("co", co)
-            points.foreach_set("interpolation", ipos)
-            fc.update()
+    key_bone_channels(writer, clip.frame_numbers, channels, ipo)
     action = writer.action
     action.use_fake_user = True
     if assign:

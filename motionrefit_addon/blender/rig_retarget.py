@@ -35,7 +35,7 @@ from ..core.rigmap import RigMatch, detect_rig_map
 from ..io.humanoid_bvh import guess_unit, rig_leg_length
 from . import compat
 from .action_io import (_channels, _curve_map, _quaternions_to_mode, _read_rotation, _rotation_property,
-                        _sample_curves)
+                        _sample_curves, key_bone_channels)
 from .rig import RigError, object_scale_rotation, scene_fps, scene_of
 
 __all__ = ["detect_humanoid", "is_humanoid_armature", "write_rigify_fk_action", "RIGIFY_FK_LEVELS", "rig_motion", "read_rig_action", "write_rig_action", "bone_order"]
@@ -247,18 +247,7 @@ def write_rig_action(obj, state: Retarget, clip: Clip, name: str, *, source_acti
             continue
         _copy_fcurve(fc, writer.new(fc.data_path, fc.array_index, group))
         written.add((fc.data_path, fc.array_index))
-    co = np.empty(2 * len(frames), dtype=np.float32)
-    co[0::2] = frames
-    ipos = np.full(len(frames), ipo, dtype=np.int32)
-    for (bone, prop), values in new_channels.items():
-        path = compat.bone_data_path(bone, prop)
-        for c in range(values.shape[1]):
-            fc = writer.new(path, c, bone)
-            co[1::2] = values[:, c]
-            fc.keyframe_points.add(len(frames))
-            fc.keyframe_points.foreach_set("co", co)
-            fc.keyframe_points.foreach_set("interpolation", ipos)
-            fc.update()
+    key_bone_channels(writer, frames, [(bone, prop, values) for (bone, prop), values in new_channels.items()], ipo)
     action = writer.action
     action.use_fake_user = True
     if assign:

@@ -18,7 +18,7 @@ from motionrefit_addon.core.settings import EditSettings
 from motionrefit_addon.demo import walk_clip
 from motionrefit_addon.io.npz import write_npz
 
-GOLDEN = Path(__file__).resolve().parent / "data" / "golden_tiny_edits.npz"
+GOLDEN = Path(__file__).resolve().parents[1] / "fixtures" / "golden_tiny_edits.npz"
 
 
 @pytest.fixture(scope="module")
