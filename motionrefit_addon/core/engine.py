@@ -14,7 +14,8 @@ Pipeline (all numpy + onnxruntime; the add-on never imports torch)::
 
 :class:`Editor` owns the onnxruntime sessions and the text encoder (created once from the weights
 manifest, :func:`core.weights.load_manifest`) and caches text embeddings; :func:`edit` uses a
-module-level default editor per weights folder. Every setting of an edit is one
+module-level default editor per weights folder; :func:`edit_variations` samples up to 8 candidates
+(seeds ``seed .. seed + N - 1``) in one batched sampler run. Every setting of an edit is one
 :class:`~core.settings.EditSettings` (``Editor.settings(...)`` builds it on the manifest's defaults),
 checked against the clip once and stored whole in the result's ``meta["settings"]``. Every failure is an
 :class:`EditError` subclass (:mod:`core.errors`) with a message that says what is wrong and how to fix
@@ -40,7 +41,7 @@ from .resample import resample_keypoints
 
 from .errors import (Cancelled, ClipTooShortError, EditError, FrameRangeError, InstructionError,  # noqa: F401
                      ModelOutputError, SettingsError, WeightsUnavailableError, cancel_check, raise_if_cancelled)
-from .settings import EditSettings, min_frames  # noqa: F401  (min_frames: part of this module's API)
+from .settings import MAX_VARIATIONS, EditSettings, check_variations, min_frames  # noqa: F401  (min_frames, MAX_VARIATIONS: API)
 
 #: Soft weight of the original's full-rate detail: exp(-0.5 (change / DETAIL_SIGMA_M)^2).
 DETAIL_SIGMA_M = 0.05
@@ -221,12 +222,15 @@ class EditStats:
     model_frames: int = 0
     windows_sampled: int = 0
     max_contact_correction_m: float = 0.0
+    #: candidates sampled together (variations; 1 for one edit). Network calls are batched calls (each
+    #: serves every candidate); the reconstruction stages (detail, contacts, fit) are summed over them.
+    candidates: int = 1
 
     def as_dict(self) -> dict:
         return {"stages": dict(self.stages), "denoiser_calls": self.denoiser_calls,
                 "coordinator_calls": self.coordinator_calls, "model_frames": self.model_frames,
                 "windows_sampled": self.windows_sampled,
-                "max_contact_correction_m": self.max_contact_correction_m}
+                "max_contact_correction_m": self.max_contact_correction_m, "candidates": self.candidates}
 
 
 class Editor:
@@ -349,7 +353,21 @@ class Editor:
     def edit(self, clip: Clip, instruction: str, settings: EditSettings | None = None, *,
              progress: ProgressFn | None = None, cancel=None) -> Clip:
         """Edit ``clip`` by ``instruction`` with ``settings`` (default: :attr:`default_settings`); see :func:`edit`."""
-        from .sampler import edit_keypoints
+        return self._edit_batch(clip, instruction, settings, 1, progress, cancel)[0]
+
+    def edit_variations(self, clip: Clip, instruction: str, settings: EditSettings | None, count: int, *,
+                        progress: ProgressFn | None = None, cancel=None) -> list[Clip]:
+        """``count`` (1 .. :data:`~core.settings.MAX_VARIATIONS`) candidate edits of ``clip`` sampled in one
+        batched run; see :func:`edit_variations`. Returns the Clips in order (variation 1 first)."""
+        count = check_variations(count)
+        results = self._edit_batch(clip, instruction, settings, count, progress, cancel)
+        return [r.with_(meta={**r.meta, "variation": i + 1, "variations": count}) for i, r in enumerate(results)]
+
+    def _edit_batch(self, clip: Clip, instruction: str, settings: EditSettings | None, count: int,
+                    progress: ProgressFn | None, cancel) -> list[Clip]:
+        """The edit pipeline for ``count`` candidates (seeds ``settings.seed + i``): one batched sampler run,
+        then the reconstruction per candidate."""
+        from .sampler import edit_keypoints_batch
 
         text = check_instruction(instruction)
         if not isinstance(clip, Clip):
@@ -360,6 +378,7 @@ class Editor:
         indices = settings.validate(clip, schedule_steps=self.schedule.num_steps)
         if settings.coordinator_strength != 0.0 and self.coordinator is None:
             settings = settings.replace(coordinator_strength=0.0)  # no coordinator shipped: plain guidance
+        candidates = [settings.variation(i) for i in range(count)]   # SettingsError if the seeds run out
         is_cancelled = cancel_check(cancel)
         report = progress or (lambda fraction, stage: None)
 
@@ -367,7 +386,7 @@ class Editor:
             raise_if_cancelled(is_cancelled)
 
         with self._lock:
-            self.stats = stats = EditStats()
+            self.stats = stats = EditStats(candidates=count)
             t0 = time.perf_counter()
             checkpoint()
             report(0.0, "keypoints")
@@ -386,25 +405,34 @@ class Editor:
                 report(min(0.9, 0.02 + 0.88 * done / max(total, 1)), "denoising")
 
             t2 = time.perf_counter()
-            edited_model = edit_keypoints(
+            edited_models = edit_keypoints_batch(
                 model_kp, embedding, self.denoise_fn,
                 self.coordinator_grad_fn if (self.coordinator is not None and settings.coordinator_strength != 0.0)
-                else None, self.normalizer, settings, edit_frames=mask, scheduler=self.scheduler,
+                else None, self.normalizer, settings, count, edit_frames=mask, scheduler=self.scheduler,
                 prediction=self.prediction, progress=on_step, cancel=is_cancelled)
             stats.stages["sampler_s"] = time.perf_counter() - t2
             stats.windows_sampled = stats.denoiser_calls // settings.steps
-            if not np.isfinite(edited_model).all():
+            if not np.isfinite(edited_models).all():
                 raise ModelOutputError("the edit produced non-finite keypoints; try another seed or reinstall the weights")
-            checkpoint()
-            report(0.9, "fitting")
-            result = self.reconstruct(clip, model_kp, edited_model, indices, clean_feet=settings.clean_feet,
-                                      full_keypoints=full, stats=stats, checkpoint=checkpoint,
-                                      keep_root_path=settings.keep_root_path)
+            results = []
+            for i, edited_model in enumerate(edited_models):
+                checkpoint()
+                report(0.9 + 0.1 * i / count, "fitting" if count == 1 else f"fitting {i + 1}/{count}")
+                part = EditStats()
+                results.append(self.reconstruct(clip, model_kp, edited_model, indices,
+                                                 clean_feet=settings.clean_feet, full_keypoints=full, stats=part,
+                                                 checkpoint=checkpoint, keep_root_path=settings.keep_root_path))
+                for key, seconds in part.stages.items():   # reconstruction stages: summed over the candidates
+                    stats.stages[key] = stats.stages.get(key, 0.0) + seconds
+                stats.max_contact_correction_m = max(stats.max_contact_correction_m, part.max_contact_correction_m)
             stats.stages["total_s"] = time.perf_counter() - t0
-        meta = dict(clip.meta)
-        meta.update({"instruction": text, "model_version": self.model_version, "settings": settings.as_dict()})
+        out = []
+        for result, candidate in zip(results, candidates):
+            meta = dict(clip.meta)
+            meta.update({"instruction": text, "model_version": self.model_version, "settings": candidate.as_dict()})
+            out.append(result.with_(meta=meta))
         report(1.0, "done")
-        return result.with_(meta=meta)
+        return out
 
     @staticmethod
     def reconstruct(clip: Clip, original_model: np.ndarray, edited_model: np.ndarray,
@@ -500,3 +528,17 @@ def edit(clip: Clip, instruction: str, settings: EditSettings | None = None, *, 
     :class:`SettingsError`, :class:`WeightsUnavailableError`, :class:`ModelOutputError` (all
     :class:`EditError`)."""
     return get_editor(weights).edit(clip, instruction, settings, progress=progress, cancel=cancel)
+
+
+def edit_variations(clip: Clip, instruction: str, settings: EditSettings | None, count: int, *,
+                    weights=None, progress: ProgressFn | None = None, cancel=None) -> list[Clip]:
+    """``count`` candidate edits of ``clip`` (1 .. :data:`~core.settings.MAX_VARIATIONS`), sampled in one batched
+    run: every denoising step is one network call for all candidates (window by window, each candidate
+    auto-regressive on its own windows); the reconstruction (detail, contacts, rotation fit) runs per candidate.
+
+    Candidate ``i`` (0-based) uses seed ``settings.seed + i`` and equals :func:`edit` with
+    ``settings.variation(i)`` (to float rounding of the batched network call), so any variation can be made
+    again alone; its ``meta["settings"]`` holds that seed, ``meta["variation"]`` is ``i + 1`` and
+    ``meta["variations"]`` is ``count``. ``progress`` runs over the whole batch; ``cancel`` as :func:`edit`.
+    Errors as :func:`edit`, plus :class:`SettingsError` for a ``count`` outside 1..8."""
+    return get_editor(weights).edit_variations(clip, instruction, settings, count, progress=progress, cancel=cancel)

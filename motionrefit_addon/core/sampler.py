@@ -5,10 +5,13 @@ Used by the add-on (onnxruntime sessions wrapped as functions) and by torch eval
 
 Network functions (all arrays float32)
 --------------------------------------
-``denoise_fn(x_t (2,16,84), original (2,16,84), t (2,), text (2,384), progress (2,)) -> (2,16,84)``
-    Row 0 is the conditional pass, row 1 the unconditional one (text embedding zeroed).
+``denoise_fn(x_t (2N,16,84), original (2N,16,84), t (2N,), text (2N,384), progress (2N,)) -> (2N,16,84)``
+    For ``N`` candidates (1 for one edit, up to 8 variations: :func:`edit_keypoints_batch`), rows
+    ``0..N-1`` are the conditional passes of candidates ``0..N-1``, rows ``N..2N-1`` their unconditional
+    ones (text embedding zeroed); the batch axis leads every input and the output, and each row depends
+    only on its own inputs (wrappers that alter rows, e.g. holding channels to ``original``, compose).
     The output is the network's raw prediction, of kind ``prediction`` (``"x0"`` or ``"eps"``).
-``coordinator_grad_fn(x (1,16,84), t (1,)) -> (score (1,), grad (1,16,84))``
+``coordinator_grad_fn(x (N,16,84), t (N,)) -> (score (N,), grad (N,16,84))``
     ``score`` is the coordinator's "natural" probability ``sigmoid(logit)`` of a clean window
     (called with ``t = 0``), ``grad`` its gradient with respect to ``x``.
 
@@ -18,7 +21,7 @@ Per window (16 frames at :data:`~.axes.MODEL_FPS`, 2 clean context frames, see :
    window's last two generated frames; the original's first two for window 0) by the first context frame;
    both are normalised to features;
 2. from ``N(0, I)`` over the scheduler's ``steps`` steps (:mod:`.schedulers`; DDIM in the add-on); each step:
-   write the clean context into ``x_t``, one batch-2 call (cond + uncond), classifier-free guidance
+   write the clean context into ``x_t``, one batch-2N call (cond + uncond of every candidate), classifier-free guidance
    ``pred = cond + w * (cond - uncond)`` per channel, ``w = guidance`` (so guidance 0 is the plain
    conditional model; the reference's ``eps_u + 3 (eps_c - eps_u)`` is guidance 2) except on the 3 root
    (pelvis) channels, where ``w = root_guidance`` when it is set, x0 estimate
@@ -29,7 +32,8 @@ Per window (16 frames at :data:`~.axes.MODEL_FPS`, 2 clean context frames, see :
 3. decode, map back to world with the context's frame, keep the 14 new frames.
 
 Every setting (seed, steps, guidance, root guidance, coordinator) comes in one
-:class:`~.settings.EditSettings`.
+:class:`~.settings.EditSettings`. Candidate ``i`` of a batch draws its noise from its own generator seeded
+``seed + i``, in the same order as a single edit, so it equals the single edit with that seed.
 
 Temporal edits: with ``edit_frames`` only the windows whose new frames touch the mask are sampled
 (progress indicators spread over those windows); every frame outside the mask is the original, exactly;
@@ -39,7 +43,7 @@ blend is no faster than the faster of the original and the edit (see :func:`blen
 from __future__ import annotations
 
 import copy
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -48,7 +52,7 @@ from .diffusion import DEFAULT_PREDICTION
 from .errors import Cancelled, cancel_check, raise_if_cancelled
 from .normalize import FEATURES, Normalizer
 from .schedulers import DDIMScheduler, Scheduler
-from .settings import EditSettings
+from .settings import EditSettings, check_variations
 from .skeleton import NUM_KEYPOINTS
 from .windows import CONTEXT, STRIDE, WINDOW, pad_to_windows, progress_indicators, window_starts
 
@@ -61,7 +65,8 @@ DenoiseFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray
 CoordinatorGradFn = Callable[[np.ndarray, np.ndarray], tuple]
 
 
-__all__ = ["Cancelled", "edit_keypoints", "sample_window", "blend_edit", "edited_windows", "guidance_weights"]
+__all__ = ["Cancelled", "edit_keypoints", "edit_keypoints_batch", "sample_windows", "blend_edit", "edited_windows",
+           "guidance_weights"]
 
 
 def guidance_weights(settings: EditSettings):
@@ -146,52 +151,66 @@ def blend_edit(original: np.ndarray, generated: np.ndarray, edit_frames: np.ndar
     return out
 
 
-def sample_window(original_window: np.ndarray, context: np.ndarray, text_embedding: np.ndarray,
-                  progress_value: float, denoise_fn: DenoiseFn, coordinator_grad_fn: CoordinatorGradFn | None,
-                  normalizer: Normalizer, scheduler: Scheduler, rng: np.random.Generator, settings: EditSettings, *,
-                  prediction: str, before_step: Callable[[], None] | None = None,
-                  after_step: Callable[[], None] | None = None) -> np.ndarray:
-    """Generate one window. ``original_window (16,28,3)`` and ``context (2,28,3)`` are world keypoints
-    (metres, Y-up); returns the generated window ``(16,28,3)`` in world space (frames 0-1 = context).
-    ``scheduler`` has had ``set_timesteps(settings.steps)``."""
-    orig_canon = window_frame(original_window).to_canonical(original_window)
-    frame = window_frame(context)
-    orig_feat = normalizer.encode(orig_canon).astype(np.float64)                 # (16, 84)
-    ctx_feat = normalizer.encode(frame.to_canonical(context)).astype(np.float64)  # (2, 84)
+def sample_windows(original_window: np.ndarray, contexts: np.ndarray, text_embedding: np.ndarray,
+                   progress_value: float, denoise_fn: DenoiseFn, coordinator_grad_fn: CoordinatorGradFn | None,
+                   normalizer: Normalizer, scheduler: Scheduler, rngs: Sequence[np.random.Generator],
+                   settings: EditSettings, *, prediction: str, before_step: Callable[[], None] | None = None,
+                   after_step: Callable[[], None] | None = None) -> np.ndarray:
+    """Generate one window for each of ``N = len(rngs)`` candidates as one batch. ``original_window (16,28,3)``
+    (shared) and ``contexts (N,2,28,3)`` (each candidate's own clean context) are world keypoints (metres,
+    Y-up); returns the generated windows ``(N,16,28,3)`` in world space (frames 0-1 = the context).
 
-    text = np.stack([np.asarray(text_embedding, np.float32).reshape(TEXT_DIM),
-                     np.zeros(TEXT_DIM, np.float32)])
-    orig_in = np.stack([orig_feat, orig_feat]).astype(np.float32)
-    prog_in = np.full(2, progress_value, np.float32)
+    Candidate ``j`` draws its noise from ``rngs[j]`` only, in the same order as a run with ``N = 1``, and each
+    network row depends only on its own inputs, so candidate ``j`` equals the single run with ``rngs[j]`` (to
+    the network's float rounding at another batch size). ``scheduler`` has had ``set_timesteps(settings.steps)``;
+    ``before_step``/``after_step`` are called once per batched step."""
+    n = len(rngs)
+    contexts = np.asarray(contexts, dtype=np.float64)
+    if n < 1 or contexts.shape != (n, CONTEXT, NUM_KEYPOINTS, 3):
+        raise ValueError(f"contexts must be ({n}, {CONTEXT}, {NUM_KEYPOINTS}, 3) for {n} generators, got {contexts.shape}")
+    orig_canon = window_frame(original_window).to_canonical(original_window)
+    orig_feat = normalizer.encode(orig_canon).astype(np.float64)                          # (16, 84)
+    frames = [window_frame(c) for c in contexts]
+    ctx_feat = np.stack([normalizer.encode(f.to_canonical(c)).astype(np.float64)
+                         for f, c in zip(frames, contexts)])                               # (N, 2, 84)
+
+    text_row = np.asarray(text_embedding, np.float32).reshape(1, TEXT_DIM)
+    text = np.concatenate([np.repeat(text_row, n, axis=0), np.zeros((n, TEXT_DIM), np.float32)])
+    orig_in = np.repeat(orig_feat[None], 2 * n, axis=0).astype(np.float32)
+    prog_in = np.full(2 * n, progress_value, np.float32)
 
     schedule = scheduler.schedule
     timesteps = scheduler.timesteps
     w = guidance_weights(settings)
     strength, t_max = settings.coordinator_strength, settings.coordinator_t_max
-    x = rng.standard_normal((WINDOW, FEATURES))
+    x = np.stack([rng.standard_normal((WINDOW, FEATURES)) for rng in rngs])            # (N, 16, 84)
     x0 = x
     for i, t in enumerate(timesteps):
         if before_step is not None:
             before_step()
-        x[:CONTEXT] = ctx_feat
-        x_in = np.stack([x, x]).astype(np.float32)
-        out = np.asarray(denoise_fn(x_in, orig_in, np.full(2, float(t), np.float32), text, prog_in),
+        x[:, :CONTEXT] = ctx_feat
+        x_in = np.concatenate([x, x]).astype(np.float32)
+        out = np.asarray(denoise_fn(x_in, orig_in, np.full(2 * n, float(t), np.float32), text, prog_in),
                          dtype=np.float64)
-        pred = out[0] + w * (out[0] - out[1])
+        if out.shape != x_in.shape:
+            raise ValueError(f"denoise_fn returned shape {out.shape} for inputs {x_in.shape}: it must keep the "
+                             f"batch (rows 0..N-1 conditional, N..2N-1 unconditional)")
+        cond, uncond = out[:n], out[n:]
+        pred = cond + w * (cond - uncond)
         x0 = np.clip(schedule.x0_from_prediction(x, t, pred, prediction), -1.0, 1.0)
         if (coordinator_grad_fn is not None and strength != 0.0 and i >= len(timesteps) - settings.coordinator_steps
                 and (t_max is None or t <= t_max)):
-            x0[:CONTEXT] = ctx_feat
-            _, grad = coordinator_grad_fn(x0[None].astype(np.float32), np.zeros(1, np.float32))
-            grad = np.asarray(grad, dtype=np.float64).reshape(WINDOW, FEATURES)
-            grad[:CONTEXT] = 0.0
+            x0[:, :CONTEXT] = ctx_feat
+            _, grad = coordinator_grad_fn(x0.astype(np.float32), np.zeros(n, np.float32))
+            grad = np.asarray(grad, dtype=np.float64).reshape(n, WINDOW, FEATURES)
+            grad[:, :CONTEXT] = 0.0
             x0 = np.clip(x0 + strength * grad, -1.0, 1.0)
-        x0[:CONTEXT] = ctx_feat
-        x = scheduler.step(x0, t, x, rng)
+        x0[:, :CONTEXT] = ctx_feat
+        x = np.stack([scheduler.step(x0[j], t, x[j], rngs[j]) for j in range(n)])
         if after_step is not None:
             after_step()
-    x0[:CONTEXT] = ctx_feat
-    return frame.to_world(normalizer.decode(x0.astype(np.float32)))
+    x0[:, :CONTEXT] = ctx_feat
+    return np.stack([f.to_world(normalizer.decode(x0[j].astype(np.float32))) for j, f in enumerate(frames)])
 
 
 def edit_keypoints(original: np.ndarray, text_embedding: np.ndarray, denoise_fn: DenoiseFn,
@@ -210,6 +229,24 @@ def edit_keypoints(original: np.ndarray, text_embedding: np.ndarray, denoise_fn:
     returning bool, or an object with ``is_set()``) is checked before every step and raises
     :class:`Cancelled`. Deterministic for ``settings.seed``. Returns the edited ``(F, 28, 3)`` world keypoints.
     """
+    return edit_keypoints_batch(original, text_embedding, denoise_fn, coordinator_grad_fn, normalizer, settings, 1,
+                                edit_frames=edit_frames, scheduler=scheduler, prediction=prediction,
+                                progress=progress, cancel=cancel)[0]
+
+
+def edit_keypoints_batch(original: np.ndarray, text_embedding: np.ndarray, denoise_fn: DenoiseFn,
+                         coordinator_grad_fn: CoordinatorGradFn | None, normalizer: Normalizer,
+                         settings: EditSettings, count: int, *, edit_frames: np.ndarray | None = None,
+                         scheduler: Scheduler | None = None, prediction: str = DEFAULT_PREDICTION,
+                         progress: Callable[[int, int], None] | None = None, cancel=None) -> np.ndarray:
+    """``count`` candidate edits of one sequence in one batch (variations); returns ``(count, F, 28, 3)``.
+
+    Candidate ``i`` uses seed ``settings.seed + i`` (:meth:`EditSettings.variation`) and equals
+    :func:`edit_keypoints` with that seed; every window runs all candidates through one batched network call
+    per step (``2 * count`` denoiser rows), window after window, each candidate auto-regressive on its own
+    previous window. Arguments as :func:`edit_keypoints`; ``progress(done, total)`` counts batched steps
+    (``total`` = windows x steps, whatever ``count``). ``count``: 1 .. :data:`~.settings.MAX_VARIATIONS`."""
+    count = check_variations(count)
     original = np.asarray(original, dtype=np.float64)
     if original.ndim != 3 or original.shape[1:] != (NUM_KEYPOINTS, 3):
         raise ValueError(f"original must be (frames, {NUM_KEYPOINTS}, 3) keypoints, got {original.shape}")
@@ -223,9 +260,9 @@ def edit_keypoints(original: np.ndarray, text_embedding: np.ndarray, denoise_fn:
     is_cancelled = cancel_check(cancel)
     todo = edited_windows(num_frames, edit_frames)
     padded = pad_to_windows(original)
-    generated = padded.copy()
+    generated = np.repeat(padded[None], count, axis=0)
     pis = progress_indicators(len(todo))
-    rng = np.random.default_rng(settings.seed)
+    rngs = [np.random.default_rng(settings.variation(i).seed) for i in range(count)]
     total = len(todo) * len(scheduler.timesteps)
     done = 0
 
@@ -237,13 +274,14 @@ def edit_keypoints(original: np.ndarray, text_embedding: np.ndarray, denoise_fn:
 
     for pi, k in zip(pis, todo):
         s = k * STRIDE
-        window = sample_window(padded[s:s + WINDOW], generated[s:s + CONTEXT], text_embedding, float(pi),
-                               denoise_fn, coordinator_grad_fn, normalizer, scheduler, rng, settings,
-                               prediction=prediction, before_step=lambda: raise_if_cancelled(is_cancelled),
-                               after_step=after_step)
-        generated[s + CONTEXT:s + WINDOW] = window[CONTEXT:]
+        windows = sample_windows(padded[s:s + WINDOW], generated[:, s:s + CONTEXT], text_embedding, float(pi),
+                                 denoise_fn, coordinator_grad_fn, normalizer, scheduler, rngs, settings,
+                                 prediction=prediction, before_step=lambda: raise_if_cancelled(is_cancelled),
+                                 after_step=after_step)
+        generated[:, s + CONTEXT:s + WINDOW] = windows[:, CONTEXT:]
 
-    generated = generated[:num_frames]
+    generated = generated[:, :num_frames]
     if edit_frames is None:
         return generated
-    return blend_edit(original, generated, np.asarray(edit_frames, dtype=bool))
+    mask = np.asarray(edit_frames, dtype=bool)
+    return np.stack([blend_edit(original, g, mask) for g in generated])

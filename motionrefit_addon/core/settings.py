@@ -21,6 +21,11 @@ Fields
                          levels it was trained at); ``None``: every step; ``-1``: never.
 ``clean_feet``           pin planted feet of the result.
 ``keep_root_path``       the pelvis keeps the source's path over the ground.
+
+Variations (:meth:`core.engine.Editor.edit_variations`) are not a field: a run of ``count`` candidates
+(:func:`check_variations`, 1 .. :data:`MAX_VARIATIONS`) is one ``EditSettings`` plus the count, and candidate
+``i`` (0-based) is exactly the single edit with :meth:`EditSettings.variation` ``(i)`` (seed ``seed + i``), which is
+what each result stores, so any variation can be made again alone.
 """
 from __future__ import annotations
 
@@ -41,6 +46,8 @@ MAX_GUIDANCE = 100.0
 MAX_COORDINATOR_STRENGTH = 1000.0
 MAX_STEPS = 1000
 MAX_SEED = 2 ** 63 - 1
+#: Most candidates one variations run samples (one batched network call per step for all of them).
+MAX_VARIATIONS = 8
 
 #: ``sampler_defaults`` keys of a weights manifest that feed the defaults (manifest key = field name).
 MANIFEST_KEYS = ("steps", "guidance", "root_guidance", "coordinator_strength", "coordinator_steps",
@@ -151,6 +158,15 @@ class EditSettings:
         """A copy with ``changes`` (checked again, like a new value)."""
         return replace(self, **changes) if changes else self
 
+    def variation(self, index: int) -> "EditSettings":
+        """The settings of candidate ``index`` (0-based) of a variations run: seed ``seed + index``, all else
+        the same. A single edit with these settings gives that candidate again."""
+        index = _whole("variation", index, 0, MAX_VARIATIONS - 1)
+        if self.seed + index > MAX_SEED:
+            raise SettingsError("seed", f"seed {self.seed} leaves no room for {index + 1} variations (seeds "
+                                        f"seed .. seed + {index} must stay at most {MAX_SEED}): use a smaller seed")
+        return self.replace(seed=self.seed + index) if index else self
+
     # -- checking against the clip ----------------------------------------------------------------
     def validate(self, clip, *, schedule_steps: int | None = None) -> tuple[int, int] | None:
         """Check the settings against ``clip`` (a :class:`~core.clip.Clip`): it spans one model window, the
@@ -204,6 +220,12 @@ class EditSettings:
         if d.get("frames") is not None:
             d["frames"] = tuple(d["frames"])
         return cls(**d)
+
+
+def check_variations(count: Any) -> int:
+    """The number of candidates of a variations run, checked: a whole number 1 .. :data:`MAX_VARIATIONS`
+    (:class:`SettingsError` naming ``variations`` otherwise)."""
+    return _whole("variations", count, 1, MAX_VARIATIONS)
 
 
 def min_frames(fps: float) -> int:

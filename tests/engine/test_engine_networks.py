@@ -88,3 +88,29 @@ def test_shipped_weights_edit_a_walk():
     np.testing.assert_array_equal(part.rotations[:60], clip.rotations[:60])
     np.testing.assert_array_equal(part.rotations[180:], clip.rotations[180:])
     assert seconds < 120.0
+
+
+def _assert_variations_are_single_edits(editor, clip, settings, count):
+    from motionrefit_addon.core.fk import keypoints
+    runs = editor.edit_variations(clip, "raise the left arm higher", settings, count)
+    worst = 0.0
+    for i, result in enumerate(runs):
+        single = editor.edit(clip, "raise the left arm higher", settings.variation(i))
+        worst = max(worst, float(np.abs(keypoints(result) - keypoints(single)).max()))
+    assert worst < 1e-5, worst
+    return runs
+
+
+@pytest.mark.torch
+def test_variations_on_a_transformer_denoiser_equal_single_edits(network_weights, walk6):
+    """A real attention network at batch 2N against batch 2: every variation is its seed's single edit."""
+    folder, _, _ = network_weights
+    editor = engine.Editor(folder, threads=1)
+    _assert_variations_are_single_edits(editor, walk6, editor.settings(seed=5, steps=3, frames=(31, 150)), 3)
+
+
+@pytest.mark.slow
+def test_shipped_weights_variations_equal_single_edits(walk6):
+    editor = engine.Editor(_shipped(), threads=1)
+    runs = _assert_variations_are_single_edits(editor, walk6, editor.settings(seed=20, steps=10), 3)
+    assert len({r.meta["settings"]["seed"] for r in runs}) == 3
