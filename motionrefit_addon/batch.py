@@ -8,6 +8,8 @@
   and ``"seed"`` may be lists, and an entry expands to the cross product inputs x instructions x seeds
   (in that order, inputs sorted). ``"output"`` is then a pattern: ``{stem}`` ``{name}`` ``{parent}``
   ``{seed}`` ``{instruction}`` (a file-name slug) ``{index}`` (1-based job number in the entry).
+  ``"variations": N`` (1..8) makes each job one batched run of N candidates, seeds ``seed .. seed + N - 1``
+  (outputs as ``edit --variations``: one ``.blend`` with N actions, else ``OUT_v1.EXT`` .. ``OUT_vN.EXT``).
 * :func:`run_jobs` runs them in this process (``workers=1``), in ``N`` local worker processes
   (each loads the networks once, onnxruntime capped at ``cores // N`` threads), or on a running Dask
   distributed cluster (``cluster=ADDRESS``; inputs, outputs and weights are paths on shared storage).
@@ -53,7 +55,7 @@ class BatchError(Exception):
 class BatchJob:
     """One edit: absolute input and output paths, the instruction, and the edit settings
     (``frames``, ``seed``, ``steps``, ``guidance``, ``coordinator``, ``object``, ``action``,
-    ``in_place``, ``clean_feet``, ``keep_root_path``: whatever the job file gave)."""
+    ``in_place``, ``clean_feet``, ``keep_root_path``, ``variations``: whatever the job file gave)."""
     index: int                     # 1-based position in the expanded batch
     input: str
     output: str
@@ -235,6 +237,12 @@ def validate(job: BatchJob) -> str | None:
     return None
 
 
+def _outputs(job: BatchJob) -> list[Path]:
+    """Every file ``job`` writes (its variations' files too; see ``jobs.variation_outputs``)."""
+    from . import jobs
+    return jobs.variation_outputs(job.output, int(job.settings.get("variations", 1)))
+
+
 def _cli_job(job: BatchJob, editor):
     """The CLI's job for ``job``: its settings as one EditSettings on ``editor``'s defaults (``None``: the
     fallback defaults), its files checked."""
@@ -242,7 +250,8 @@ def _cli_job(job: BatchJob, editor):
     s = job.settings
     settings = jobs.build_settings(editor, {k: s[k] for k in jobs.SETTING_OPTIONS if k in s}, batch=True)
     return jobs.make_job(job.input, job.instruction, job.output, settings, object=s.get("object"),
-                        action=s.get("action"), in_place=s.get("in_place", False))
+                         action=s.get("action"), in_place=s.get("in_place", False),
+                         variations=s.get("variations", 1))
 
 
 def execute(job: BatchJob, editor, worker: str = "", quiet: bool = True) -> Outcome:
@@ -648,7 +657,8 @@ def run_jobs(items: list[BatchJob | Outcome], *, workers: int | None = None, clu
         reason = validate(item)
         if reason is not None:
             done(Outcome(item.index, item.input, item.instruction, "failed", 0.0, reason, item.output or ""))
-        elif skip_existing and item.output and not item.settings.get("in_place") and Path(item.output).exists():
+        elif skip_existing and item.output and not item.settings.get("in_place") and all(
+                p.exists() for p in _outputs(item)):
             done(Outcome(item.index, item.input, item.instruction, "skipped", 0.0,
                          f"{item.output} exists (--skip-existing)", item.output))
         else:

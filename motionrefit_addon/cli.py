@@ -9,7 +9,7 @@ Subcommands (``--help`` on each)::
 
     edit INPUT --instruction TEXT -o OUTPUT [--frames A:B] [--seed N] [--steps N] [--guidance W]
          [--root-guidance W] [--coordinator L] [--object NAME] [--action NAME] [--in-place] [--no-clean-feet]
-         [--keep-root-path] [--weights DIR] [--rig-map FILE|auto|FAMILY]
+         [--keep-root-path] [--variations N] [--weights DIR] [--rig-map FILE|auto|FAMILY]
     batch JOBS.json [--workers N | --cluster ADDRESS] [--skip-existing] [--part K/N] [--weights DIR]
     export-usd INPUT.blend -o OUT.usda [--object NAME] [--action NAME]
     import-bvh IN.bvh -o OUT.blend [--rig-map FILE|auto|FAMILY]
@@ -27,7 +27,10 @@ skeleton -- Bandai Namco, CMU, Mixamo, Unreal names, ... -- is retargeted throug
 .npz inputs are numbered from 1, as Blender's importers place them. Outputs by
 extension: ``.blend`` (the edited action added next to the source; an input .blend is never
 overwritten unless ``--in-place``), and the writers of :data:`motionrefit_addon.io.formats.WRITERS`
-(``.usd/.usda/.usdc``, ``.bvh``, ``.npz``). Every output is written to a temporary file and moved into place. Exit codes: 0 success, 1 the edit or a file
+(``.usd/.usda/.usdc``, ``.bvh``, ``.npz``). ``--variations N`` (1..8) samples N candidates in one batched run,
+seeds ``--seed`` .. ``--seed + N - 1`` (each equals the single edit with its seed): a ``.blend`` output gets one
+action per variation (``"<source> | <instruction> (vK)"``, listed by the panel's Variations box), any other
+output one file per variation, ``OUT_v1.usda`` .. ``OUT_vN.usda``. Every output is written to a temporary file and moved into place. Exit codes: 0 success, 1 the edit or a file
 failed (message on stderr), 2 bad arguments, 130 interrupted (Ctrl+C).
 """
 from __future__ import annotations
@@ -49,7 +52,8 @@ from .jobs import (FIRST_FILE_FRAME, INPUT_SUFFIXES, JOB_KEYS, OUTPUT_SUFFIXES, 
 
 #: Options whose value may start with "-" (``--frames -50:-10``, ``--coordinator -1e9``): argparse would
 #: take such a value for an option; the command line joins them (``--frames=-50:-10``) before parsing.
-_NEGATIVE_VALUE_OPTIONS = ("--frames", "--seed", "--steps", "--guidance", "--root-guidance", "--coordinator")
+_NEGATIVE_VALUE_OPTIONS = ("--frames", "--seed", "--steps", "--guidance", "--root-guidance", "--coordinator",
+                           "--variations")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -101,13 +105,16 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--rig-map", default="auto", metavar="FILE|auto|FAMILY",
                    help="bone map for a .bvh input that is not on the SMPL-X tree: auto (detect by joint names; "
                         "default), a family (mixamo, unreal, cmu, bandai, ...) or a JSON map file")
+    p.add_argument("--variations", type=int, default=1, metavar="N",
+                   help="sample N candidates (1..8) in one batched run, seeds SEED..SEED+N-1: a .blend output holds "
+                        "one action per variation, other outputs become OUT_v1.EXT .. OUT_vN.EXT (default 1)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress output")
     _add_sampler_options(p)
 
     p = sub.add_parser("batch", help="run a JSON list of edit jobs",
                        description="Run every job of JOBS.json (a list of objects with input, instruction, output "
                                    "and optional frames, seed, steps, guidance, root_guidance, coordinator, object, action, "
-                                   "in_place, clean_feet, keep_root_path; or {\"defaults\": {...}, \"jobs\": [...]}). Relative paths are relative to the "
+                                   "in_place, clean_feet, keep_root_path, variations; or {\"defaults\": {...}, \"jobs\": [...]}). Relative paths are relative to the "
                                    "JSON file's folder; absolute paths and '..' are honoured as written (the job file is "
                                    "trusted like a shell script), and an existing output is replaced (atomically; the "
                                    "result line says so; --skip-existing keeps it). \"input\" may be a glob or a list, "
@@ -184,7 +191,7 @@ def cmd_edit(args) -> int:
     editor = engine.get_editor(args.weights)
     settings = build_settings(editor, _setting_values(args))
     job = make_job(_input_or_open_file(args.input), args.instruction, args.output, settings, object=args.object,
-                   action=args.action, in_place=args.in_place, rig_map=args.rig_map)
+                   action=args.action, in_place=args.in_place, rig_map=args.rig_map, variations=args.variations)
     result = run_job(job, editor, args.quiet)
     if not result.ok:
         print(f"error: {result.message}", file=sys.stderr)

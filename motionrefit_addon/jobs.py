@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from .core.errors import Cancelled, EditError, InstructionError, SettingsError
-from .core.settings import EditSettings
+from .core.settings import EditSettings, check_variations
 from .io.formats import WRITERS, write_clip
 
 INPUT_SUFFIXES = (".blend", ".bvh", ".npz")
@@ -30,7 +30,9 @@ SETTING_OPTIONS = {"frames": ("frames", "--frames"), "seed": ("seed", "--seed"),
                    "keep_root_path": ("keep_root_path", "--keep-root-path")}
 #: Batch keys that are not edit settings: the files and where in them.
 FILE_KEYS = ("input", "instruction", "output", "object", "action", "in_place")
-JOB_KEYS = frozenset(FILE_KEYS) | frozenset(SETTING_OPTIONS)
+#: Batch keys of the run itself: ``variations`` (``--variations``), candidates sampled in one batched run.
+RUN_KEYS = ("variations",)
+JOB_KEYS = frozenset(FILE_KEYS) | frozenset(SETTING_OPTIONS) | frozenset(RUN_KEYS)
 
 
 class UsageError(Exception):
@@ -155,20 +157,48 @@ def write_output(loaded: Loaded, edited, output: str | Path) -> Path:
     kind = _suffix(output)
     if kind == ".blend":
         blend_io = _need_bpy("writing .blend files")
-        import bpy
-
         from .blender.edited_action import write_edited_action
-        if loaded.kind == "blend":
-            obj = bpy.data.objects[loaded.obj_name]
-            source = bpy.data.actions.get(loaded.action_name)
-        else:
-            obj, source = blend_io.build_rig_file(loaded.clip, loaded.name)
+        obj, source = _blend_target(loaded, blend_io)
         write_edited_action(obj, source, edited)
         return blend_io.save_blend_atomic(output)
     if kind not in WRITERS:
         raise UsageError(f"output {output.name!r}: unsupported type; use one of {', '.join(OUTPUT_SUFFIXES)}")
     name = f"{loaded.name} | {' '.join(str(edited.meta.get('instruction', '')).split())}"
     return write_clip(edited.with_(meta={**edited.meta, "name": name}), output)
+
+
+def variation_outputs(output: str | Path, count: int) -> list[Path]:
+    """The files a job with ``count`` variations writes: ``output`` itself for one, and for a ``.blend`` (all
+    the variations' actions go into that one file, where the panel lists them); else ``STEM_v1.EXT`` ..
+    ``STEM_vN.EXT`` next to ``output``."""
+    output = Path(output)
+    if count == 1 or _suffix(output) == ".blend":
+        return [output]
+    return [output.with_name(f"{output.stem}_v{k}{output.suffix}") for k in range(1, count + 1)]
+
+
+def write_variations(loaded: Loaded, results: list, output: str | Path) -> list[Path]:
+    """Write the results of one variations run (:meth:`core.engine.Editor.edit_variations`) to the files of
+    :func:`variation_outputs`: one ``.blend`` with an action per variation, or one file per variation."""
+    output = Path(output)
+    if len(results) == 1:
+        return [write_output(loaded, results[0], output)]
+    if _suffix(output) == ".blend":
+        output.parent.mkdir(parents=True, exist_ok=True)
+        blend_io = _need_bpy("writing .blend files")
+        from .blender.edited_action import write_edited_actions
+        obj, source = _blend_target(loaded, blend_io)
+        write_edited_actions(obj, source, results)
+        return [blend_io.save_blend_atomic(output)]
+    return [write_output(loaded, r, path) for r, path in zip(results, variation_outputs(output, len(results)))]
+
+
+def _blend_target(loaded: Loaded, blend_io):
+    """The armature and source action a .blend output keys its edit on (a file input gets the neutral rig)."""
+    import bpy
+    if loaded.kind == "blend":
+        return bpy.data.objects[loaded.obj_name], bpy.data.actions.get(loaded.action_name)
+    return blend_io.build_rig_file(loaded.clip, loaded.name)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -184,6 +214,12 @@ class Job:
     action: str | None = None
     in_place: bool = False
     rig_map: str = "auto"         # bone map for a non-SMPL-X .bvh input (see load_bvh_clip)
+    variations: int = 1           # candidates sampled in one batched run (seeds seed .. seed + N - 1)
+
+    @property
+    def outputs(self) -> list[Path]:
+        """Every file this job writes (:func:`variation_outputs`)."""
+        return variation_outputs(self.output, self.variations)
 
 
 @dataclass
@@ -196,9 +232,10 @@ class JobResult:
 
 
 def make_job(input: str | Path, instruction: str, output: str | Path | None, settings: EditSettings, *,
-             object=None, action=None, in_place=False, base: Path | None = None, rig_map: str | None = "auto") -> Job:
-    """Check one job's files and instruction (raises :class:`UsageError`); ``settings`` is already built
-    (:func:`build_settings`)."""
+             object=None, action=None, in_place=False, base: Path | None = None, rig_map: str | None = "auto",
+             variations=1) -> Job:
+    """Check one job's files, instruction and number of ``variations`` (raises :class:`UsageError`);
+    ``settings`` is already built (:func:`build_settings`)."""
     from .core.engine import check_instruction
 
     def resolve(p):
@@ -213,6 +250,12 @@ def make_job(input: str | Path, instruction: str, output: str | Path | None, set
         raise UsageError(f"the input must be a file path, got {type(input).__name__} {input!r}")
     if not isinstance(in_place, bool):
         raise UsageError(f"in_place must be true or false, got {in_place!r}")
+    try:
+        variations = check_variations(variations)
+        if variations > 1:
+            settings.variation(variations - 1)     # the seeds seed .. seed + N - 1 must all be valid
+    except SettingsError as exc:
+        raise UsageError(str(exc)) from None
     src = resolve(input)
     if _suffix(src) not in INPUT_SUFFIXES:
         raise UsageError(f"input {src.name!r}: unsupported type; use one of {', '.join(INPUT_SUFFIXES)}")
@@ -232,7 +275,7 @@ def make_job(input: str | Path, instruction: str, output: str | Path | None, set
         raise UsageError(f"output {dst.name!r}: unsupported type; use one of {', '.join(OUTPUT_SUFFIXES)}")
     if _suffix(src) != ".blend" and (object or action):
         raise UsageError("--object/--action only apply to .blend inputs")
-    return Job(src, instruction, dst, settings, object, action, in_place, rig_map or "auto")
+    return Job(src, instruction, dst, settings, object, action, in_place, rig_map or "auto", variations)
 
 
 def _progress_printer(label: str, quiet: bool):
@@ -254,13 +297,21 @@ def run_job(job: Job, editor, quiet: bool = False) -> JobResult:
     t0 = time.perf_counter()
     try:
         loaded = load_input(job.input, job.object, job.action, job.rig_map)
-        edited = editor.edit(loaded.clip, job.instruction, job.settings,
-                             progress=_progress_printer(job.input.name, quiet))
-        replaced = job.output.exists() and not job.in_place
-        out = write_output(loaded, edited, job.output)
+        show = _progress_printer(job.input.name, quiet)
+        if job.variations == 1:
+            results = [editor.edit(loaded.clip, job.instruction, job.settings, progress=show)]
+        else:
+            results = editor.edit_variations(loaded.clip, job.instruction, job.settings, job.variations,
+                                             progress=show)
         stats = editor.stats.as_dict()
+        replaced = any(p.exists() for p in job.outputs) and not job.in_place
+        outs = write_variations(loaded, results, job.output)
+        edited = results[0]
+        what = (f"{edited.num_frames} frames at {edited.fps:g} fps" if len(results) == 1 else
+                f"{len(results)} variations, seeds {job.settings.seed}..{job.settings.seed + len(results) - 1}, "
+                f"{edited.num_frames} frames at {edited.fps:g} fps")
         return JobResult(job, True, time.perf_counter() - t0,
-                         f"wrote {out} ({edited.num_frames} frames at {edited.fps:g} fps"
+                         f"wrote {', '.join(str(o) for o in outs)} ({what}"
                          f"{'; replaced the file that was there' if replaced else ''})", stats)
     except (EditError, Cancelled, CliError, UsageError, FileNotFoundError, ValueError, OSError) as exc:
         return JobResult(job, False, time.perf_counter() - t0, _one_line(exc))

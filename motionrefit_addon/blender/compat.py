@@ -40,6 +40,19 @@ def assigned_action(obj) -> "bpy.types.Action | None":
     return ad.action if ad is not None else None
 
 
+def assign_action(obj, action) -> None:
+    """Make ``action`` the one animating ``obj`` (creating its animation data if needed); on 4.4+ with the
+    slot that animates ``obj`` when Blender did not pick one itself."""
+    if obj.animation_data is None:
+        obj.animation_data_create()
+    ad = obj.animation_data
+    ad.action = action
+    if HAS_SLOTTED_ACTIONS and action is not None and ad.action_slot is None and len(action.slots):
+        slot = _slot_for(action, obj)
+        if slot is not None:
+            ad.action_slot = slot
+
+
 def _slot_for(action, obj):
     """The slot of ``action`` that animates ``obj`` (4.4+), or ``None`` if it has none."""
     ad = obj.animation_data if obj is not None else None

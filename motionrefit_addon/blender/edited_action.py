@@ -12,13 +12,22 @@ Used by the panel's operator (``operators.apply_result``) and by the command lin
   out: ID properties cannot hold ``None``; :func:`stored_settings` reads them back);
 * all or nothing: if anything fails half way the previous assignment, the action list and the fake-user
   flags are restored before the error propagates.
+
+Variations (:func:`write_edited_actions`, one run of ``Editor.edit_variations``): one new action per candidate,
+named ``"<source> | <instruction> (vK)"``, each with its own settings (its seed) and ``variation`` (K),
+``variations`` (N), ``variation_group`` (one id per run, shared by its actions) and ``kept`` (False) in the
+group; the first is assigned. :func:`variation_actions` lists a run's actions, :func:`remove_unkept` deletes
+the ones not kept (never the source, never a kept one).
 """
 from __future__ import annotations
+
+import uuid
 
 import bpy
 
 from ..core.clip import Clip
 from ..core.settings import EditSettings
+from . import compat
 from .action_io import write_action
 from .rig import is_smplx_armature
 
@@ -26,16 +35,20 @@ from .rig import is_smplx_armature
 EDIT_PROPERTY = "motionrefit"
 #: Blender ID names hold at most 63 bytes (UTF-8) on 4.2 .. 5.0.
 MAX_ID_NAME_BYTES = 63
+#: Largest whole number an ID property holds (32-bit): the largest seed an edited action can record.
+MAX_ID_INT = 2 ** 31 - 1
 
 
-def edited_action_name(source_name: str, instruction: str) -> str:
-    """``"<source> | <instruction>"`` with whitespace collapsed, cut to Blender's 63-byte ID limit."""
+def edited_action_name(source_name: str, instruction: str, suffix: str = "") -> str:
+    """``"<source> | <instruction><suffix>"`` with whitespace collapsed, cut to Blender's 63-byte ID limit
+    (the ``suffix``, e.g. a variation's ``" (v2)"``, is always kept whole)."""
     name = f"{source_name} | {' '.join(instruction.split())}"
-    if len(name.encode("utf-8")) <= MAX_ID_NAME_BYTES:
-        return name
-    budget = MAX_ID_NAME_BYTES - len("\u2026".encode("utf-8"))
+    budget = MAX_ID_NAME_BYTES - len(suffix.encode("utf-8"))
+    if len(name.encode("utf-8")) <= budget:
+        return name + suffix
+    budget -= len("\u2026".encode("utf-8"))
     cut = name.encode("utf-8")[:budget].decode("utf-8", errors="ignore").rstrip()
-    return cut + "\u2026"
+    return cut + "\u2026" + suffix
 
 
 def edit_metadata(action) -> dict | None:
@@ -93,35 +106,99 @@ def write_edited_action(obj, source_action, result: Clip, *, extra: dict | None 
 
     ``source_action``: the action that was edited (``None``: a clip from a file, named after ``obj``);
     ``extra``: more plain-typed provenance entries (the panel adds ``quality`` and ``seconds``)."""
-    instruction = str(result.meta.get("instruction", ""))
+    return write_edited_actions(obj, source_action, [result], extra=extra)[0]
+
+
+def write_edited_actions(obj, source_action, results, *, extra: dict | None = None) -> list:
+    """Key every result of one run (``Editor.edit_variations``; one result: exactly :func:`write_edited_action`)
+    as a new action on ``obj``; returns them in order, the first assigned. All or nothing: if any fails,
+    none is left. With more than one result the actions are a variations run (see the module docstring)."""
+    results = list(results)
+    if not results:
+        raise ValueError("write_edited_actions needs at least one result")
     source_name = source_action.name if source_action is not None else obj.name
     state = _snapshot(obj)
     previous = state["action"]
+    many = len(results) > 1
+    group = uuid.uuid4().hex[:12] if many else None
+    actions = []
     try:
-        name = edited_action_name(source_name, instruction)
-        if is_smplx_armature(obj):
-            action = write_action(obj, result, name)
-        else:  # any other humanoid: back onto the rig's own bones (the source read again gives the mapping)
-            from .rig_retarget import read_rig_action, write_rig_action
-            frames = (result.start_frame, result.start_frame + result.num_frames - 1)
-            _, rig_state = read_rig_action(obj, source_action, frames)
-            action = write_rig_action(obj, rig_state, result, name, source_action=source_action)
-        meta = {"instruction": instruction, "source_action": source_name, "object": obj.name,
-                "previous_action": previous.name if previous is not None else "",
-                "model_version": str(result.meta.get("model_version", "")),
-                "frame_start": int(result.start_frame), "frame_count": int(result.num_frames),
-                "fps": float(result.fps)}
-        settings = result.meta.get("settings")
-        if isinstance(settings, dict):
-            meta["settings"] = {k: v for k, v in settings.items() if v is not None}
-        for key, value in (extra or {}).items():
-            if isinstance(value, (str, bool, int, float)):
-                meta[key] = value
-        action[EDIT_PROPERTY] = meta
-        action.use_fake_user = True
-        if source_action is not None:
-            source_action.use_fake_user = True
+        for k, result in enumerate(results, 1):
+            instruction = str(result.meta.get("instruction", ""))
+            name = edited_action_name(source_name, instruction, f" (v{k})" if many else "")
+            if is_smplx_armature(obj):
+                action = write_action(obj, result, name)
+            else:  # any other humanoid: back onto the rig's own bones (the source read again gives the mapping)
+                from .rig_retarget import read_rig_action, write_rig_action
+                frames = (result.start_frame, result.start_frame + result.num_frames - 1)
+                _, rig_state = read_rig_action(obj, source_action, frames)
+                action = write_rig_action(obj, rig_state, result, name, source_action=source_action)
+            meta = {"instruction": instruction, "source_action": source_name, "object": obj.name,
+                    "previous_action": previous.name if previous is not None else "",
+                    "model_version": str(result.meta.get("model_version", "")),
+                    "frame_start": int(result.start_frame), "frame_count": int(result.num_frames),
+                    "fps": float(result.fps)}
+            settings = result.meta.get("settings")
+            if isinstance(settings, dict):
+                meta["settings"] = {k: v for k, v in settings.items() if v is not None}
+            if many:
+                meta.update(variation=k, variations=len(results), variation_group=group, kept=False)
+            for key, value in (extra or {}).items():
+                if isinstance(value, (str, bool, int, float)):
+                    meta[key] = value
+            action[EDIT_PROPERTY] = meta
+            action.use_fake_user = True
+            actions.append(action)
+            if source_action is not None:
+                source_action.use_fake_user = True
+            if many and source_action is not None and not is_smplx_armature(obj):
+                compat.assign_action(obj, source_action)   # the rig writer reads the source from the armature
+        if many:
+            compat.assign_action(obj, actions[0])
     except BaseException:
         _restore(obj, state)
         raise
-    return action
+    return actions
+
+
+def variation_actions(action) -> list:
+    """Every action of the variations run ``action`` belongs to (its ``variation_group``), by variation
+    number; ``[]`` when ``action`` is not a variation."""
+    meta = edit_metadata(action)
+    group = meta.get("variation_group") if meta else None
+    if not group:
+        return []
+    found = [a for a in bpy.data.actions if (m := edit_metadata(a)) is not None and m.get("variation_group") == group]
+    return sorted(found, key=lambda a: (int(edit_metadata(a).get("variation", 0)), a.name))
+
+
+def is_kept(action) -> bool:
+    """Whether the variation ``action`` was marked kept."""
+    meta = edit_metadata(action)
+    return bool(meta and meta.get("kept"))
+
+
+def set_kept(action, kept: bool) -> None:
+    """Mark the variation ``action`` kept (or not)."""
+    action[EDIT_PROPERTY]["kept"] = bool(kept)
+
+
+def remove_unkept(obj, action) -> tuple[list[str], object]:
+    """Delete the variations of ``action``'s run that are not kept; the kept ones and the source stay.
+
+    ``obj`` keeps its assignment if it still exists, else gets the first kept variation (or, with none kept,
+    the run's previous action). Returns ``(removed action names, the action now assigned)``."""
+    run = variation_actions(action)
+    if not run:
+        raise ValueError(f"'{action.name if action is not None else None}' is not a MotionReFit variation")
+    kept = [a for a in run if is_kept(a)]
+    doomed = [a for a in run if not is_kept(a)]
+    assigned = compat.assigned_action(obj)
+    if assigned is None or assigned in doomed:
+        fallback = kept[0] if kept else bpy.data.actions.get(edit_metadata(run[0]).get("previous_action") or "")
+        if fallback is not None:
+            compat.assign_action(obj, fallback)
+    names = [a.name for a in doomed]
+    for a in doomed:
+        bpy.data.actions.remove(a)
+    return names, compat.assigned_action(obj)

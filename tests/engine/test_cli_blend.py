@@ -166,3 +166,34 @@ def test_input_defaults_to_the_open_blend(demo_dir, tmp_path, tiny_weights):
     assert (tmp_path / "o.npz").is_file() and (tmp_path / "o.usda").is_file()
     bpy.ops.wm.read_homefile(use_empty=True)
     assert run(["edit", "-i", "wave", "-o", tmp_path / "p.npz"]) == 2
+
+
+def test_edit_variations_into_one_blend_and_in_place(demo_dir, tmp_path, tiny_weights):
+    """--variations N: one .blend holds N new actions (each its seed, one run's group) next to the untouched source;
+    --in-place writes them into the input itself."""
+    import shutil
+
+    from motionrefit_addon.cli import run
+    src = demo_dir / "demo_source.blend"
+    before = _sha(src)
+    out = tmp_path / "variations.blend"
+    assert run(["edit", str(src), "-i", "wave", "-o", str(out), "--seed", "4", "--variations", "3", "--steps", "2",
+                "--weights", str(tiny_weights), "-q"]) == 0
+    assert _sha(src) == before and not list(tmp_path.glob("variations_v*"))
+    actions = _actions_of(out)
+    names = [f"demo_walk | wave (v{k})" for k in (1, 2, 3)]
+    assert set(actions) == {"demo_walk", *names} and actions["demo_walk"][1] is None
+    metas = [actions[n][1] for n in names]
+    assert [m["settings"]["seed"] for m in metas] == [4, 5, 6] and [m["variation"] for m in metas] == [1, 2, 3]
+    assert len({m["variation_group"] for m in metas}) == 1 and not any(m["kept"] for m in metas)
+    second = _read(out, names[1])
+    single = tmp_path / "single.blend"
+    assert run(["edit", str(src), "-i", "wave", "-o", str(single), "--seed", "5", "--steps", "2",
+                "--weights", str(tiny_weights), "-q"]) == 0
+    np.testing.assert_allclose(_read(single, "demo_walk | wave").rotations, second.rotations, atol=1e-6)
+
+    inplace = tmp_path / "inplace.blend"
+    shutil.copy(src, inplace)
+    assert run(["edit", str(inplace), "-i", "kick", "--in-place", "--variations", "2", "--steps", "2",
+                "--weights", str(tiny_weights), "-q"]) == 0
+    assert set(_actions_of(inplace)) == {"demo_walk", "demo_walk | kick (v1)", "demo_walk | kick (v2)"}
