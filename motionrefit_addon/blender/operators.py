@@ -1,5 +1,5 @@
 """MotionReFit operators: edit the active armature's action, cancel a running edit, go back to the
-source action, export actions as UsdSkel.
+source action, preview / keep / remove variations, export actions as UsdSkel.
 
 Threading (``motionrefit.edit``): ``invoke`` reads every bpy input on the main thread (the action as a
 :class:`~motionrefit_addon.core.clip.Clip`), runs ``core.engine.edit`` in a worker thread that touches
@@ -14,6 +14,12 @@ result fails half way, everything it did is rolled back (:func:`apply_result`).
 
 The panel's values become one :class:`~motionrefit_addon.core.settings.EditSettings` in :func:`prepare_job`
 (on the main thread, on the weights manifest's defaults), which the worker passes unchanged to the engine.
+
+Variations (the panel's Variations count N > 1): one Edit samples N candidates in one batched run
+(``core.engine.edit_variations``, seeds Seed .. Seed + N - 1) and creates N new actions
+(:func:`.edited_action.write_edited_actions`, all or nothing), the first assigned. ``motionrefit.preview_variation``
+assigns one, ``motionrefit.keep_variation`` marks it kept, ``motionrefit.remove_unkept`` deletes the run's
+others (never the source action).
 
 Undo: the operators are ``{'REGISTER', 'UNDO'}``, so Blender's undo restores the previous assignment.
 ``motionrefit.restore_source`` does the same explicitly (it reassigns the action that was active before
@@ -33,7 +39,9 @@ from bpy_extras.io_utils import ExportHelper
 
 from ..core.clip import Clip
 from ..core.settings import EditSettings
-from .edited_action import EDIT_PROPERTY, edit_metadata, edited_action_name, write_edited_action  # noqa: F401
+from . import compat
+from .edited_action import (EDIT_PROPERTY, MAX_ID_INT, edit_metadata, edited_action_name, is_kept, remove_unkept,  # noqa: F401
+                            set_kept, variation_actions, write_edited_action, write_edited_actions)
 from .props import addon_preferences, edit_overrides
 
 USD_EXTENSIONS = (".usd", ".usda", ".usdc")
@@ -108,11 +116,13 @@ class EditJob:
     instruction: str
     settings: EditSettings
     quality: str = "STANDARD"
+    variations: int = 1
     weights_folder: str | None = None
     progress: float = 0.0
     status: str = "Starting"
     cancel_event: threading.Event = field(default_factory=threading.Event)
-    result: Clip | None = None
+    result: Clip | None = None                     # the first (with one variation: the only) result
+    results: list = field(default_factory=list)    # every variation's result, in order
     error: BaseException | None = None
     seconds: float = 0.0
     thread: threading.Thread | None = None
@@ -127,8 +137,14 @@ class EditJob:
         start = time.perf_counter()
         try:
             from ..core import engine
-            self.result = engine.edit(self.clip, self.instruction, self.settings, weights=self.weights_folder,
-                                      progress=self._on_progress, cancel=self.cancel_event)
+            if self.variations == 1:
+                self.results = [engine.edit(self.clip, self.instruction, self.settings, weights=self.weights_folder,
+                                            progress=self._on_progress, cancel=self.cancel_event)]
+            else:
+                self.results = engine.edit_variations(self.clip, self.instruction, self.settings, self.variations,
+                                                      weights=self.weights_folder, progress=self._on_progress,
+                                                      cancel=self.cancel_event)
+            self.result = self.results[0]
             self.progress, self.status = 1.0, "Done"
         except BaseException as exc:  # reported on the main thread
             self.error = exc
@@ -178,10 +194,16 @@ def prepare_job(context, weights_folder: str | None = None) -> EditJob:
     from ..core.weights import load_manifest
     defaults = load_manifest(weights_folder, verify=False).sampler_defaults  # verified when the edit loads it
     settings = EditSettings.from_defaults(defaults, **edit_overrides(panel))
+    from ..core.settings import check_variations
+    variations = check_variations(int(panel.variations))
+    last_seed = settings.variation(variations - 1).seed
+    if last_seed > MAX_ID_INT:
+        raise UserError(f"Seed {settings.seed} with {variations} variations needs seeds up to {last_seed}, but an "
+                        f"action can record seeds up to {MAX_ID_INT}: use a smaller seed")
     from .action_io import read_action
     clip = read_action(obj, action)
     return EditJob(object_name=obj.name, action_name=action.name, clip=clip, instruction=instruction,
-                   settings=settings, quality=panel.quality, weights_folder=weights_folder)
+                   settings=settings, quality=panel.quality, variations=variations, weights_folder=weights_folder)
 
 
 def apply_result(job: EditJob, result: Clip):
@@ -189,6 +211,12 @@ def apply_result(job: EditJob, result: Clip):
 
     All or nothing: on any error the previous assignment, the action list and the fake-user flags are
     restored before the error propagates."""
+    return apply_results(job, [result])[0]
+
+
+def apply_results(job: EditJob, results: list) -> list:
+    """Write every result of the job (its variations) as new actions on its armature (main thread); all or
+    nothing, like :func:`apply_result`. Returns the actions, the first assigned."""
     obj = bpy.data.objects.get(job.object_name)
     if obj is None:
         raise UserError(f"the armature '{job.object_name}' was removed or renamed during the edit; "
@@ -197,8 +225,8 @@ def apply_result(job: EditJob, result: Clip):
     if source is None:
         raise UserError(f"the action '{job.action_name}' was removed or renamed during the edit; "
                         "nothing was changed")
-    return write_edited_action(obj, source, result,
-                               extra={"quality": job.quality, "seconds": round(float(job.seconds), 3)})
+    return write_edited_actions(obj, source, results,
+                                extra={"quality": job.quality, "seconds": round(float(job.seconds), 3)})
 
 
 # --------------------------------------------------------------------------------------------
@@ -268,7 +296,7 @@ class MOTIONREFIT_OT_edit(bpy.types.Operator):
             self.report({"ERROR"}, message)
             return {"CANCELLED"}
         try:
-            action = apply_result(job, job.result)
+            actions = apply_results(job, job.results)
         except Exception as exc:
             if not is_known_error(exc):
                 traceback.print_exc()
@@ -277,7 +305,11 @@ class MOTIONREFIT_OT_edit(bpy.types.Operator):
             self.report({"ERROR"}, message)
             return {"CANCELLED"}
         rt.progress = 1.0
-        rt.last_message = f"Created '{action.name}' in {job.seconds:.1f} s"
+        if len(actions) == 1:
+            rt.last_message = f"Created '{actions[0].name}' in {job.seconds:.1f} s"
+        else:
+            rt.last_message = (f"Created {len(actions)} variations in {job.seconds:.1f} s: previewing "
+                               f"'{actions[0].name}'; keep the ones you want, then Remove Unkept")
         rt.last_message_is_error = False
         self.report({"INFO"}, rt.last_message)
         return {"FINISHED"}
@@ -384,13 +416,98 @@ class MOTIONREFIT_OT_restore_source(bpy.types.Operator):
         if target is None:
             self.report({"ERROR"}, f"The source action '{name}' no longer exists")
             return {"CANCELLED"}
-        ad = obj.animation_data
-        ad.action = target
-        if hasattr(ad, "action_slot") and ad.action_slot is None and len(target.slots):
-            suitable = [s for s in target.slots if s.target_id_type in ("OBJECT", "UNSPECIFIED")]
-            if suitable:
-                ad.action_slot = suitable[0]
+        compat.assign_action(obj, target)
         self.report({"INFO"}, f"Assigned '{target.name}' again")
+        return {"FINISHED"}
+
+
+def _variation(context, name: str):
+    """The armature and the variation action ``name`` of its run (raises :class:`UserError`)."""
+    obj = active_armature(context)
+    if obj is None:
+        raise UserError("Select the armature the variations were made on")
+    action = bpy.data.actions.get(name) if name else _active_action(obj)
+    meta = edit_metadata(action)
+    if action is None or not meta or not meta.get("variation_group"):
+        raise UserError(f"'{name or (action.name if action else '')}' is not a MotionReFit variation")
+    return obj, action
+
+
+class MOTIONREFIT_OT_preview_variation(bpy.types.Operator):
+    """Assign this variation to the armature to play it (the other variations and the source are kept)"""
+
+    bl_idname = "motionrefit.preview_variation"
+    bl_label = "Preview Variation"
+    bl_options = {"REGISTER", "UNDO"}
+
+    action_name: StringProperty(name="Action", default="", options={"SKIP_SAVE"})
+
+    def execute(self, context):
+        try:
+            obj, action = _variation(context, self.action_name)
+        except UserError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        compat.assign_action(obj, action)
+        return {"FINISHED"}
+
+
+class MOTIONREFIT_OT_keep_variation(bpy.types.Operator):
+    """Mark this variation kept (or not): Remove Unkept deletes the variations that are not kept"""
+
+    bl_idname = "motionrefit.keep_variation"
+    bl_label = "Keep Variation"
+    bl_options = {"REGISTER", "UNDO"}
+
+    action_name: StringProperty(name="Action", default="", options={"SKIP_SAVE"})
+    keep: EnumProperty(name="Keep", default="TOGGLE",
+                       items=[("TOGGLE", "Toggle", "Keep it if not kept, else no longer"),
+                              ("KEEP", "Keep", "Keep it"), ("UNKEEP", "Don't Keep", "No longer keep it")],
+                       options={"SKIP_SAVE"})
+
+    def execute(self, context):
+        try:
+            _, action = _variation(context, self.action_name)
+        except UserError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        set_kept(action, not is_kept(action) if self.keep == "TOGGLE" else self.keep == "KEEP")
+        return {"FINISHED"}
+
+
+class MOTIONREFIT_OT_remove_unkept(bpy.types.Operator):
+    """Delete the variations of this run that are not kept (the kept ones and the source action stay)"""
+
+    bl_idname = "motionrefit.remove_unkept"
+    bl_label = "Remove Unkept"
+    bl_options = {"REGISTER", "UNDO"}
+
+    action_name: StringProperty(name="Action", default="", options={"SKIP_SAVE"},
+                                description="A variation of the run (default: the armature's action)")
+
+    @classmethod
+    def poll(cls, context):
+        obj = active_armature(context)
+        run = variation_actions(_active_action(obj)) if obj is not None else []
+        if not run:
+            cls.poll_message_set("The active action is not a MotionReFit variation")
+            return False
+        if not any(is_kept(a) for a in run):
+            cls.poll_message_set("Keep at least one variation first")
+            return False
+        return True
+
+    def execute(self, context):
+        try:
+            obj, action = _variation(context, self.action_name)
+        except UserError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        if not any(is_kept(a) for a in variation_actions(action)):
+            self.report({"ERROR"}, "Keep at least one variation first (nothing was removed)")
+            return {"CANCELLED"}
+        removed, assigned = remove_unkept(obj, action)
+        self.report({"INFO"}, f"Removed {len(removed)} variation(s); '{assigned.name}' is assigned")
         return {"FINISHED"}
 
 
@@ -503,4 +620,5 @@ class MOTIONREFIT_OT_export_usd(bpy.types.Operator, ExportHelper):
 
 
 CLASSES = (MOTIONREFIT_OT_edit, MOTIONREFIT_OT_cancel_edit, MOTIONREFIT_OT_restore_source,
-           MOTIONREFIT_OT_range_from_scene, MOTIONREFIT_OT_export_usd)
+           MOTIONREFIT_OT_range_from_scene, MOTIONREFIT_OT_export_usd, MOTIONREFIT_OT_preview_variation,
+           MOTIONREFIT_OT_keep_variation, MOTIONREFIT_OT_remove_unkept)

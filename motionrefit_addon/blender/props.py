@@ -1,7 +1,7 @@
 """Blender properties of the MotionReFit panel.
 
 * :class:`MOTIONREFIT_PG_settings` on ``Scene.motionrefit``: what the user asks for (saved with the
-  .blend): instruction, frame range, seed, quality preset, guidance, coordinator strength.
+  .blend): instruction, frame range, seed, variations, quality preset, guidance, coordinator strength.
 * :class:`MOTIONREFIT_PG_runtime` on ``WindowManager.motionrefit_runtime``: the state of a running
   edit (never saved): running flag, progress ``0..1``, status text, cancel request, last message.
 * :class:`MOTIONREFIT_AP_preferences`: an optional folder with other model weights.
@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+
+from ..core.settings import MAX_VARIATIONS
 
 #: Quality preset -> DDIM sampling steps (None: the shipped model's default, normally 25).
 QUALITY_STEPS: dict[str, int | None] = {"DRAFT": 10, "STANDARD": None, "HIGH": 50}
@@ -37,6 +39,10 @@ class MOTIONREFIT_PG_settings(bpy.types.PropertyGroup):
     frame_start: IntProperty(name="Start", default=1, description="First frame to edit (inclusive)")
     frame_end: IntProperty(name="End", default=60, description="Last frame to edit (inclusive)")
     seed: IntProperty(name="Seed", default=0, min=0, description="Random seed: the same seed gives the same edit")
+    variations: IntProperty(
+        name="Variations", default=1, min=1, max=MAX_VARIATIONS,
+        description="Candidates one Edit samples together (seeds Seed .. Seed + N - 1), each a new action to "
+                    "preview and keep; a variation is the same as a single edit with its seed")
     quality: EnumProperty(
         name="Quality", default="STANDARD",
         items=[("DRAFT", "Draft", f"{QUALITY_STEPS['DRAFT']} sampling steps: fastest"),

@@ -2,13 +2,15 @@
 
 Layout: armature + action, instruction, frame range, seed, quality, optional guidance/coordinator
 strength, the Edit button (or, while an edit runs, a progress bar and Cancel), the last result or
-error, then "Back to Source Action" for an edited action and "Export USD".
+error, then "Back to Source Action" for an edited action and "Export USD". The "Variations" sub-panel
+(:class:`MOTIONREFIT_PT_variations`, shown while the armature plays a variation) lists the run's actions with
+Preview and Keep, and "Remove Unkept".
 """
 from __future__ import annotations
 
 import bpy
 
-from .edited_action import edit_metadata
+from .edited_action import edit_metadata, is_kept, variation_actions
 from .operators import active_armature
 
 
@@ -45,6 +47,7 @@ class MOTIONREFIT_PT_edit(bpy.types.Panel):
 
         col = layout.column()
         col.prop(settings, "seed")
+        col.prop(settings, "variations")
         col.prop(settings, "quality")
         col.prop(settings, "keep_root_path")
         col.prop(settings, "use_custom_sampler")
@@ -81,4 +84,47 @@ class MOTIONREFIT_PT_edit(bpy.types.Panel):
         op.scope = "EDITED"
 
 
-CLASSES = (MOTIONREFIT_PT_edit,)
+def _active_variations(context) -> tuple:
+    """``(armature, its action, the variations of that action's run)``; the list is empty when there are none."""
+    obj = active_armature(context)
+    ad = obj.animation_data if obj is not None else None
+    action = ad.action if ad is not None else None
+    return obj, action, (variation_actions(action) if action is not None else [])
+
+
+class MOTIONREFIT_PT_variations(bpy.types.Panel):
+    """The variations of the run the armature's action belongs to: Preview, Keep, Remove Unkept."""
+
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "MotionReFit"
+    bl_label = "Variations"
+    bl_parent_id = "MOTIONREFIT_PT_edit"
+
+    @classmethod
+    def poll(cls, context):
+        return bool(_active_variations(context)[2])
+
+    def draw(self, context):
+        layout = self.layout
+        _, active, run = _active_variations(context)
+        col = layout.column(align=True)
+        for action in run:
+            meta = edit_metadata(action) or {}
+            seed = (meta.get("settings") or {}).get("seed", "?")
+            kept = is_kept(action)
+            row = col.row(align=True)
+            row.label(text=f"v{meta.get('variation', '?')}  seed {seed}",
+                      icon="PLAY" if action == active else "BLANK1")
+            op = row.operator("motionrefit.preview_variation", text="Preview", icon="HIDE_OFF",
+                              depress=action == active)
+            op.action_name = action.name
+            op = row.operator("motionrefit.keep_variation", text="Keep", depress=kept,
+                              icon="CHECKBOX_HLT" if kept else "CHECKBOX_DEHLT")
+            op.action_name = action.name
+        kept = sum(is_kept(a) for a in run)
+        row = layout.row()
+        row.operator("motionrefit.remove_unkept", text=f"Remove Unkept ({len(run) - kept})", icon="TRASH")
+
+
+CLASSES = (MOTIONREFIT_PT_edit, MOTIONREFIT_PT_variations)
