@@ -11,6 +11,11 @@ classifier-free guidance; :mod:`models.eval.reference_loop`) on the same clip, t
 (:mod:`models.eval.onnx_torch`, parity-checked against onnxruntime), so it runs on a fresh clone without a
 training checkpoint. It needs torch (``requirements/dev.txt``); without it the row says why it was skipped.
 
+The variations row (``--variations N``, default 4; 0 skips it) times one ``Editor.edit_variations`` run of N
+candidates on the same clip and settings (one batched sampler run, N reconstructions) against the single edit
+above: ``variations_s``, ``variations_ratio`` = variations_s / e2e_s (N would be N sequential edits),
+``variations_sampler_s`` against ``sampler_s``.
+
 Peak memory is the process's maximum resident set size (``resource`` on Unix, the Win32 process counters on
 Windows, ``None`` where neither exists). The last line printed is one JSON object (e2e_s, fit_s, peak_mb,
 speedup, ...). This is a developer tool: it is not part of the add-on package or the extension zip.
@@ -70,7 +75,7 @@ def run_bench(*, seconds: float = 10.0, fps: float = 30.0, instruction: str = "r
               seed: int | None = None, steps: int | None = None, guidance: float | None = None,
               root_guidance: float | None = None, coordinator_strength: float | None = None, weights=None,
               repeats: int = 1, threads: int = 2, reference: bool = True,
-              reference_windows: int | None = None) -> dict:
+              reference_windows: int | None = None, variations: int = 4) -> dict:
     """Run the benchmark; returns ``{"rows": [...], "summary": {...}}`` (summary: e2e_s, fit_s, peak_mb,
     network calls, the settings, ...; ``e2e_s`` is the fastest of ``repeats`` edits, excluding the one-off
     network load which is reported as ``load_s``).
@@ -116,6 +121,9 @@ def run_bench(*, seconds: float = 10.0, fps: float = 30.0, instruction: str = "r
             ("text embedding", st.get("text_s", 0.0)), ("sampler (ONNX)", st.get("sampler_s", 0.0)),
             ("detail restoration", st.get("detail_s", 0.0)), ("foot contacts", st.get("contacts_s", 0.0)),
             ("rotation fit", st.get("fit_s", 0.0)), ("end to end", e2e)]
+    summary.update(_variations(editor, clip, instruction, settings, variations, repeats, e2e, st.get("sampler_s", 0.0)))
+    if summary["variations"]:
+        rows.append((f"{summary['variations']} variations (batched)", summary["variations_s"]))
     ref = _reference(clip, editor.embed(instruction), editor.manifest.folder if reference else None,
                      reference_windows, threads=threads, seed=settings.seed)
     summary.update(ref)
@@ -126,6 +134,32 @@ def run_bench(*, seconds: float = 10.0, fps: float = 30.0, instruction: str = "r
         summary["speedup"] = summary["speedup_e2e"] = None
     summary["peak_mb"] = _round(peak_rss_mb())   # torch's reference row counts too
     return {"rows": rows, "summary": summary}
+
+
+def _variations(editor, clip, instruction: str, settings, count: int, repeats: int, single_s: float,
+                single_sampler_s: float) -> dict:
+    """The variations row's summary fields: the fastest of ``repeats`` runs of ``count`` candidates."""
+    out = {"variations": int(count or 0), "variations_s": None, "variations_ratio": None,
+           "variations_sampler_s": None, "variations_sampler_ratio": None, "variations_fit_s": None,
+           "variations_denoiser_calls": None}
+    if not count:
+        return out
+    best = None
+    for _ in range(max(1, int(repeats))):
+        editor._text_cache.clear()
+        t = time.perf_counter()
+        editor.edit_variations(clip, instruction, settings, count)
+        seconds = time.perf_counter() - t
+        if best is None or seconds < best[0]:
+            best = (seconds, editor.stats.as_dict())
+    seconds, stats = best
+    sampler_s = stats["stages"].get("sampler_s", 0.0)
+    out.update(variations_s=round(seconds, 4), variations_ratio=round(seconds / max(single_s, 1e-9), 2),
+               variations_sampler_s=round(sampler_s, 4),
+               variations_sampler_ratio=round(sampler_s / max(single_sampler_s, 1e-9), 2),
+               variations_fit_s=round(stats["stages"].get("fit_s", 0.0), 4),
+               variations_denoiser_calls=stats["denoiser_calls"])
+    return out
 
 
 def _reference(clip, text_embedding, weights_folder, windows, *, threads: int, seed: int) -> dict:
@@ -171,6 +205,11 @@ def format_report(report: dict) -> str:
     peak = "unknown" if s["peak_mb"] is None else f"{s['peak_mb']:.0f} MiB"
     lines.append(f"  network calls: denoiser {s['denoiser_calls']}, coordinator {s['coordinator_calls']}; "
                  f"peak memory {peak}")
+    if s.get("variations"):
+        lines.append(f"  variations: N=1 {s['e2e_s'] * 1000.0:.1f} ms, N={s['variations']} "
+                     f"{s['variations_s'] * 1000.0:.1f} ms: {s['variations_ratio']:.2f}x the time for "
+                     f"{s['variations']} candidates (sampler {s['variations_sampler_ratio']:.2f}x, "
+                     f"{s['variations_denoiser_calls']} batched denoiser calls)")
     if s.get("reference_s") is None:
         lines.append(f"  reference loop: skipped: {s.get('reference_skipped')}")
     else:
@@ -200,6 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--guidance", type=float, default=None)
     p.add_argument("--root-guidance", type=float, default=None, metavar="W")
     p.add_argument("--coordinator", type=float, default=None, metavar="L")
+    p.add_argument("--variations", type=int, default=4, metavar="N",
+                   help="also time one run of N variations (1..8, batched) against the single edit (default 4; 0 skips)")
     p.add_argument("--no-reference", action="store_true", help="skip the reference-loop row")
     p.add_argument("--reference-windows", type=int, default=2, metavar="N",
                    help="time only the first N windows of the reference loop and extrapolate per window "
@@ -216,7 +257,7 @@ def main(argv=None) -> int:
                            steps=args.steps, guidance=args.guidance, root_guidance=args.root_guidance,
                            coordinator_strength=args.coordinator, weights=args.weights, repeats=args.repeats,
                            threads=args.threads, reference=not args.no_reference,
-                           reference_windows=args.reference_windows)
+                           reference_windows=args.reference_windows, variations=args.variations)
     except EditError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2 if isinstance(exc, SettingsError) else 1
