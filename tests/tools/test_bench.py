@@ -23,6 +23,20 @@ def test_bench_last_line_is_json(tiny_weights, capsys):
     assert summary["clip_frames"] == 91 and summary["denoiser_calls"] == summary["windows"] * 2 > 0
     assert summary["settings"]["steps"] == 2 and summary["steps"] == 2
     assert 0 < summary["fit_s"] < summary["e2e_s"]
+    # the variations row: one batched run of 4 candidates, as many (batched) network calls as one edit
+    assert summary["variations"] == 4 and summary["variations_s"] > 0 and summary["variations_ratio"] > 0
+    assert summary["variations_denoiser_calls"] == summary["denoiser_calls"]
+    assert "variations: N=1" in out and "N=4" in out
+
+
+def test_variations_row_can_be_skipped_and_is_checked(tiny_weights, capsys):
+    args = ["--seconds", "3", "--weights", str(tiny_weights), "--steps", "2", "--no-reference"]
+    assert bench.main(args + ["--variations", "0"]) == 0
+    out = capsys.readouterr().out
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["variations"] == 0 and summary["variations_s"] is None and "variations: N=1" not in out
+    assert bench.main(args + ["--variations", "9"]) == 2
+    assert "variations must be at most 8" in capsys.readouterr().err
 
 
 def test_bad_setting_is_an_argument_error(tiny_weights, capsys):
