@@ -41,7 +41,8 @@ from .resample import resample_keypoints
 
 from .errors import (Cancelled, ClipTooShortError, EditError, FrameRangeError, InstructionError,  # noqa: F401
                      ModelOutputError, SettingsError, WeightsUnavailableError, cancel_check, raise_if_cancelled)
-from .settings import MAX_VARIATIONS, EditSettings, check_variations, min_frames  # noqa: F401  (min_frames, MAX_VARIATIONS: API)
+from .settings import (MAX_VARIATIONS, EditSettings, check_variations,  # noqa: F401  (MAX_VARIATIONS, min_frames:
+                       min_frames)                                       # part of this module's API)
 
 #: Soft weight of the original's full-rate detail: exp(-0.5 (change / DETAIL_SIGMA_M)^2).
 DETAIL_SIGMA_M = 0.05
