@@ -292,6 +292,8 @@ class Editor:
         except W.WeightsError as exc:
             raise WeightsUnavailableError(str(exc)) from exc
         self.manifest = manifest
+        #: what the coordinator graph's ``grad`` is of, and so the sampler's guidance rule (``core.sampler``)
+        self.coordinator_gradient = manifest.coordinator_gradient
         self._denoiser_inputs = [i.name for i in self.denoiser.get_inputs()]
         self._coord_batch = None
         if self.coordinator is not None:
@@ -410,7 +412,8 @@ class Editor:
                 model_kp, embedding, self.denoise_fn,
                 self.coordinator_grad_fn if (self.coordinator is not None and settings.coordinator_strength != 0.0)
                 else None, self.normalizer, settings, count, edit_frames=mask, scheduler=self.scheduler,
-                prediction=self.prediction, progress=on_step, cancel=is_cancelled)
+                prediction=self.prediction, coordinator_gradient=self.coordinator_gradient, progress=on_step,
+                cancel=is_cancelled)
             stats.stages["sampler_s"] = time.perf_counter() - t2
             stats.windows_sampled = stats.denoiser_calls // settings.steps
             if not np.isfinite(edited_models).all():

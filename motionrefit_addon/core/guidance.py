@@ -24,8 +24,9 @@ import numpy as np
 
 from .diffusion import NoiseSchedule
 
-#: the feature channels guidance never moves: the pelvis (x, y, z; its path is the sampler's business)
-ROOT_CHANNELS = (0, 1, 2)
+#: the leading feature channels that are the root (pelvis keypoint x, y, z): classifier-free guidance weighs them
+#: with ``root_guidance`` (:func:`.sampler.guidance_weights`) and coordinator guidance never moves them
+ROOT_CHANNELS = 3
 #: standard deviation (model frames) of the temporal smoothing of the gradient
 SMOOTH_FRAMES = 1.5
 
@@ -33,41 +34,43 @@ LogitGradFn = Callable[[np.ndarray, np.ndarray], tuple]
 
 
 def smooth_over_time(g: np.ndarray, sigma: float = SMOOTH_FRAMES) -> np.ndarray:
-    """``(F, C)`` smoothed along axis 0 with a normalised Gaussian of ``sigma`` frames (edges renormalised,
-    so a constant stays constant)."""
+    """``(..., F, C)`` smoothed along the frame axis (``-2``) with a normalised Gaussian of ``sigma`` frames
+    (edges renormalised, so a constant stays constant)."""
     g = np.asarray(g, dtype=np.float64)
     if sigma <= 0:
         return g.copy()
     radius = int(np.ceil(3 * sigma))
     k = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
-    n = g.shape[0]
+    n = g.shape[-2]
     out = np.zeros_like(g)
     weight = np.zeros(n)
     for offset, w in zip(range(-radius, radius + 1), k):
         lo, hi = max(0, -offset), min(n, n - offset)
         if lo >= hi:
             continue
-        out[lo:hi] += w * g[lo + offset:hi + offset]
+        out[..., lo:hi, :] += w * g[..., lo + offset:hi + offset, :]
         weight[lo:hi] += w
     return out / weight[:, None]
 
 
 def coordinator_nudge(x_prev: np.ndarray, t_prev: int, logit_grad_fn: LogitGradFn, schedule: NoiseSchedule,
                       strength: float, *, context: int, t_max: int | None,
-                      root_channels=ROOT_CHANNELS, sigma: float = SMOOTH_FRAMES) -> tuple[np.ndarray, bool]:
-    """One guidance step on the window ``x_prev (16, 84)`` just updated to step ``t_prev``.
+                      root_channels: int = ROOT_CHANNELS, sigma: float = SMOOTH_FRAMES) -> tuple[np.ndarray, bool]:
+    """One guidance step on the window ``x_prev (16, 84)`` (or the windows ``(N, 16, 84)`` of ``N`` candidates,
+    in one call) just updated to step ``t_prev``.
 
-    ``logit_grad_fn(x (1,16,84), t (1,)) -> (score (1,), grad (1,16,84))`` with ``grad`` the gradient of the
+    ``logit_grad_fn(x (N,16,84), t (N,)) -> (score (N,), grad (N,16,84))`` with ``grad`` the gradient of the
     coordinator's *logit*. Returns ``(x_prev', guided)``; unguided (unchanged copy) when ``strength`` is 0,
     ``t_prev < 0`` (the output) or above ``t_max``."""
     x = np.array(x_prev, dtype=np.float64)
     if strength == 0.0 or t_prev < 0 or (t_max is not None and t_prev > t_max):
         return x, False
-    _, grad = logit_grad_fn(x[None].astype(np.float32), np.full(1, float(t_prev), np.float32))
-    g = np.asarray(grad, dtype=np.float64).reshape(x.shape)
-    g[:context] = 0.0
-    g[:, list(root_channels)] = 0.0
+    batch = x.reshape((-1,) + x.shape[-2:])
+    _, grad = logit_grad_fn(batch.astype(np.float32), np.full(batch.shape[0], float(t_prev), np.float32))
+    g = np.asarray(grad, dtype=np.float64).reshape(batch.shape)
+    g[:, :context] = 0.0
+    g[:, :, :root_channels] = 0.0
     g = smooth_over_time(g, sigma)
-    g[:context] = 0.0
+    g[:, :context] = 0.0
     scale = np.sqrt(1.0 - schedule.alpha_bar[int(t_prev)])
-    return x + strength * scale * g, True
+    return x + strength * scale * g.reshape(x.shape), True

@@ -12,8 +12,11 @@ Network functions (all arrays float32)
     only on its own inputs (wrappers that alter rows, e.g. holding channels to ``original``, compose).
     The output is the network's raw prediction, of kind ``prediction`` (``"x0"`` or ``"eps"``).
 ``coordinator_grad_fn(x (N,16,84), t (N,)) -> (score (N,), grad (N,16,84))``
-    ``score`` is the coordinator's "natural" probability ``sigmoid(logit)`` of a clean window
-    (called with ``t = 0``), ``grad`` its gradient with respect to ``x``.
+    ``score`` is the coordinator's "natural" probability ``sigmoid(logit)`` of each window ``x`` at diffusion
+    step ``t``; ``grad`` is the gradient with respect to ``x`` of what ``coordinator_gradient`` names (the
+    weights' ``constants.coordinator_gradient``, :data:`~.weights.COORDINATOR_GRADIENTS`), which also picks the
+    guidance rule: ``"logit"`` model v2's rule (:func:`~.guidance.coordinator_nudge`), ``"probability"`` the
+    first rule (weights that do not say).
 
 Per window (16 frames at :data:`~.axes.MODEL_FPS`, 2 clean context frames, see :mod:`.windows`)
 -------------------------------------------------------------------------------------------
@@ -25,10 +28,16 @@ Per window (16 frames at :data:`~.axes.MODEL_FPS`, 2 clean context frames, see :
    ``pred = cond + w * (cond - uncond)`` per channel, ``w = guidance`` (so guidance 0 is the plain
    conditional model; the reference's ``eps_u + 3 (eps_c - eps_u)`` is guidance 2) except on the 3 root
    (pelvis) channels, where ``w = root_guidance`` when it is set, x0 estimate
-   clamped to ``[-1, 1]``; in the final ``coordinator_steps`` steps ``x0 += coordinator_strength * grad`` of the
-   natural probability (clamped again), but only at steps ``t <= coordinator_t_max`` (the noise levels the
-   coordinator was trained at, ``coordinator.t_max`` of the training config; ``None``: every step);
-   context written back; the scheduler's update (:meth:`.schedulers.Scheduler.step`);
+   clamped to ``[-1, 1]``; context written back; the scheduler's update (:meth:`.schedulers.Scheduler.step`).
+   Coordinator guidance (``coordinator_strength`` > 0) in the final ``coordinator_steps`` steps, only where the
+   step guided is ``<= coordinator_t_max`` (the noise levels the coordinator was trained at, ``coordinator.t_max``
+   of the training config; ``None``: every step), one rule per ``coordinator_gradient``:
+
+   * ``"logit"`` (model v2): after the update to ``t_prev``, ``x_{t_prev} += strength * sqrt(1 - alpha_bar)
+     * smooth(d logit D(x_{t_prev}, t_prev) / dx)`` with the context frames and pelvis channels left alone,
+     never after the last step (``t_prev = -1``: nothing would follow), see :mod:`.guidance`;
+   * ``"probability"`` (the first rule): before the update, ``x0 += strength * d sigmoid(D(x0, 0)) / dx0``
+     (clamped again), the step ``t`` gated;
 3. decode, map back to world with the context's frame, keep the 14 new frames.
 
 Every setting (seed, steps, guidance, root guidance, coordinator) comes in one
@@ -50,15 +59,15 @@ import numpy as np
 from .canonical import window_frame
 from .diffusion import DEFAULT_PREDICTION
 from .errors import Cancelled, cancel_check, raise_if_cancelled
+from .guidance import ROOT_CHANNELS, coordinator_nudge
 from .normalize import FEATURES, Normalizer
 from .schedulers import DDIMScheduler, Scheduler
 from .settings import EditSettings, check_variations
 from .skeleton import NUM_KEYPOINTS
+from .weights import COORDINATOR_GRADIENTS, LEGACY_COORDINATOR_GRADIENT
 from .windows import CONTEXT, STRIDE, WINDOW, pad_to_windows, progress_indicators, window_starts
 
 TEXT_DIM = 384
-#: Feature channels of the root (pelvis keypoint, x y z): the ones ``root_guidance`` weighs.
-ROOT_CHANNELS = 3
 MIN_RAMP, MAX_RAMP = 2, 8   #: cross-fade lengths (model frames) tried at the ends of a temporal edit
 
 DenoiseFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -154,7 +163,9 @@ def blend_edit(original: np.ndarray, generated: np.ndarray, edit_frames: np.ndar
 def sample_windows(original_window: np.ndarray, contexts: np.ndarray, text_embedding: np.ndarray,
                    progress_value: float, denoise_fn: DenoiseFn, coordinator_grad_fn: CoordinatorGradFn | None,
                    normalizer: Normalizer, scheduler: Scheduler, rngs: Sequence[np.random.Generator],
-                   settings: EditSettings, *, prediction: str, before_step: Callable[[], None] | None = None,
+                   settings: EditSettings, *, prediction: str,
+                   coordinator_gradient: str = LEGACY_COORDINATOR_GRADIENT,
+                   before_step: Callable[[], None] | None = None,
                    after_step: Callable[[], None] | None = None) -> np.ndarray:
     """Generate one window for each of ``N = len(rngs)`` candidates as one batch. ``original_window (16,28,3)``
     (shared) and ``contexts (N,2,28,3)`` (each candidate's own clean context) are world keypoints (metres,
@@ -163,7 +174,8 @@ def sample_windows(original_window: np.ndarray, contexts: np.ndarray, text_embed
     Candidate ``j`` draws its noise from ``rngs[j]`` only, in the same order as a run with ``N = 1``, and each
     network row depends only on its own inputs, so candidate ``j`` equals the single run with ``rngs[j]`` (to
     the network's float rounding at another batch size). ``scheduler`` has had ``set_timesteps(settings.steps)``;
-    ``before_step``/``after_step`` are called once per batched step."""
+    ``coordinator_gradient`` picks the guidance rule (module docstring); ``before_step``/``after_step`` are
+    called once per batched step."""
     n = len(rngs)
     contexts = np.asarray(contexts, dtype=np.float64)
     if n < 1 or contexts.shape != (n, CONTEXT, NUM_KEYPOINTS, 3):
@@ -183,6 +195,8 @@ def sample_windows(original_window: np.ndarray, contexts: np.ndarray, text_embed
     timesteps = scheduler.timesteps
     w = guidance_weights(settings)
     strength, t_max = settings.coordinator_strength, settings.coordinator_t_max
+    guided = coordinator_grad_fn is not None and strength != 0.0
+    first_guided = len(timesteps) - settings.coordinator_steps
     x = np.stack([rng.standard_normal((WINDOW, FEATURES)) for rng in rngs])            # (N, 16, 84)
     x0 = x
     for i, t in enumerate(timesteps):
@@ -198,7 +212,7 @@ def sample_windows(original_window: np.ndarray, contexts: np.ndarray, text_embed
         cond, uncond = out[:n], out[n:]
         pred = cond + w * (cond - uncond)
         x0 = np.clip(schedule.x0_from_prediction(x, t, pred, prediction), -1.0, 1.0)
-        if (coordinator_grad_fn is not None and strength != 0.0 and i >= len(timesteps) - settings.coordinator_steps
+        if (guided and coordinator_gradient == "probability" and i >= first_guided
                 and (t_max is None or t <= t_max)):
             x0[:, :CONTEXT] = ctx_feat
             _, grad = coordinator_grad_fn(x0.astype(np.float32), np.zeros(n, np.float32))
@@ -207,6 +221,9 @@ def sample_windows(original_window: np.ndarray, contexts: np.ndarray, text_embed
             x0 = np.clip(x0 + strength * grad, -1.0, 1.0)
         x0[:, :CONTEXT] = ctx_feat
         x = np.stack([scheduler.step(x0[j], t, x[j], rngs[j]) for j in range(n)])
+        if guided and coordinator_gradient == "logit" and i >= first_guided:
+            x, _ = coordinator_nudge(x, scheduler.previous_timestep(t), coordinator_grad_fn, schedule, strength,
+                                     context=CONTEXT, t_max=t_max)
         if after_step is not None:
             after_step()
     x0[:, :CONTEXT] = ctx_feat
@@ -216,8 +233,8 @@ def sample_windows(original_window: np.ndarray, contexts: np.ndarray, text_embed
 def edit_keypoints(original: np.ndarray, text_embedding: np.ndarray, denoise_fn: DenoiseFn,
                    coordinator_grad_fn: CoordinatorGradFn | None, normalizer: Normalizer, settings: EditSettings, *,
                    edit_frames: np.ndarray | None = None, scheduler: Scheduler | None = None,
-                   prediction: str = DEFAULT_PREDICTION, progress: Callable[[int, int], None] | None = None,
-                   cancel=None) -> np.ndarray:
+                   prediction: str = DEFAULT_PREDICTION, coordinator_gradient: str = LEGACY_COORDINATOR_GRADIENT,
+                   progress: Callable[[int, int], None] | None = None, cancel=None) -> np.ndarray:
     """Edit a keypoint sequence with the text instruction embedded as ``text_embedding (384,)``.
 
     ``original``: ``(F, 28, 3)`` world keypoints (metres, Y-up) at the model rate, ``F >= 16``.
@@ -225,19 +242,22 @@ def edit_keypoints(original: np.ndarray, text_embedding: np.ndarray, denoise_fn:
     ``clean_feet`` and ``keep_root_path`` belong to the engine and are not read here).
     ``edit_frames``: optional bool mask ``(F,)`` of the frames to edit (``None``: all).
     ``scheduler``: the step rule (default: DDIM on the default noise schedule); the sampler works on a copy.
+    ``coordinator_gradient``: what ``coordinator_grad_fn``'s gradient is of, and so the guidance rule (the
+    weights' ``constants.coordinator_gradient``; the module docstring).
     ``progress(done_steps, total_steps)`` is called after every denoising step; ``cancel`` (a callable
     returning bool, or an object with ``is_set()``) is checked before every step and raises
     :class:`Cancelled`. Deterministic for ``settings.seed``. Returns the edited ``(F, 28, 3)`` world keypoints.
     """
     return edit_keypoints_batch(original, text_embedding, denoise_fn, coordinator_grad_fn, normalizer, settings, 1,
                                 edit_frames=edit_frames, scheduler=scheduler, prediction=prediction,
-                                progress=progress, cancel=cancel)[0]
+                                coordinator_gradient=coordinator_gradient, progress=progress, cancel=cancel)[0]
 
 
 def edit_keypoints_batch(original: np.ndarray, text_embedding: np.ndarray, denoise_fn: DenoiseFn,
                          coordinator_grad_fn: CoordinatorGradFn | None, normalizer: Normalizer,
                          settings: EditSettings, count: int, *, edit_frames: np.ndarray | None = None,
                          scheduler: Scheduler | None = None, prediction: str = DEFAULT_PREDICTION,
+                         coordinator_gradient: str = LEGACY_COORDINATOR_GRADIENT,
                          progress: Callable[[int, int], None] | None = None, cancel=None) -> np.ndarray:
     """``count`` candidate edits of one sequence in one batch (variations); returns ``(count, F, 28, 3)``.
 
@@ -255,6 +275,8 @@ def edit_keypoints_batch(original: np.ndarray, text_embedding: np.ndarray, denoi
     num_frames = original.shape[0]
     if settings.coordinator_strength != 0.0 and coordinator_grad_fn is None:
         raise ValueError("coordinator_strength is non-zero but no coordinator_grad_fn was given")
+    if coordinator_gradient not in COORDINATOR_GRADIENTS:
+        raise ValueError(f"coordinator_gradient must be one of {COORDINATOR_GRADIENTS}, got {coordinator_gradient!r}")
     scheduler = copy.copy(scheduler) if scheduler is not None else DDIMScheduler()
     scheduler.set_timesteps(settings.steps)
     is_cancelled = cancel_check(cancel)
@@ -276,7 +298,8 @@ def edit_keypoints_batch(original: np.ndarray, text_embedding: np.ndarray, denoi
         s = k * STRIDE
         windows = sample_windows(padded[s:s + WINDOW], generated[:, s:s + CONTEXT], text_embedding, float(pi),
                                  denoise_fn, coordinator_grad_fn, normalizer, scheduler, rngs, settings,
-                                 prediction=prediction, before_step=lambda: raise_if_cancelled(is_cancelled),
+                                 prediction=prediction, coordinator_gradient=coordinator_gradient,
+                                 before_step=lambda: raise_if_cancelled(is_cancelled),
                                  after_step=after_step)
         generated[:, s + CONTEXT:s + WINDOW] = windows[:, CONTEXT:]
 

@@ -12,8 +12,8 @@ The add-on's ``weights/`` folder holds ``manifest.json`` plus the files it names
                     ``tokenizer`` (``tokenizers`` JSON), and, once trained, ``denoiser`` (ONNX:
                     ``x_t, original (B,16,84)``, ``t (B,)`` float32 step, ``text (B,384)``,
                     ``progress (B,)`` -> ``prediction (B,16,84)``) and ``coordinator`` (ONNX:
-                    ``x (B,16,84)``, ``t (B,)`` -> ``score (B,)``, ``grad (B,16,84)`` =
-                    d sum(score)/dx), and for model v2 ``part_head`` (ONNX: ``text (B,384)`` ->
+                    ``x (B,16,84)``, ``t (B,)`` -> ``score (B,)`` natural probability, ``grad (B,16,84)``
+                    = d sum(score)/dx or d sum(logit)/dx, see ``constants.coordinator_gradient``), and for model v2 ``part_head`` (ONNX: ``text (B,384)`` ->
                     ``parts (B,5)`` probabilities, in the order of ``constants.edit_parts``).
                     Required roles: :data:`REQUIRED_ROLES`.
 ``constants``       ``fps`` (10, model frame rate), ``window`` (16), ``context`` (2),
@@ -23,7 +23,11 @@ The add-on's ``weights/`` folder holds ``manifest.json`` plus the files it names
                     ``null`` before a denoiser is exported), ``diffusion`` (the parameters
                     :meth:`core.diffusion.NoiseSchedule.from_dict` takes plus ``prediction``
                     ``"x0"``/``"eps"``, or ``null`` before a denoiser is exported),
-                    ``text_dim`` (384), ``text_max_tokens`` (128).
+                    ``text_dim`` (384), ``text_max_tokens`` (128), and, with a coordinator,
+                    optionally ``coordinator_gradient``: what its ``grad`` output differentiates and so
+                    which guidance rule the sampler runs (:data:`COORDINATOR_GRADIENTS`): ``"logit"``
+                    (model v2's rule, :mod:`core.guidance`) or ``"probability"`` (the first rule; what a
+                    manifest without the key means, so weights exported before the key keep their behaviour).
 ``sampler_defaults`` ``{"steps", "guidance", "coordinator_strength", "coordinator_steps"}``, optionally
                     ``root_guidance`` (guidance on the pelvis channels; absent: as ``guidance``), when
                     the coordinator was trained at low noise only ``coordinator_t_max`` (largest
@@ -51,6 +55,11 @@ MANIFEST_NAME = "manifest.json"
 ROLES = ("text_encoder", "tokenizer", "denoiser", "coordinator", "part_head")
 REQUIRED_ROLES = ("text_encoder", "tokenizer")
 DEFAULT_FOLDER = Path(__file__).resolve().parents[1] / "weights"
+#: what a coordinator graph's ``grad`` output differentiates (``constants.coordinator_gradient``): the natural
+#: probability (the first guidance rule) or the logit (model v2's rule, :mod:`core.guidance`)
+COORDINATOR_GRADIENTS = ("probability", "logit")
+#: the convention of a manifest that does not say (every export before the key existed)
+LEGACY_COORDINATOR_GRADIENT = "probability"
 
 _FIX = (
     "Reinstall the MotionReFit extension, or (developers) re-run `python -m exporter all "
@@ -100,6 +109,11 @@ class Manifest:
 
     def has(self, role: str) -> bool:
         return role in self.files
+
+    @property
+    def coordinator_gradient(self) -> str:
+        """What the coordinator graph's ``grad`` differentiates (one of :data:`COORDINATOR_GRADIENTS`)."""
+        return self.constants.get("coordinator_gradient") or LEGACY_COORDINATOR_GRADIENT
 
 
 def sha256_of(path: Path | str, chunk: int = 1 << 20) -> str:
@@ -170,6 +184,10 @@ def load_manifest(folder: Path | str | None = None, *, verify: bool = True,
     for key in ("normalizer", "diffusion"):
         _require(constants.get(key) is None or isinstance(constants[key], dict), mpath,
                  f"constants.{key} must be an object or null, got {_short(constants.get(key))}")
+    gradient = constants.get("coordinator_gradient")
+    _require(gradient is None or gradient in COORDINATOR_GRADIENTS, mpath,
+             f"constants.coordinator_gradient must be one of {', '.join(map(repr, COORDINATOR_GRADIENTS))}, "
+             f"got {_short(gradient)}")
     for key in ("sampler_defaults", "export"):
         _require(data.get(key) is None or isinstance(data[key], dict), mpath,
                  f"'{key}' must be an object, got {_short(data.get(key))}")

@@ -357,3 +357,37 @@ def test_detail_follows_a_turned_body(walk6):
     assert weights[:, 1:].min() > 0.999                                # limbs unchanged relative to the body
     np.testing.assert_allclose(out[:, 1:], full[:, 1:] @ rot.T, atol=1e-9)
     assert np.abs(out[:, 0] - full[:, 0] @ rot.T).max() < 0.005        # the pelvis path: its sway is a change
+
+
+def test_the_manifest_gradient_convention_picks_the_guidance_rule(tiny_weights_copy, walk6):
+    """Weights that do not say keep the first rule (the coordinator asked about x0-hat at t = 0 in each of the
+    last steps); ``constants.coordinator_gradient: "logit"`` runs model v2's rule (asked about the updated window
+    at its own step, never after the last step)."""
+    import json
+
+    from motionrefit_addon.core.schedulers import DDIMScheduler
+
+    def asked_steps(folder):
+        ed = engine.Editor(folder)
+        seen = []
+        graph = ed.coordinator_grad_fn
+
+        def spy(x, t):
+            seen.append(int(t[0]))
+            return graph(x, t)
+        ed.coordinator_grad_fn = spy
+        out = ed.edit(walk6, "raise the left arm", ed.settings(steps=10, coordinator_strength=0.5,
+                                                                coordinator_steps=3, coordinator_t_max=None))
+        return ed, seen, out
+
+    legacy, seen_legacy, out_legacy = asked_steps(tiny_weights_copy)
+    assert legacy.coordinator_gradient == "probability"
+    windows = legacy.stats.windows_sampled
+    assert seen_legacy == [0, 0, 0] * windows
+    manifest = json.loads((tiny_weights_copy / "manifest.json").read_text())
+    manifest["constants"]["coordinator_gradient"] = "logit"
+    (tiny_weights_copy / "manifest.json").write_text(json.dumps(manifest))
+    v2, seen_v2, out_v2 = asked_steps(tiny_weights_copy)
+    ts = [int(t) for t in DDIMScheduler().set_timesteps(10)]            # ..., 22, 11, 0
+    assert v2.coordinator_gradient == "logit" and seen_v2 == [ts[-2], ts[-1]] * windows
+    assert not np.allclose(keypoints(out_legacy), keypoints(out_v2))
