@@ -4,7 +4,10 @@
   instead measures every quantisation variant into ``DIR`` and prints the table).
 * ``denoiser|coordinator|all --checkpoints DIR --out motionrefit_addon/weights``: the networks from
   ``DIR/last.pt`` (``all`` also exports the text encoder); ``denoiser --compare DIR`` measures the
-  fp16 / int8 variants instead.
+  fp16 / int8 variants instead. The coordinator's gradient is of its logit (``--gradient logit``, the default;
+  ``probability``: the first guidance rule's convention). ``coordinator --checkpoints models/state/v2.pt
+  --values-from motionrefit_addon/weights --out DIR`` re-exports the shipped coordinator itself (its float32
+  weights read back from the shipped graph) into ``DIR`` (a copy of the shipped folder).
 * ``check [--weights motionrefit_addon/weights]``: re-runs every parity check against the shipped
   files, prints a table, exits 1 if one fails.
 
@@ -43,10 +46,11 @@ def _text(out: Path) -> bool:
     return True
 
 
-def _networks(which: list[str], checkpoints: Path, out: Path) -> bool:
+def _networks(which: list[str], checkpoints: Path, out: Path, gradient: str | None = None,
+              values_from: Path | None = None) -> bool:
     from . import networks
 
-    return networks.export_from_checkpoint(checkpoints, out, which)
+    return networks.export_from_checkpoint(checkpoints, out, which, gradient=gradient, values_from=values_from)
 
 
 def _check(weights: Path, checkpoints: Path | None) -> bool:
@@ -69,6 +73,15 @@ def main(argv: list[str] | None = None) -> int:
         if name == "denoiser":
             p.add_argument("--compare", type=Path, metavar="DIR",
                            help="measure fp32 / fp16 / int8 variants into DIR instead of exporting")
+        if name != "denoiser":
+            p.add_argument("--gradient", choices=("logit", "probability"), default=None,
+                           help="what the coordinator graph's grad differentiates (default: logit, model v2's "
+                                "guidance rule; recorded as constants.coordinator_gradient)")
+        if name == "coordinator":
+            p.add_argument("--values-from", type=Path, metavar="WEIGHTS",
+                           help="read the coordinator's exact float32 weights back from WEIGHTS/coordinator.onnx "
+                                "(--checkpoints, e.g. the float16 training state models/state/v2.pt, then only "
+                                "names them): re-export a shipped coordinator in another convention")
     p_check = sub.add_parser("check", help="re-run every parity check against the shipped files")
     p_check.add_argument("--weights", type=Path, default=DEFAULT_OUT)
     p_check.add_argument("--checkpoints", type=Path, default=None,
@@ -96,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
         ok = True
     else:
         which = ["denoiser", "coordinator"] if args.command == "all" else [args.command]
-        ok = _networks(which, args.checkpoints, args.out)
+        ok = _networks(which, args.checkpoints, args.out, getattr(args, "gradient", None),
+                       getattr(args, "values_from", None))
         if ok and args.command == "all":
             ok = _text(args.out)
     return 0 if ok else 1

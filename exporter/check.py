@@ -84,7 +84,8 @@ def run_checks(weights: Path, checkpoints: Path | None = None, *, latency: bool 
                     rows.append(("part_head", "PASS" if p.ok else "FAIL", p.row()))
                     failed |= not p.ok
             if manifest.has("coordinator"):
-                p = networks.coordinator_parity(coord, manifest.path("coordinator"), schedule)
+                p = networks.coordinator_parity(coord, manifest.path("coordinator"), schedule,
+                                                gradient=manifest.coordinator_gradient)
                 rows.append(("coordinator", "PASS" if p.ok else "FAIL", p.row()))
                 failed |= not p.ok
     total = sum(f.bytes for f in manifest.files.values())

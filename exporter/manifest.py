@@ -73,7 +73,8 @@ def update_manifest(
         files[role] = rel
     merged_constants = base_constants()
     merged_constants.update({k: v for k, v in (old.get("constants") or {}).items()
-                             if k in ("normalizer", "diffusion", "edit_parts") and not (k == "edit_parts" and "part_head" in drop_roles)})
+                             if k in ("normalizer", "diffusion", "edit_parts", "coordinator_gradient")
+                             and not (k == "edit_parts" and "part_head" in drop_roles)})
     merged_constants.update(constants or {})
     defaults = {} if replace_sampler_defaults else dict(old.get("sampler_defaults") or {})
     defaults.update(sampler_defaults or {})

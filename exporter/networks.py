@@ -10,9 +10,15 @@ Graphs (all float32):
   ``progress (B,)`` -> ``prediction (B,16,84)``; ``B`` dynamic. Exported with
   ``torch.onnx.export(dynamo=True)``.
 * ``coordinator.onnx``: ``x (1,16,84)``, ``t (1,)`` -> ``score (1,)`` (natural probability,
-  ``sigmoid`` of the logit) and ``grad (1,16,84)`` = d sum(score)/dx. ``torch.func.grad`` is
-  traced with ``make_fx`` (real tensors, batch 1: the sampler's batch; the add-on loops for more)
-  and the traced GraphModule exported with dynamo (``onnx-export-notes.md`` §1).
+  ``sigmoid`` of the logit) and ``grad (1,16,84)`` = d sum(logit)/dx (``gradient="logit"``, the default:
+  model v2's guidance rule, :mod:`motionrefit_addon.core.guidance`) or d sum(score)/dx
+  (``"probability"``, the first rule); the manifest's ``constants.coordinator_gradient`` records which, and the
+  sampler picks its rule by it. ``torch.func.grad`` is traced with ``make_fx`` (real tensors, batch 1: the
+  sampler's batch; the add-on loops for more) and the traced GraphModule exported with dynamo
+  (``onnx-export-notes.md`` §1). ``values_from``: the coordinator's float32 weights are read back from an
+  exported ``coordinator.onnx`` (:func:`exporter.onnx_import.coordinator_state_from_onnx`; the checkpoint, e.g.
+  the float16 training state ``models/state/v2.pt``, then only supplies the architecture and names them), so a
+  shipped coordinator can be re-exported in the new convention exactly.
 
 * ``part_head.onnx`` (model v2, when the denoiser has a part head): ``text (B,384)`` -> ``parts (B,5)``, the
   probability that the instruction edits each of ``constants.edit_parts`` (left arm, right arm, legs, head
@@ -21,8 +27,9 @@ Graphs (all float32):
 Parity (checked before anything is written to the manifest): denoiser max abs difference
 <= :data:`DENOISER_ATOL` against torch on random and real-like inputs (noised smooth windows at
 every step range, unit text embeddings and the all-zero unconditional text), several batch sizes;
-coordinator score max abs <= 1e-5 and gradient max abs difference <= :data:`GRAD_RTOL` times the
-gradient's largest magnitude.
+coordinator score max abs <= 1e-5 and gradient (of the convention exported) max abs difference <=
+:data:`GRAD_RTOL` times the gradient's largest magnitude, at steps across the range and inside the guided
+range (``t <= 20``).
 """
 from __future__ import annotations
 
@@ -125,14 +132,16 @@ def _export_batched(module, example: tuple, inputs: list[str], outputs: list[str
     return Path(path)
 
 
-def export_coordinator(coordinator, path: Path) -> Path:
-    """Write the coordinator's ``(x, t) -> (score, grad)`` graph (batch 1) as ``path``."""
+def export_coordinator(coordinator, path: Path, gradient: str | None = None) -> Path:
+    """Write the coordinator's ``(x, t) -> (score, grad)`` graph (batch 1) as ``path``, ``grad`` of ``gradient``
+    (``"logit"`` / ``"probability"``; default :data:`models.networks.GUIDANCE_GRADIENT`)."""
     import torch
     from torch.fx.experimental.proxy_tensor import make_fx
 
-    from models.networks import CoordinatorGuidance
+    from models.networks import GUIDANCE_GRADIENT, CoordinatorGuidance
 
-    guidance = CoordinatorGuidance(coordinator.eval())
+    gradient = gradient or GUIDANCE_GRADIENT
+    guidance = CoordinatorGuidance(coordinator.eval(), of=gradient)
     g = torch.Generator().manual_seed(0)
     x = torch.randn(COORDINATOR_BATCH, 16, 84, generator=g)
     t = torch.rand(COORDINATOR_BATCH, generator=g) * 99
@@ -150,8 +159,9 @@ def export_coordinator(coordinator, path: Path) -> Path:
         TracedGuidance(traced).eval(), (x, t), None, input_names=["x", "t"], output_names=["score", "grad"],
         dynamo=True, external_data=False, verbose=False,
     )
+    of = "logit" if gradient == "logit" else "score"
     _write(program.model_proto, Path(path),
-           "MotionReFit coordinator guidance (x, t) -> (score = natural probability, grad = d sum(score)/dx), batch 1")
+           f"MotionReFit coordinator guidance (x, t) -> (score = natural probability, grad = d sum({of})/dx), batch 1")
     return Path(path)
 
 
@@ -255,9 +265,11 @@ def denoiser_parity(denoiser, onnx_path: Path, schedule: NoiseSchedule, *, name:
     return NetworkParity(name, Path(onnx_path).stat().st_size, worst, worst / max(scale, 1e-12), latency, worst <= atol)
 
 
-def coordinator_parity(coordinator, onnx_path: Path, schedule: NoiseSchedule, *, name: str = "coordinator") -> NetworkParity:
-    """Score max abs and gradient error relative to the gradient's max magnitude, ONNX vs torch
-    autograd, over random and real-like windows at several steps; latency of one call."""
+def coordinator_parity(coordinator, onnx_path: Path, schedule: NoiseSchedule, *, name: str = "coordinator",
+                       gradient: str = "probability") -> NetworkParity:
+    """Score max abs and gradient (of ``gradient``: the convention the graph was exported with) error relative
+    to the gradient's max magnitude, ONNX vs torch autograd, over random and real-like windows at several
+    steps (the guided ones, ``t <= 20``, among them); latency of one call."""
     import torch
 
     from models.networks import coordinator_score_and_grad
@@ -265,11 +277,12 @@ def coordinator_parity(coordinator, onnx_path: Path, schedule: NoiseSchedule, *,
     sess = open_session(onnx_path, threads=1)
     rng = np.random.default_rng(5)
     xs = [rng.standard_normal((1, 16, 84)).astype(np.float32) for _ in range(3)]
-    xs += [real_like_denoiser_inputs(1, 30 + i, schedule)[1] for i in range(3)]
-    ts = [np.array([v], np.float32) for v in (0.0, 10.0, 50.0, 99.0, 0.0, 37.0)]
+    xs += [real_like_denoiser_inputs(1, 30 + i, schedule)[1] for i in range(5)]
+    ts = [np.array([v], np.float32) for v in (0.0, 10.0, 50.0, 99.0, 0.0, 37.0, 4.0, 12.0)]
     score_err, grad_rel = 0.0, 0.0
     for x, t in zip(xs, ts):
-        s_ref, g_ref = coordinator_score_and_grad(coordinator.eval(), torch.from_numpy(x), torch.from_numpy(t))
+        s_ref, g_ref = coordinator_score_and_grad(coordinator.eval(), torch.from_numpy(x), torch.from_numpy(t),
+                                                  gradient)
         s_ref, g_ref = s_ref.detach().numpy(), g_ref.detach().numpy()
         s, g = sess.run(["score", "grad"], {"x": x, "t": t})
         score_err = max(score_err, float(np.abs(s - s_ref).max()))
@@ -339,13 +352,42 @@ def manifest_fields(ck: dict, ck_path: Path) -> dict[str, Any]:
     }
 
 
-def export_from_checkpoint(checkpoints: Path, out: Path, which: Sequence[str]) -> bool:
+def coordinator_from_weights(folder: Path, template) -> tuple[Any, dict[str, Any]]:
+    """The coordinator of the exported weights ``folder`` (its ``coordinator.onnx`` read back exactly, named by
+    ``template``, see :func:`exporter.onnx_import.coordinator_state_from_onnx`) and its provenance for the
+    manifest's ``export.coordinator.values_from``."""
+    from models.networks import Coordinator
+    from motionrefit_addon.core.weights import load_manifest
+
+    from .onnx_import import coordinator_state_from_onnx
+
+    manifest = load_manifest(folder, required=("coordinator",))
+    path = manifest.path("coordinator")
+    state = coordinator_state_from_onnx(path, template, gradient=manifest.coordinator_gradient)
+    coord = Coordinator(template.cfg)
+    coord.load_state_dict(state)
+    return coord.eval(), {"path": _display_path(path), "sha256": manifest.files["coordinator"].sha256,
+                          "gradient": manifest.coordinator_gradient, "model_version": manifest.model_version}
+
+
+def export_from_checkpoint(checkpoints: Path, out: Path, which: Sequence[str], *, gradient: str | None = None,
+                           values_from: Path | None = None) -> bool:
     """Export ``which`` (``denoiser``/``coordinator``) from ``checkpoints`` into ``out``, check parity,
-    and update the manifest. Returns False (manifest untouched) if a parity check fails."""
+    and update the manifest. Returns False (manifest untouched) if a parity check fails.
+
+    ``gradient``: the coordinator graph's convention (default :data:`models.networks.GUIDANCE_GRADIENT`);
+    ``values_from``: a weights folder whose ``coordinator.onnx`` supplies the coordinator's exact float32
+    weights (the checkpoint's then only name them and must match it to float16 precision)."""
+    from models.networks import GUIDANCE_GRADIENT
+
     from .manifest import update_manifest
 
+    gradient = gradient or GUIDANCE_GRADIENT
     ck, ck_path = load_checkpoint(checkpoints)
     den, coord = build_networks(ck)
+    source = None
+    if values_from is not None and "coordinator" in which:
+        coord, source = coordinator_from_weights(Path(values_from), coord)
     fields = manifest_fields(ck, ck_path)
     schedule = NoiseSchedule.from_dict({k: v for k, v in fields["constants"]["diffusion"].items() if k != "prediction"})
     out = Path(out)
@@ -370,13 +412,17 @@ def export_from_checkpoint(checkpoints: Path, out: Path, which: Sequence[str]) -
             info["part_head"] = {"max_abs_vs_torch": float(f"{parity.max_abs:.2e}")}
             fields["constants"]["edit_parts"] = list(EDIT_PARTS)
     if "coordinator" in which:
-        path = export_coordinator(coord, out / (COORDINATOR_FILE + ".new"))
+        path = export_coordinator(coord, out / (COORDINATOR_FILE + ".new"), gradient)
         staged.append(path)
-        parity = coordinator_parity(coord, path, schedule)
+        parity = coordinator_parity(coord, path, schedule, gradient=gradient)
         print(parity.row())
         ok &= parity.ok
         roles["coordinator"] = COORDINATOR_FILE
-        info["coordinator"] = {"batch": COORDINATOR_BATCH, "grad_rel_vs_autograd": float(f"{parity.rel:.2e}")}
+        fields["constants"]["coordinator_gradient"] = gradient
+        info["coordinator"] = {"batch": COORDINATOR_BATCH, "gradient": gradient,
+                               "grad_rel_vs_autograd": float(f"{parity.rel:.2e}")}
+        if source is not None:
+            info["coordinator"]["values_from"] = source
     if not ok:
         for path in staged:
             path.unlink()
@@ -384,8 +430,11 @@ def export_from_checkpoint(checkpoints: Path, out: Path, which: Sequence[str]) -
         return False
     for path in staged:  # only now replace the shipped files
         os.replace(path, path.with_suffix(""))
-    info["checkpoint"] = fields["checkpoint"]
     new_denoiser = "denoiser" in which
+    if new_denoiser or source is None:
+        info["checkpoint"] = fields["checkpoint"]
+    else:   # the coordinator's weights are the other folder's: the denoiser's provenance stays as it was
+        info["coordinator"]["checkpoint"] = fields["checkpoint"]
     update_manifest(out, roles, model_version=fields["model_version"], constants=fields["constants"],
                     sampler_defaults=fields["sampler_defaults"], export_info=info,
                     drop_roles=("part_head",) if new_denoiser and "part_head" not in roles else (),

@@ -1,4 +1,5 @@
-"""Exported ONNX weights -> torch state dicts (the inverse of :mod:`exporter.networks`, for warm starts).
+"""Exported ONNX weights -> torch state dicts (the inverse of :mod:`exporter.networks`, for warm starts and
+for re-exporting a shipped coordinator in another gradient convention: :func:`coordinator_state_from_onnx`).
 
 Training can continue from the shipped weights on a machine that has no training checkpoint: the
 denoiser's ONNX graph holds every parameter, some under their ``state_dict`` names and some as the
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.networks import CONTEXT, FEATURES, TEXT_DIM, WINDOW, Denoiser, DenoiserConfig
+from models.networks import CONTEXT, FEATURES, TEXT_DIM, WINDOW, Coordinator, Denoiser, DenoiserConfig
 
 PARITY_TOLERANCE = 1e-4
 #: parameters the exported graph reads from another parameter's (deduplicated, equal-valued) initializer
@@ -112,4 +113,51 @@ def denoiser_state_from_onnx(path: Path | str, cfg: DenoiserConfig | None = None
     if err > PARITY_TOLERANCE:
         raise ValueError(f"{path}: rebuilt torch denoiser differs from the ONNX graph by {err:.2e} (relative); "
                          "the exporter's graph layout changed, update exporter/onnx_import.py")
+    return sd
+
+
+def coordinator_state_from_onnx(path: Path | str, template: Coordinator, *,
+                                gradient: str = "probability") -> dict[str, torch.Tensor]:
+    """The float32 ``Coordinator`` state dict of an exported ``coordinator.onnx`` (score-and-gradient graph).
+
+    The traced graph keeps every parameter as an anonymous initializer (some transposed), so the parameters are
+    named by ``template``: a coordinator of the same architecture whose weights equal the graph's to float16
+    precision (the compact training state, e.g. ``models/state/v2.pt``, stores them so). Each template tensor
+    must match exactly one distinct initializer (as is, or transposed) after rounding to float16. The rebuilt
+    network is then checked against onnxruntime: score and gradient (of ``gradient``, the graph's convention)
+    within :data:`PARITY_TOLERANCE` relative. Raises ``ValueError`` naming the parameter or the mismatch."""
+    from models.networks import coordinator_score_and_grad
+
+    path = Path(path)
+    init = {k: v for k, v in _initializers(path).items() if v.dtype == np.float32 and v.ndim >= 1}
+    sd = {}
+    for name, ref in template.state_dict().items():
+        want = ref.detach().cpu().to(torch.float16).numpy()
+        found = {}
+        for key, value in init.items():
+            for cand in (value, value.T if value.ndim == 2 else None):
+                if cand is not None and cand.shape == want.shape and np.array_equal(cand.astype(np.float16), want):
+                    found.setdefault(cand.tobytes(), cand)
+        if len(found) != 1:
+            raise ValueError(f"{path}: {'no' if not found else len(found)} initializers match the template's {name} "
+                             f"{tuple(want.shape)} to float16 precision; is the template the coordinator this graph "
+                             "was exported from?")
+        sd[name] = torch.from_numpy(np.ascontiguousarray(next(iter(found.values()))).astype(np.float32))
+    coord = Coordinator(template.cfg).eval()
+    coord.load_state_dict(sd)
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for t in (0.0, 8.0, 20.0, 60.0):
+        x = rng.uniform(-1, 1, (1, WINDOW, FEATURES)).astype(np.float32)
+        tt = np.array([t], np.float32)
+        s_want, g_want = sess.run(["score", "grad"], {"x": x, "t": tt})
+        s_got, g_got = coordinator_score_and_grad(coord, torch.from_numpy(x), torch.from_numpy(tt), gradient)
+        worst = max(worst, float(np.abs(s_got.detach().numpy() - s_want).max()),
+                    float(np.abs(g_got.detach().numpy() - g_want).max() / max(np.abs(g_want).max(), 1e-12)))
+    if worst > PARITY_TOLERANCE:
+        raise ValueError(f"{path}: the rebuilt torch coordinator differs from the ONNX graph by {worst:.2e}; the "
+                         f"graph's gradient convention may not be {gradient!r}, or the exporter's layout changed")
     return sd

@@ -31,6 +31,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from motionrefit_addon.core.skeleton import EDIT_PARTS
+from motionrefit_addon.core.weights import COORDINATOR_GRADIENTS
 
 WINDOW = 16          # frames per window (motionrefit_addon.core.windows.WINDOW)
 CONTEXT = 2          # clean context frames at the start of a window
@@ -229,8 +230,11 @@ class Coordinator(nn.Module):
 
 
 #: what the exported coordinator's ``grad`` output differentiates: the natural probability (the first
-#: guidance rule) or the logit (model v2's rule, ``motionrefit_addon.core.guidance``; not saturated)
-GRADIENTS = ("probability", "logit")
+#: guidance rule) or the logit (model v2's rule, ``motionrefit_addon.core.guidance``; not saturated); the
+#: manifest's ``constants.coordinator_gradient`` names it
+GRADIENTS = COORDINATOR_GRADIENTS
+#: the convention new exports get and torch-checkpoint evaluation uses (model v2's guidance rule)
+GUIDANCE_GRADIENT = "logit"
 
 
 def coordinator_score_and_grad(coordinator: Coordinator, x: torch.Tensor, t: torch.Tensor, of: str = "probability"):
@@ -276,14 +280,15 @@ def numpy_denoise_fn(denoiser: Denoiser, device: str | torch.device = "cpu"):
     return fn
 
 
-def numpy_coordinator_grad_fn(coordinator: Coordinator, device: str | torch.device = "cpu"):
-    """Wrap a coordinator as ``coordinator_grad_fn(x, t) -> (score, grad)`` numpy arrays."""
+def numpy_coordinator_grad_fn(coordinator: Coordinator, device: str | torch.device = "cpu", of: str = "probability"):
+    """Wrap a coordinator as ``coordinator_grad_fn(x, t) -> (score, grad)`` numpy arrays, ``grad`` of the
+    probability or of the logit (``of``, as :func:`coordinator_score_and_grad`)."""
     coordinator.eval()
 
     def fn(x, t):
         xx = torch.as_tensor(np.asarray(x, dtype=np.float32), device=device)
         tt = torch.as_tensor(np.asarray(t, dtype=np.float32), device=device)
-        score, grad = coordinator_score_and_grad(coordinator, xx, tt)
+        score, grad = coordinator_score_and_grad(coordinator, xx, tt, of)
         return score.detach().cpu().numpy(), grad.detach().cpu().numpy()
 
     return fn

@@ -31,6 +31,7 @@ from motionrefit_addon.core.sampler import edit_keypoints
 from motionrefit_addon.core.schedulers import Scheduler
 from motionrefit_addon.core.settings import EditSettings
 from motionrefit_addon.core.skeleton import KEYPOINT_PARENTS, NUM_KEYPOINTS
+from motionrefit_addon.core.weights import LEGACY_COORDINATOR_GRADIENT
 
 from . import metrics as M
 from .lockstep import run_lockstep
@@ -67,6 +68,8 @@ class Networks:
     """A trained model as the sampler's batched numpy functions plus its default settings.
 
     ``settings``: the model's own defaults (its manifest's or training config's ``sampler_defaults``);
+    ``coordinator_gradient``: what ``coordinator_grad_fn``'s gradient is of, and so the sampler's guidance rule
+    (the manifest's ``constants.coordinator_gradient``);
     ``provenance``: where it came from (``weights`` or ``checkpoint``, ``model_version``, ``step``,
     ``fixed_pairs_only``) for the report."""
 
@@ -78,6 +81,7 @@ class Networks:
     prediction: str
     settings: EditSettings = field(default_factory=EditSettings)
     provenance: dict = field(default_factory=dict)
+    coordinator_gradient: str = LEGACY_COORDINATOR_GRADIENT
 
     @property
     def schedule(self) -> NoiseSchedule:
@@ -171,7 +175,7 @@ def generate(nets: Networks, test: TestSet, *, run: int, settings: EditSettings,
             cfn = get("coord") if guided else None
             out = edit_keypoints(test.original[i], test.text_emb[i], dfn, cfn, nets.normalizer,
                                  settings.replace(seed=1000 * run + i), scheduler=nets.scheduler,
-                                 prediction=nets.prediction)
+                                 prediction=nets.prediction, coordinator_gradient=nets.coordinator_gradient)
             return canonicalize(out)[0]
         return go
 

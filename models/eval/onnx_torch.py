@@ -9,7 +9,8 @@ so the reference row runs on a fresh clone, without the training checkpoint the 
   for the denoiser and the coordinator's gradient graph; anything else raises ``NotImplementedError``);
 * :func:`denoiser_from_onnx` -- ``module(x_t, original, t, text, progress) -> prediction``;
 * :func:`coordinator_from_onnx` -- ``module(x, t) -> logit`` with autograd: the graph's own ``grad`` output is
-  the backward pass, so the reference loop's ``sigmoid(logit).backward()`` reads the exported gradient.
+  the backward pass (of the logit or of the probability, the weights' ``constants.coordinator_gradient``), so
+  the reference loop's ``sigmoid(logit).backward()`` reads the exported gradient.
 
 Both are checked against onnxruntime on random inputs when built (:func:`parity`; ``ValueError`` if they
 disagree). Imports torch and onnx; never used by the add-on.
@@ -190,31 +191,40 @@ class OnnxModule(torch.nn.Module):
 
 
 class _CoordinatorLogit(torch.autograd.Function):
-    """``logit(score)`` forward; the graph's ``grad`` (d score / dx) turned into d logit / dx backward."""
+    """``logit(score)`` forward; the graph's ``grad`` as d logit / dx backward (d score / dx divided by
+    ``p (1 - p)`` for a graph of the ``"probability"`` convention)."""
 
     @staticmethod
-    def forward(ctx, x, t, graph):
+    def forward(ctx, x, t, graph, gradient):
         with torch.no_grad():
             score, grad = graph.run(x.detach(), t.detach())
         score = score.clamp(1e-7, 1.0 - 1e-7)
-        ctx.save_for_backward(grad / (score * (1.0 - score)).reshape((-1,) + (1,) * (grad.dim() - 1)))
+        if gradient == "probability":
+            grad = grad / (score * (1.0 - score)).reshape((-1,) + (1,) * (grad.dim() - 1))
+        ctx.save_for_backward(grad)
         return torch.log(score) - torch.log1p(-score)
 
     @staticmethod
     def backward(ctx, grad_out):
         (dlogit_dx,) = ctx.saved_tensors
-        return grad_out.reshape((-1,) + (1,) * (dlogit_dx.dim() - 1)) * dlogit_dx, None, None
+        return grad_out.reshape((-1,) + (1,) * (dlogit_dx.dim() - 1)) * dlogit_dx, None, None, None
 
 
 class CoordinatorFromOnnx(torch.nn.Module):
-    """``module(x (B,16,84), t (B,)) -> logit (B,)``; backward uses the exported gradient graph."""
+    """``module(x (B,16,84), t (B,)) -> logit (B,)``; backward uses the exported gradient graph, whose ``grad`` is
+    of ``gradient`` (``"probability"`` or ``"logit"``, the manifest's ``constants.coordinator_gradient``)."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, gradient: str = "probability"):
         super().__init__()
+        from motionrefit_addon.core.weights import COORDINATOR_GRADIENTS
+
+        if gradient not in COORDINATOR_GRADIENTS:
+            raise ValueError(f"coordinator gradient convention must be one of {COORDINATOR_GRADIENTS}, got {gradient!r}")
         self.graph = OnnxModule(path)
+        self.gradient = gradient
 
     def forward(self, x, t):
-        return _CoordinatorLogit.apply(x, t, self.graph)
+        return _CoordinatorLogit.apply(x, t, self.graph, self.gradient)
 
 
 def denoiser_from_onnx(path: str | Path, *, check: bool = True) -> OnnxModule:
@@ -225,9 +235,9 @@ def denoiser_from_onnx(path: str | Path, *, check: bool = True) -> OnnxModule:
     return module
 
 
-def coordinator_from_onnx(path: str | Path, *, check: bool = True) -> CoordinatorFromOnnx:
-    """The exported coordinator (score + gradient graph) as a logit module with autograd."""
-    module = CoordinatorFromOnnx(path)
+def coordinator_from_onnx(path: str | Path, *, gradient: str = "probability", check: bool = True) -> CoordinatorFromOnnx:
+    """The exported coordinator (score + gradient graph, ``grad`` of ``gradient``) as a logit module with autograd."""
+    module = CoordinatorFromOnnx(path, gradient)
     if check:
         parity(module.graph, path, batch=1)
     return module

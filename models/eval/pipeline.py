@@ -77,17 +77,18 @@ def load_networks(checkpoint: Path, label: str, threads: int = 2) -> Networks:
     functions for the sampler."""
     import torch
 
-    from models.networks import numpy_coordinator_grad_fn, numpy_denoise_fn
+    from models.networks import GUIDANCE_GRADIENT, numpy_coordinator_grad_fn, numpy_denoise_fn
     from models.train import load_trained
 
     torch.set_num_threads(threads)
     m = load_trained(checkpoint)
-    coord_fn = numpy_coordinator_grad_fn(m.coordinator) if m.coordinator is not None else None
+    # the convention its export gets (exporter.networks), so a checkpoint guides as its exported weights would
+    coord_fn = numpy_coordinator_grad_fn(m.coordinator, of=GUIDANCE_GRADIENT) if m.coordinator is not None else None
     sampler = dict(m.config.get("sampler", {}))
     settings = EditSettings.from_defaults(sampler | {"coordinator_t_max": m.config["coordinator"].get("t_max")})
     return Networks(label=label, denoise_fn=numpy_denoise_fn(m.denoiser), coordinator_grad_fn=coord_fn,
                     normalizer=m.normalizer, scheduler=make_scheduler(sampler.get("sampler") or "ddim", m.schedule),
-                    prediction=m.prediction, settings=settings,
+                    prediction=m.prediction, settings=settings, coordinator_gradient=GUIDANCE_GRADIENT,
                     provenance={"step": m.step, "checkpoint": str(checkpoint),
                                 "fixed_pairs_only": bool(m.config["data"].get("fixed_pairs_only", False))})
 
@@ -108,7 +109,7 @@ def load_weights_networks(folder: Path, label: str, threads: int = 2) -> Network
     return Networks(label=label, denoise_fn=ed.denoise_fn,
                     coordinator_grad_fn=ed.coordinator_grad_fn if ed.coordinator is not None else None,
                     normalizer=ed.normalizer, scheduler=ed.scheduler, prediction=ed.prediction,
-                    settings=ed.default_settings,
+                    settings=ed.default_settings, coordinator_gradient=ed.coordinator_gradient,
                     provenance={"step": ck.get("step"), "weights": _display(folder), "model_version": ed.model_version,
                                 "fixed_pairs_only": bool(ck.get("fixed_pairs_only", False))})
 

@@ -125,7 +125,8 @@ def load_torch_networks(source):
         manifest = load_manifest(source, required=("denoiser",))
         diffusion = dict(manifest.constants["diffusion"])
         prediction = str(diffusion.pop("prediction", "x0"))
-        coordinator = coordinator_from_onnx(manifest.path("coordinator")) if manifest.has("coordinator") else None
+        coordinator = (coordinator_from_onnx(manifest.path("coordinator"), gradient=manifest.coordinator_gradient)
+                       if manifest.has("coordinator") else None)
         return (denoiser_from_onnx(manifest.path("denoiser")), coordinator,
                 Normalizer.from_dict(manifest.constants["normalizer"]), NoiseSchedule.from_dict(diffusion), prediction)
     from models.train import load_trained

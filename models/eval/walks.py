@@ -128,7 +128,7 @@ def edit_walks(net, clips, embed, *, run: int, instructions=tuple(ARM_INSTRUCTIO
             def job(get, model_kp=model_kp, e=emb[ti], seed=1000 * run + i):
                 return edit_keypoints(model_kp, e, get("denoise"), get("coord") if strength else None,
                                       net.normalizer, settings.replace(seed=seed), scheduler=net.scheduler,
-                                      prediction=net.prediction)
+                                      prediction=net.prediction, coordinator_gradient=net.coordinator_gradient)
             jobs.append(job)
             keys.append((ci, text))
     fns = {"denoise": net.denoise_fn}

@@ -31,8 +31,8 @@ def test_task_table_end_to_end(tmp_path, real_windows):
     from models.eval.harness import TestSet, keypoints_moved_by
     from models.eval.pipeline import evaluate_task, find_checkpoints, load_networks, markdown_table
     from models.evaluator import EvaluatorConfig, RetrievalEvaluator
-    from models.networks import Coordinator, CoordinatorConfig, Denoiser, DenoiserConfig
-    from models.train import merge_config
+    from models.networks import Coordinator, CoordinatorConfig, Denoiser, DenoiserConfig, numpy_coordinator_grad_fn
+    from models.train import load_trained, merge_config
     from motionrefit_addon.core.skeleton import BODY_PARTS
 
     torch.set_num_threads(1)
@@ -50,6 +50,12 @@ def test_task_table_end_to_end(tmp_path, real_windows):
     found = find_checkpoints(tmp_path)
     assert set(found) == {"full"}
     nets = {"full": load_networks(found["full"], "full", threads=1)}
+    # a torch checkpoint guides as its export would: the gradient of the logit (model v2's rule)
+    assert nets["full"].coordinator_gradient == "logit"
+    x, t = np.random.default_rng(1).uniform(-1, 1, (1, 16, 84)).astype(np.float32), np.full(1, 8.0, np.float32)
+    p, g = nets["full"].coordinator_grad_fn(x, t)
+    g_prob = numpy_coordinator_grad_fn(load_trained(found["full"]).coordinator)(x, t)[1]
+    np.testing.assert_allclose(g * p[0] * (1 - p[0]), g_prob, rtol=1e-4, atol=1e-9)
     jm = np.zeros((n, 22), bool)
     jm[:, list(BODY_PARTS["left_arm"])] = True
     rng = np.random.default_rng(0)

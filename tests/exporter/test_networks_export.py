@@ -67,22 +67,98 @@ def test_denoiser_graph_matches_torch_for_several_batches(exported):
         assert np.abs(ref).max() > 0.1                  # not a trivially small output
 
 
-def test_coordinator_gradient_matches_autograd(exported):
-    folder, ck = exported
-    _, coord = networks.build_networks(ck)
-    sess = open_session(folder / networks.COORDINATOR_FILE)
+def _autograd(coord, x, t, of):
+    xt = torch.from_numpy(x).requires_grad_(True)
+    logit = coord(xt, torch.from_numpy(t))
+    (grad,) = torch.autograd.grad((logit if of == "logit" else torch.sigmoid(logit)).sum(), xt)
+    return float(torch.sigmoid(logit).detach()[0]), grad.numpy()
+
+
+def _assert_graph_matches_autograd(path, coord, of):
+    sess = open_session(path)
     rng = np.random.default_rng(3)
-    for t_value in (0.0, 42.0, 99.0):
+    for t_value in (0.0, 4.0, 12.0, 42.0, 99.0):         # across the range and at the guided steps (t <= 20)
         x = rng.standard_normal((1, 16, 84)).astype(np.float32)
         t = np.array([t_value], np.float32)
-        xt = torch.from_numpy(x).requires_grad_(True)
-        score = torch.sigmoid(coord(xt, torch.from_numpy(t)))
-        (grad,) = torch.autograd.grad(score.sum(), xt)
+        score, grad = _autograd(coord, x, t, of)
         s, g = sess.run(["score", "grad"], {"x": x, "t": t})
         assert s.shape == (1,) and g.shape == (1, 16, 84)
-        assert abs(float(s[0]) - float(score.detach()[0])) <= 1e-5
-        assert np.abs(g - grad.numpy()).max() <= 1e-4 * np.abs(grad.numpy()).max()
-        assert np.abs(grad.numpy()).max() > 1e-6
+        assert abs(float(s[0]) - score) <= 1e-5
+        assert np.abs(g - grad).max() <= 1e-4 * np.abs(grad).max()
+        assert np.abs(grad).max() > 1e-6
+
+
+def test_coordinator_gradient_matches_autograd(exported):
+    """The default export is model v2's convention: the gradient of the logit, marked in the manifest."""
+    folder, ck = exported
+    _, coord = networks.build_networks(ck)
+    _assert_graph_matches_autograd(folder / networks.COORDINATOR_FILE, coord, "logit")
+    m = load_manifest(folder)
+    assert m.coordinator_gradient == "logit" == m.constants["coordinator_gradient"]
+    assert m.export["coordinator"]["gradient"] == "logit"
+
+
+def test_probability_convention_export_and_the_shipped_weights_keep_theirs(tiny_checkpoint, weights_copy):
+    """``--gradient probability`` exports the first rule's graph; a manifest without the key (every export
+    before it, the shipped weights among them) reads as that convention, and the key survives other exports."""
+    from tests.exporter.conftest import SHIPPED
+
+    assert "coordinator_gradient" not in json.loads((SHIPPED / "manifest.json").read_text())["constants"]
+    assert load_manifest(SHIPPED).coordinator_gradient == "probability"
+    assert main(["coordinator", "--checkpoints", str(tiny_checkpoint), "--out", str(weights_copy),
+                 "--gradient", "probability"]) == 0
+    ck, _ = networks.load_checkpoint(tiny_checkpoint)
+    _, coord = networks.build_networks(ck)
+    _assert_graph_matches_autograd(weights_copy / networks.COORDINATOR_FILE, coord, "probability")
+    assert load_manifest(weights_copy).coordinator_gradient == "probability"
+    assert main(["coordinator", "--checkpoints", str(tiny_checkpoint), "--out", str(weights_copy)]) == 0
+    assert main(["denoiser", "--checkpoints", str(tiny_checkpoint), "--out", str(weights_copy)]) == 0
+    assert load_manifest(weights_copy).coordinator_gradient == "logit"      # kept through a denoiser export
+
+
+def test_bad_gradient_convention_in_a_manifest_is_refused(weights_copy):
+    from motionrefit_addon.core.weights import WeightsError
+
+    manifest = json.loads((weights_copy / "manifest.json").read_text())
+    manifest["constants"]["coordinator_gradient"] = "sigmoid"
+    (weights_copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(WeightsError, match="coordinator_gradient must be one of 'probability', 'logit'"):
+        load_manifest(weights_copy)
+
+
+def test_reexport_of_a_coordinator_read_back_from_its_graph(tiny_checkpoint, tmp_path):
+    """``--values-from``: the coordinator of an exported folder (old convention) re-exported in the logit
+    convention with its exact float32 weights, named by a float16 copy of the checkpoint (the compact
+    training state's precision); the score is unchanged and the gradient is the old one over p (1 - p)."""
+    from exporter.onnx_import import coordinator_state_from_onnx
+    from models.networks import Coordinator
+
+    old = tmp_path / "old"
+    assert main(["coordinator", "--checkpoints", str(tiny_checkpoint), "--out", str(old), "--gradient", "probability"]) == 0
+    ck, _ = networks.load_checkpoint(tiny_checkpoint)
+    half = dict(ck, coordinator={k: v.to(torch.float16) for k, v in ck["coordinator"].items()})
+    torch.save(half, tmp_path / "half.pt")
+    new = tmp_path / "new"
+    shutil.copytree(old, new)
+    assert main(["coordinator", "--checkpoints", str(tmp_path / "half.pt"), "--values-from", str(old),
+                 "--out", str(new)]) == 0
+    _, coord = networks.build_networks(ck)                                  # the float32 original
+    _assert_graph_matches_autograd(new / networks.COORDINATOR_FILE, coord, "logit")
+    m = load_manifest(new, required=("coordinator",))
+    assert m.coordinator_gradient == "logit"
+    src = m.export["coordinator"]["values_from"]
+    assert src["gradient"] == "probability" and src["sha256"] == load_manifest(old, required=()).files["coordinator"].sha256
+    a, b = open_session(old / networks.COORDINATOR_FILE), open_session(new / networks.COORDINATOR_FILE)
+    x, t = np.random.default_rng(9).uniform(-1, 1, (1, 16, 84)).astype(np.float32), np.array([8.0], np.float32)
+    (s_old, g_old), (s_new, g_new) = a.run(None, {"x": x, "t": t}), b.run(None, {"x": x, "t": t})
+    assert s_old == pytest.approx(s_new, abs=1e-7)
+    p = float(s_old[0])
+    np.testing.assert_allclose(g_old / (p * (1 - p)), g_new, atol=1e-5 * np.abs(g_new).max())
+    # a template that is not the graph's coordinator is refused, naming the parameter
+    torch.manual_seed(5)
+    other = Coordinator(coord.cfg)
+    with pytest.raises(ValueError, match="initializers match the template"):
+        coordinator_state_from_onnx(old / networks.COORDINATOR_FILE, other)
 
 
 def test_network_export_is_byte_identical(exported, tmp_path):

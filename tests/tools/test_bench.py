@@ -87,3 +87,25 @@ def test_onnx_networks_in_torch_match_onnxruntime(tiny_weights, folder):
         None, {"x": x.detach().numpy(), "t": np.zeros(1, np.float32)})
     np.testing.assert_allclose(score.detach().numpy(), want_score, atol=1e-5)
     np.testing.assert_allclose(x.grad.numpy(), want_grad, atol=1e-5 * max(1.0, np.abs(want_grad).max()))
+
+
+@pytest.mark.torch
+def test_onnx_coordinator_in_torch_reads_the_gradient_convention(tiny_weights):
+    """A graph of the ``logit`` convention: its ``grad`` is d logit / dx as is; of ``probability``: divided by
+    p (1 - p). The reference loop's ``sigmoid(logit).backward()`` then gets d p / dx either way."""
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import onnxruntime as ort
+
+    from models.eval.onnx_torch import coordinator_from_onnx
+
+    path = tiny_weights / "coordinator.onnx"
+    x_np = np.random.default_rng(2).uniform(-1, 1, (1, 16, 84)).astype(np.float32)
+    score, grad = ort.InferenceSession(str(path)).run(None, {"x": x_np, "t": np.full(1, 8.0, np.float32)})
+    p = float(score[0])
+    for gradient, want in (("logit", grad), ("probability", grad / (p * (1 - p)))):
+        x = torch.from_numpy(x_np).requires_grad_(True)
+        coordinator_from_onnx(path, gradient=gradient)(x, torch.full((1,), 8.0)).sum().backward()
+        np.testing.assert_allclose(x.grad.numpy(), want, rtol=1e-5, atol=1e-7 * np.abs(want).max())
+    with pytest.raises(ValueError, match="convention"):
+        coordinator_from_onnx(path, gradient="sigmoid")
