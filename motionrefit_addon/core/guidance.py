@@ -15,6 +15,11 @@ moves by ``sigma_t * grad D(mu_t, t)`` at the true step, not on the last one):
   smoothed over time (a Gaussian over frames) so it moves limbs along their path rather than jittering them;
 * the step is ``strength * sqrt(1 - alpha_bar[t_prev]) * g``: it fades as the noise does, so strength 1 is
   about the official scale.
+
+The sampler (:mod:`.sampler`) runs this rule for weights whose manifest says ``constants.coordinator_gradient:
+"logit"`` (their coordinator graph returns the logit's gradient) and the first rule for weights that do not.
+Measured on the shipped model it does not help either (``models/MODEL_CARD.md``, "Coordinator guidance"), so the
+default strength stays 0.
 """
 from __future__ import annotations
 

@@ -15,8 +15,11 @@ Fields
 ``guidance``             classifier-free guidance weight ``w`` in ``pred = cond + w (cond - uncond)``;
                          0 is the plain conditional model.
 ``root_guidance``        the same weight on the 3 root (pelvis) channels only; ``None``: ``guidance``.
-``coordinator_strength`` body-part coordinator strength (0 turns it off).
-``coordinator_steps``    the last N sampling steps the coordinator guides.
+``coordinator_strength`` body-part coordinator strength (0 turns it off). Its rule follows the weights'
+                         ``constants.coordinator_gradient`` (:mod:`.sampler`): with model v2's rule (``"logit"``)
+                         the step is scaled by the noise level, so 1 is about the reference code's scale.
+``coordinator_steps``    the last N sampling steps the coordinator guides (model v2's rule: after each of
+                         them but the last, which gives the output).
 ``coordinator_t_max``    the coordinator guides only at diffusion steps ``t <= coordinator_t_max`` (the noise
                          levels it was trained at); ``None``: every step; ``-1``: never.
 ``clean_feet``           pin planted feet of the result.
