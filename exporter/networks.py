@@ -266,13 +266,16 @@ def denoiser_parity(denoiser, onnx_path: Path, schedule: NoiseSchedule, *, name:
 
 
 def coordinator_parity(coordinator, onnx_path: Path, schedule: NoiseSchedule, *, name: str = "coordinator",
-                       gradient: str = "probability") -> NetworkParity:
-    """Score max abs and gradient (of ``gradient``: the convention the graph was exported with) error relative
-    to the gradient's max magnitude, ONNX vs torch autograd, over random and real-like windows at several
-    steps (the guided ones, ``t <= 20``, among them); latency of one call."""
+                       gradient: str | None = None) -> NetworkParity:
+    """Score max abs and gradient (of ``gradient``: the convention the graph was exported with, default
+    :data:`models.networks.GUIDANCE_GRADIENT`) error relative to the gradient's max magnitude, ONNX vs torch
+    autograd, over random and real-like windows at several steps (the guided ones, ``t <= 20``, among them);
+    latency of one call."""
     import torch
 
-    from models.networks import coordinator_score_and_grad
+    from models.networks import GUIDANCE_GRADIENT, coordinator_score_and_grad
+
+    gradient = gradient or GUIDANCE_GRADIENT
 
     sess = open_session(onnx_path, threads=1)
     rng = np.random.default_rng(5)
