@@ -35,12 +35,12 @@ from ..core import quaternion as Q
 from ..core.axes import MODEL_FROM_BLENDER
 from ..core.clip import Clip
 from ..core.fk import forward_kinematics_arrays
+from ..core.keys import EULER_ORDERS, axis_angle_to_quaternion, euler_to_quaternion, normalized_quaternions
 from ..core.resample import resample_clip
 from ..core.skeleton import JOINT_INDEX, JOINT_NAMES, NEUTRAL_OFFSETS, NUM_JOINTS, PARENTS, Skeleton
 from . import compat
 from .rig import RigError, RigInfo, detect_rig, object_scale_rotation, scene_fps, scene_of
 
-EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
 _ROTATION_PROPS = {"QUATERNION": ("rotation_quaternion", 4), "AXIS_ANGLE": ("rotation_axis_angle", 4)}
 
 
@@ -125,41 +125,20 @@ def _object_frame(obj, rig: RigInfo):
 # --------------------------------------------------------------------------------------
 # Rotation conversions (Blender rotation modes <-> quaternions)
 # --------------------------------------------------------------------------------------
-def euler_to_quaternion(euler: np.ndarray, order: str) -> np.ndarray:
-    """Blender Euler angles ``(..., 3)`` (radians, X/Y/Z angles) in rotation mode ``order`` -> ``(..., 4)`` wxyz.
-
-    Blender's mode ``"XYZ"`` rotates about X first, then Y, then Z: ``R = Rz Ry Rx``, i.e. the core's
-    :func:`~motionrefit_addon.core.quaternion.from_euler` with the axes reversed."""
-    euler = np.asarray(euler, dtype=np.float64)
-    outer_first = order[::-1]
-    return Q.from_euler(euler[..., ["XYZ".index(a) for a in outer_first]], outer_first)
+# Blender rotation modes -> quaternions: bpy-free, in core.keys (re-exported here).
+_normalized_quaternions = normalized_quaternions
 
 
-def axis_angle_to_quaternion(axis_angle: np.ndarray) -> np.ndarray:
-    """Blender ``rotation_axis_angle`` values ``(..., 4)`` = (angle, x, y, z) -> ``(..., 4)`` wxyz.
-
-    The axis need not be unit length; a zero axis means no rotation (as in Blender)."""
-    v = np.asarray(axis_angle, dtype=np.float64)
-    axis = v[..., 1:]
-    n = np.linalg.norm(axis, axis=-1, keepdims=True)
-    unit = np.where(n > 1e-12, axis / np.maximum(n, 1e-12), 0.0)
-    q = Q.from_axis_angle(unit * v[..., :1])
-    q[n[..., 0] <= 1e-12] = (1.0, 0.0, 0.0, 0.0)
-    return q
-
-
-def _normalized_quaternions(q: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    out = q / np.maximum(n, 1e-30)
-    out[n[..., 0] <= 1e-12] = (1.0, 0.0, 0.0, 0.0)
-    return out
-
-
-def _quaternions_to_mode(q: np.ndarray, mats: np.ndarray, mode: str) -> np.ndarray:
+def _quaternions_to_mode(q: np.ndarray, mats: np.ndarray, mode: str, reference=None) -> np.ndarray:
     """Per-frame rotations ``q (F,4)`` / ``mats (F,3,3)`` as values of Blender ``mode``
-    (``(F,4)`` quaternion, ``(F,4)`` axis-angle or ``(F,3)`` Euler), continuous over time."""
+    (``(F,4)`` quaternion, ``(F,4)`` axis-angle or ``(F,3)`` Euler), continuous over time and, with
+    ``reference`` (the channel values just before the first frame), continuous with those."""
     q = Q.make_continuous(q, axis=0)
-    if q[0, 0] < 0:
+    if reference is not None and mode in ("QUATERNION", "AXIS_ANGLE"):
+        ref = np.asarray(reference, dtype=np.float64)
+        if float(np.dot(q[0], ref if mode == "QUATERNION" else axis_angle_to_quaternion(ref))) < 0:
+            q = -q
+    elif q[0, 0] < 0:
         q = -q
     if mode == "QUATERNION":
         return q
@@ -168,6 +147,8 @@ def _quaternions_to_mode(q: np.ndarray, mats: np.ndarray, mode: str) -> np.ndarr
         angle = 2.0 * np.arctan2(s, q[:, 0])
         axis = np.empty((len(q), 3))
         prev = np.array([0.0, 1.0, 0.0])
+        if reference is not None and np.linalg.norm(reference[1:]) > 1e-9:
+            prev = np.asarray(reference[1:], dtype=np.float64) / np.linalg.norm(reference[1:])
         for f in range(len(q)):  # keep the previous axis where the rotation vanishes
             if s[f] > 1e-9:
                 prev = q[f, 1:] / s[f]
@@ -176,7 +157,7 @@ def _quaternions_to_mode(q: np.ndarray, mats: np.ndarray, mode: str) -> np.ndarr
     if mode in EULER_ORDERS:
         from mathutils import Euler, Matrix
         out = np.empty((len(mats), 3))
-        prev = Euler((0.0, 0.0, 0.0), mode)
+        prev = Euler(tuple(reference) if reference is not None else (0.0, 0.0, 0.0), mode)
         for f in range(len(mats)):
             prev = Matrix(mats[f].tolist()).to_euler(mode, prev)
             out[f] = prev
@@ -448,6 +429,24 @@ def read_action(obj, action=None, frame_range: tuple[int, int] | None = None, *,
                        "pose, the object's transform and the unkeyed pose values for nan/inf)") from exc
 
 
+def _edit_channel(bone, prop, mode, quats, mats, source, ia, *, cm_per_unit=100.0):
+    """An :class:`~.edit_keys.Channel` of an edit: frames before the range ``ia`` are the source's values, the
+    rest converted to the bone's rotation ``mode`` continuing from the source's value at ``ia - 1``
+    (``mode="location"``: ``quats`` are the locations)."""
+    from .edit_keys import Channel
+    if mode == "location":
+        values = np.array(quats, dtype=np.float64)
+        kind = "location"
+    else:
+        ref = None if source is None else source[max(ia - 1, 0)]
+        values = np.empty((len(quats), 4 if mode in _ROTATION_PROPS else 3))
+        values[ia:] = _quaternions_to_mode(quats[ia:], mats[ia:], mode, reference=ref)
+        if ia:
+            values[:ia] = source[:ia] if source is not None else _quaternions_to_mode(quats[:ia], mats[:ia], mode)
+        kind = mode
+    return Channel(bone=bone, prop=prop, kind=kind, values=values, source=source, cm_per_unit=cm_per_unit)
+
+
 def key_bone_channels(writer, frames, channels, ipo: int) -> None:
     """New F-curves in ``writer`` (``compat.FCurveWriter``), keyed in bulk: ``channels`` of
     ``(bone, property, values (F, C))`` at ``frames (F,)``, one curve per component, interpolation ``ipo``."""
@@ -468,18 +467,26 @@ def key_bone_channels(writer, frames, channels, ipo: int) -> None:
 
 
 def write_action(obj, clip: Clip, name: str, *, assign: bool = True, interpolation: str = "LINEAR",
-                 rig: RigInfo | None = None):
+                 rig: RigInfo | None = None, keys=None, edit_range: tuple[int, int] | None = None,
+                 source_action=None):
     """Key ``clip`` on armature ``obj`` as a NEW action called ``name`` (Blender may add a
     ``.001`` suffix) and return it; the source action is never modified.
 
-    Every frame ``clip.start_frame ..`` is keyed (the clip is first resampled to the scene fps
-    if its rate differs): each SMPL-X bone's rotation in the bone's own rotation mode
-    (quaternion, Euler or axis-angle), the pelvis location (bone-local, in the rig's units),
-    and pelvis ancestors such as ``root`` at rest. The source action gets ``use_fake_user`` so
-    it survives being unassigned; with ``assign`` the new action (and its slot on 4.4+) becomes
-    the armature's action. ``interpolation``: ``"LINEAR"`` (default), ``"CONSTANT"``,
-    ``"BEZIER"``, or ``"SOURCE"`` (the interpolation most keys of the assigned action use on
-    the SMPL-X bones; LINEAR if there is none)."""
+    The clip is first resampled to the scene fps if its rate differs. Its values: each SMPL-X bone's
+    rotation in the bone's own rotation mode (quaternion, Euler or axis-angle) and the pelvis location
+    (bone-local, in the rig's units). The source action (``source_action``, default the assigned one)
+    gets ``use_fake_user`` so it survives being unassigned; with ``assign`` the new action (and its slot
+    on 4.4+) becomes the armature's action.
+
+    * ``keys=None`` (a clip keyed from scratch): every frame ``clip.start_frame ..`` is keyed on every
+      bone, pelvis ancestors such as ``root`` at rest; ``interpolation``: ``"LINEAR"`` (default),
+      ``"CONSTANT"``, ``"BEZIER"``, or ``"SOURCE"`` (the interpolation most keys of the assigned action
+      use on the SMPL-X bones; LINEAR if there is none).
+    * ``keys=KeyReduction(...)`` (an edit of the source action; :mod:`.edit_keys`): only the bone
+      channels the edit moved beyond the tolerance get keys, Bézier keys reduced to the tolerance inside
+      ``edit_range`` (frame numbers, inclusive; ``None``: the whole clip), the source's own keys outside;
+      every other F-curve of the source is copied, pelvis ancestors keep the source's motion. The
+      :class:`~.edit_keys.KeyReport` is stored as ``action["motionrefit_keys"]``."""
     rig = rig or detect_rig(obj)
     if interpolation == "SOURCE":
         interpolation = _source_interpolation(obj, rig)
@@ -488,8 +495,16 @@ def write_action(obj, clip: Clip, name: str, *, assign: bool = True, interpolati
     fps = scene_fps(scene)
     if abs(clip.fps - fps) > 1e-6 * fps:
         clip = resample_clip(clip, fps)
+    source = source_action if source_action is not None else compat.assigned_action(obj)
     chain = _chain(obj, rig)
     F, n = clip.num_frames, len(chain.names)
+    frames = clip.frame_numbers.astype(np.float64)
+    pose_bones = obj.pose.bones
+    rot_paths = [compat.bone_data_path(b, _rotation_property(pose_bones[b])[0]) for b in chain.names]
+    loc_paths = [compat.bone_data_path(b, "location") for b in chain.names]
+    sampled = None
+    if keys is not None and source is not None:
+        sampled = _sample_curves(source, obj, _curve_map(source, obj), set(rot_paths) | set(loc_paths), frames)
     _, glob = forward_kinematics_arrays(clip.skeleton, clip.rotations, clip.root_positions)
     A, s, t, u = _object_frame(obj, rig)
     K = rig.armature_to_model
@@ -503,11 +518,16 @@ def write_action(obj, clip: Clip, name: str, *, assign: bool = True, interpolati
     for i in range(n):
         p, j = chain.parent[i], chain.joint[i]
         parent_frame = chain.rest_rot[i] if p < 0 else M[:, p] @ chain.local_rot[i]
-        if j < 0:  # pelvis ancestor (root): keyed at rest
-            basis[:, i] = np.eye(3)
-            M[:, i] = parent_frame
-            T[:, i] = chain.rest_head[i] if p < 0 else \
-                T[:, p] + np.einsum("fab,b->fa", M[:, p], chain.local_t[i])
+        if j < 0:  # pelvis ancestor (root): at rest, or as the source moves it
+            if sampled is not None:
+                pb = pose_bones[chain.names[i]]
+                basis[:, i] = Q.to_matrix(_read_rotation(pb, sampled, F))
+                loc[:, i] = _channels(sampled, loc_paths[i], 3, pb.location, F)
+            else:
+                basis[:, i] = np.eye(3)
+            M[:, i] = parent_frame @ basis[:, i]
+            T[:, i] = (chain.rest_head[i] + loc[:, i] @ chain.rest_rot[i].T) if p < 0 else \
+                T[:, p] + np.einsum("fab,fb->fa", M[:, p], chain.local_t[i] + loc[:, i] @ chain.local_rot[i].T)
             continue
         M[:, i] = A.T @ glob[:, j] @ K @ chain.rest_rot[i]
         basis[:, i] = np.swapaxes(parent_frame, -1, -2) @ M[:, i]
@@ -520,8 +540,32 @@ def write_action(obj, clip: Clip, name: str, *, assign: bool = True, interpolati
             T[:, i] = pelvis_target
 
     # All values first, so nothing is created if a conversion fails.
-    pose_bones = obj.pose.bones
     quats = Q.from_matrix(basis)
+    if keys is not None:
+        from .edit_keys import write_edit_channels
+        ia = 0 if edit_range is None else int(np.clip(edit_range[0] - clip.start_frame, 0, F - 1))
+        edit_channels = []
+        for i, bone in enumerate(chain.names):
+            pb = pose_bones[bone]
+            prop, count = _rotation_property(pb)
+            src_rot = _channels(sampled, rot_paths[i], count, getattr(pb, prop), F) if sampled is not None else None
+            edit_channels.append(_edit_channel(bone, prop, pb.rotation_mode, quats[:, i], basis[:, i], src_rot, ia))
+            if chain.joint[i] <= 0:
+                src_loc = _channels(sampled, loc_paths[i], 3, pb.location, F) if sampled is not None else None
+                edit_channels.append(_edit_channel(bone, "location", "location", loc[:, i], None, src_loc, ia,
+                                                   cm_per_unit=100.0 * s * u))
+        if source is not None:
+            source.use_fake_user = True
+        writer = compat.FCurveWriter(name)
+        curves = compat.action_fcurves(source, obj) if source is not None else []
+        report = write_edit_channels(writer, curves, frames, edit_channels, edit_range=edit_range, reduction=keys)
+        action = writer.action
+        action["motionrefit_keys"] = report.as_dict()
+        action.use_fake_user = True
+        if assign:
+            writer.assign(obj)
+        return action
+
     channels = []
     for i, bone in enumerate(chain.names):
         mode = pose_bones[bone].rotation_mode
@@ -530,7 +574,6 @@ def write_action(obj, clip: Clip, name: str, *, assign: bool = True, interpolati
         if chain.joint[i] <= 0:
             channels.append((bone, "location", loc[:, i]))
 
-    source = compat.assigned_action(obj)
     if source is not None:
         source.use_fake_user = True
     writer = compat.FCurveWriter(name)

@@ -10,6 +10,9 @@ Used by the panel's operator (``operators.apply_result``) and by the command lin
   :class:`~motionrefit_addon.core.settings.EditSettings` whole as the ``settings`` sub-group (settings
   that are ``None`` -- the whole action, ``root_guidance`` as ``guidance``, no noise limit -- are left
   out: ID properties cannot hold ``None``; :func:`stored_settings` reads them back);
+* the keys (:mod:`.edit_keys`): only the bone channels the edit changed get keys, Bézier keys reduced to the
+  settings' ``key_tolerance_deg``/``key_tolerance_cm`` inside the edited frames, the source's own keys
+  outside; every other F-curve is the source's, copied; what was written is the ``keys`` sub-group;
 * all or nothing: if anything fails half way the previous assignment, the action list and the fake-user
   flags are restored before the error propagates.
 
@@ -29,6 +32,7 @@ from ..core.clip import Clip
 from ..core.settings import EditSettings
 from . import compat
 from .action_io import write_action
+from .edit_keys import KeyReduction
 from .rig import is_smplx_armature
 
 #: Name of the custom property group stored on every action MotionReFit creates.
@@ -126,19 +130,26 @@ def write_edited_actions(obj, source_action, results, *, extra: dict | None = No
         for k, result in enumerate(results, 1):
             instruction = str(result.meta.get("instruction", ""))
             name = edited_action_name(source_name, instruction, f" (v{k})" if many else "")
+            settings = result.meta.get("settings")
+            stored = EditSettings.from_dict(settings) if isinstance(settings, dict) else EditSettings()
+            keys = KeyReduction(tolerance_deg=stored.key_tolerance_deg, tolerance_cm=stored.key_tolerance_cm)
             if is_smplx_armature(obj):
-                action = write_action(obj, result, name)
+                action = write_action(obj, result, name, keys=keys, edit_range=stored.frames,
+                                      source_action=source_action)
             else:  # any other humanoid: back onto the rig's own bones (the source read again gives the mapping)
                 from .rig_retarget import read_rig_action, write_rig_action
                 frames = (result.start_frame, result.start_frame + result.num_frames - 1)
                 _, rig_state = read_rig_action(obj, source_action, frames)
-                action = write_rig_action(obj, rig_state, result, name, source_action=source_action)
+                action = write_rig_action(obj, rig_state, result, name, source_action=source_action, keys=keys,
+                                          edit_range=stored.frames)
             meta = {"instruction": instruction, "source_action": source_name, "object": obj.name,
                     "previous_action": previous.name if previous is not None else "",
                     "model_version": str(result.meta.get("model_version", "")),
                     "frame_start": int(result.start_frame), "frame_count": int(result.num_frames),
                     "fps": float(result.fps)}
-            settings = result.meta.get("settings")
+            report = action.pop("motionrefit_keys", None)
+            if report is not None:
+                meta["keys"] = report.to_dict() if hasattr(report, "to_dict") else dict(report)
             if isinstance(settings, dict):
                 meta["settings"] = {k: v for k, v in settings.items() if v is not None}
             if many:

@@ -34,8 +34,9 @@ from ..core.retarget import Retarget, RigMotion, clip_to_rig, rig_to_clip
 from ..core.rigmap import RigMatch, detect_rig_map
 from ..io.humanoid_bvh import guess_unit, rig_leg_length
 from . import compat
-from .action_io import (_channels, _curve_map, _quaternions_to_mode, _read_rotation, _rotation_property,
-                        _sample_curves, key_bone_channels)
+from .action_io import (_channels, _curve_map, _edit_channel, _quaternions_to_mode, _read_rotation,
+                        _rotation_property, _sample_curves, key_bone_channels)
+from .edit_keys import Channel, bone_of, channel_path, copy_fcurve, write_edit_channels
 from .rig import RigError, object_scale_rotation, scene_fps, scene_of
 
 __all__ = ["detect_humanoid", "is_humanoid_armature", "write_rigify_fk_action", "RIGIFY_FK_LEVELS", "rig_motion", "read_rig_action", "write_rig_action", "bone_order"]
@@ -179,37 +180,19 @@ def read_rig_action(obj, action=None, frame_range=None, *, rig_map="auto", evalu
                             "action": motion.meta["action"]}), state
 
 
-_KEY_PROPS = (("co", 2, np.float32), ("handle_left", 2, np.float32), ("handle_right", 2, np.float32),
-              ("interpolation", 1, np.int32), ("handle_left_type", 1, np.int32),
-              ("handle_right_type", 1, np.int32), ("easing", 1, np.int32))
-
-
-def _copy_fcurve(src, dst) -> None:
-    n = len(src.keyframe_points)
-    dst.keyframe_points.add(n)
-    for prop, width, dtype in _KEY_PROPS:
-        buf = np.empty(n * width, dtype=dtype)
-        src.keyframe_points.foreach_get(prop, buf)
-        dst.keyframe_points.foreach_set(prop, buf)
-    dst.extrapolation = src.extrapolation
-    dst.mute = src.mute
-    dst.update()
-
-
-def _bone_of(data_path: str) -> tuple[str | None, str]:
-    if not data_path.startswith('pose.bones["'):
-        return None, data_path
-    end = data_path.find('"]', 12)
-    name = data_path[12:end].replace('\\"', '"').replace("\\\\", "\\")
-    return name, data_path[end + 3:]
+_bone_of = bone_of
 
 
 def write_rig_action(obj, state: Retarget, clip: Clip, name: str, *, source_action=None, assign: bool = True,
-                     interpolation: str = "LINEAR"):
+                     interpolation: str = "LINEAR", keys=None, edit_range=None):
     """Key ``clip`` (read from this rig by :func:`read_rig_action`, possibly edited) as a NEW action
-    ``name`` on the rig's own bones and return it (see the module docstring)."""
+    ``name`` on the rig's own bones and return it (see the module docstring). ``keys``
+    (an :class:`~.edit_keys.KeyReduction`) and ``edit_range``: key the changed bones like
+    :func:`~.action_io.write_action` does (reduced Bézier keys inside the range, the source's keys
+    outside); ``None``: every frame, with ``interpolation``."""
     if state.match.family == "rigify" and "torso" in obj.pose.bones:  # a generated Rigify rig: its controls
-        return write_rigify_fk_action(obj, state, clip, name, source_action=source_action, assign=assign)
+        return write_rigify_fk_action(obj, state, clip, name, source_action=source_action, assign=assign,
+                                      keys=keys, edit_range=edit_range)
     driven = [b for b in state.mapped_bones if len(obj.pose.bones[b].constraints)]
     if driven:
         raise RigError(f"Armature '{obj.name}': the bones {', '.join(driven[:4])}{', ...' if len(driven) > 4 else ''} "
@@ -239,16 +222,78 @@ def write_rig_action(obj, state: Retarget, clip: Clip, name: str, *, source_acti
     if source_action is not None:
         source_action.use_fake_user = True
     writer = compat.FCurveWriter(name)
+    if keys is not None:
+        return _finish(writer, obj, _write_edit(writer, obj, source_action, frames, new_channels, motion, edit_range,
+                                                keys), assign)
     written = set()
     for fc in (compat.action_fcurves(source_action, obj) if source_action is not None else ()):
         bone, prop = _bone_of(fc.data_path)
         group = fc.group.name if getattr(fc, "group", None) is not None else (bone or "Object")
         if (bone, prop) in new_channels:
             continue
-        _copy_fcurve(fc, writer.new(fc.data_path, fc.array_index, group))
+        copy_fcurve(fc, writer.new(fc.data_path, fc.array_index, group))
         written.add((fc.data_path, fc.array_index))
     key_bone_channels(writer, frames, [(bone, prop, values) for (bone, prop), values in new_channels.items()], ipo)
     action = writer.action
+    action.use_fake_user = True
+    if assign:
+        writer.assign(obj)
+    return action
+
+
+def _source_channels(obj, source_action, frames, wanted) -> dict:
+    """``{(bone, prop): (F, C) values}`` of the source action's curves for ``wanted`` (bone, prop) pairs."""
+    if source_action is None:
+        return {}
+    pose_bones = obj.pose.bones
+    paths = {channel_path(bone, prop): (bone, prop) for bone, prop in wanted}
+    sampled = _sample_curves(source_action, obj, _curve_map(source_action, obj), set(paths), frames)
+    out = {}
+    for path, (bone, prop) in paths.items():
+        if prop.startswith('["'):   # a custom property (Rigify's IK/FK switch)
+            current = (pose_bones[bone].get(prop[2:-2], 0.0),)
+        else:
+            current = getattr(pose_bones[bone], prop)
+        out[(bone, prop)] = _channels(sampled, path, len(current), current, len(frames))
+    return out
+
+
+def _write_edit(writer, obj, source_action, frames, new_channels: dict, motion, edit_range, keys):
+    """The edit path of the rig writers: ``new_channels`` ``{(bone, prop): (F, C) values}`` (rotation in
+    the bone's mode, ``location`` in armature units, ``["IK_FK"]`` switches) through
+    :func:`~.edit_keys.write_edit_channels`."""
+    frames = np.asarray(frames, dtype=np.float64)
+    ia = 0 if edit_range is None else int(np.clip(edit_range[0] - frames[0], 0, len(frames) - 1))
+    sources = _source_channels(obj, source_action, frames, list(new_channels))
+    pose_bones = obj.pose.bones
+    channels = []
+    for (bone, prop), values in new_channels.items():
+        src = sources.get((bone, prop))
+        if prop == "location":
+            kind = "location"
+        elif prop == '["IK_FK"]':
+            kind = "scalar"
+        else:
+            kind = pose_bones[bone].rotation_mode
+            if src is not None and ia:   # continue the source's branch / hemisphere into the range
+                q = _read_rotation_values(values, kind)
+                values = np.array(values, dtype=np.float64)
+                values[ia:] = _quaternions_to_mode(q[ia:], Q.to_matrix(q[ia:]), kind, reference=src[ia - 1])
+                values[:ia] = src[:ia]
+        channels.append(Channel(bone=bone, prop=prop, kind=kind, values=np.asarray(values, dtype=np.float64),
+                                source=src, cm_per_unit=100.0 * motion.scale))
+    curves = compat.action_fcurves(source_action, obj) if source_action is not None else []
+    return write_edit_channels(writer, curves, frames, channels, edit_range=edit_range, reduction=keys)
+
+
+def _read_rotation_values(values, mode):
+    from ..core.keys import mode_quaternions
+    return mode_quaternions(np.asarray(values, dtype=np.float64), mode)
+
+
+def _finish(writer, obj, report, assign):
+    action = writer.action
+    action["motionrefit_keys"] = report.as_dict()
     action.use_fake_user = True
     if assign:
         writer.assign(obj)
@@ -276,7 +321,7 @@ RIGIFY_IK_FK = ("upper_arm_parent.L", "upper_arm_parent.R", "thigh_parent.L", "t
 
 
 def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, source_action=None, passes: int = 1,
-                           assign: bool = True):
+                           assign: bool = True, keys=None, edit_range=None):
     """Key ``clip`` on a generated Rigify rig's FK controls (``torso``, ``chest``, ``neck``, ``head``,
     ``shoulder.*``, ``*_fk.*``) as a NEW action, with the limbs switched to FK (``IK_FK`` = 1) over the
     clip's frames, so the ``ORG-`` bones (and the ``DEF-`` bones that follow them) take the clip's pose.
@@ -288,7 +333,9 @@ def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, sourc
     ``torso`` and ``chest`` (the ``spine_fk``/tweak controls are left as they are), so an edit that
     bends the lower spine differently is met only approximately above the waist (3.7 cm at worst on
     the test's edit; the limbs are then placed from where the chest is).
-    Cost: one evaluation of the rig per level and frame (about 0.1-0.4 s a frame for the human rig)."""
+    Cost: one evaluation of the rig per level and frame (about 0.1-0.4 s a frame for the human rig).
+    ``keys``/``edit_range`` (see :func:`write_rig_action`): only the frames of the range are solved, and the
+    controls (and switches) are keyed like every other edit (:mod:`.edit_keys`)."""
     if source_action is None:
         source_action = bpy.data.actions.get(state.motion.meta.get("action", "")) or compat.assigned_action(obj)
     motion = state.motion
@@ -314,8 +361,13 @@ def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, sourc
     values = {ctrl: [] for _, ctrl in pairs}
     locations = {ctrl: [] for _, ctrl in pairs}
     saved_switch = {b: pose_bones[b].get("IK_FK") for b in RIGIFY_IK_FK if b in pose_bones}
+    solve = np.ones(len(frames), dtype=bool)
+    if keys is not None and edit_range is not None:
+        solve = (frames >= edit_range[0]) & (frames <= edit_range[1])
     try:
         for k, f in enumerate(frames):
+            if not solve[k]:
+                continue
             scene.frame_set(int(f))
             for b in saved_switch:
                 pose_bones[b]["IK_FK"] = 1.0
@@ -345,6 +397,25 @@ def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, sourc
     if source_action is not None:
         source_action.use_fake_user = True
     writer = compat.FCurveWriter(name)
+    if keys is not None:
+        wanted = [(ctrl, _rotation_property(pose_bones[ctrl])[0]) for _, ctrl in pairs] + [("torso", "location")] \
+            + [(b, '["IK_FK"]') for b in saved_switch]
+        src = _source_channels(obj, source_action, frames.astype(np.float64), wanted)
+        new = {}
+        for ctrl, prop in wanted:
+            full = np.array(src[(ctrl, prop)], dtype=np.float64) if (ctrl, prop) in src else None
+            if prop == '["IK_FK"]':
+                inside = np.ones((int(solve.sum()), 1))
+            elif prop == "location":
+                inside = np.array(locations[ctrl], dtype=np.float64)
+            else:
+                inside = np.array(values[ctrl], dtype=np.float64)
+            if full is None:
+                full = np.zeros((len(frames), inside.shape[1]))
+            full[solve] = inside
+            new[(ctrl, prop)] = full
+        return _finish(writer, obj, _write_edit(writer, obj, source_action, frames, new, motion, edit_range, keys),
+                       assign)
     switch_paths = {f'pose.bones["{b}"]["IK_FK"]' for b in saved_switch}
     for fc in (compat.action_fcurves(source_action, obj) if source_action is not None else ()):
         bone, prop = _bone_of(fc.data_path)
@@ -352,7 +423,7 @@ def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, sourc
                 or fc.data_path in switch_paths:
             continue
         group = fc.group.name if getattr(fc, "group", None) is not None else (bone or "Object")
-        _copy_fcurve(fc, writer.new(fc.data_path, fc.array_index, group))
+        copy_fcurve(fc, writer.new(fc.data_path, fc.array_index, group))
     co = np.empty(2 * len(frames), dtype=np.float32)
     co[0::2] = frames
     ipos = np.full(len(frames), compat.interpolation_value("LINEAR"), dtype=np.int32)

@@ -24,6 +24,9 @@ Fields
                          levels it was trained at); ``None``: every step; ``-1``: never.
 ``clean_feet``           pin planted feet of the result.
 ``keep_root_path``       the pelvis keeps the source's path over the ground.
+``key_tolerance_deg``    how the result is keyed in Blender (:mod:`core.keys`): a bone's rotation may differ this
+``key_tolerance_cm``     much (degrees) and its location this much (cm) from the unreduced edit at any frame of the
+                         range; a bone that stays this close to the source keeps the source's keys. 0: key every frame.
 
 Variations (:meth:`core.engine.Editor.edit_variations`) are not a field: a run of ``count`` candidates
 (:func:`check_variations`, 1 .. :data:`MAX_VARIATIONS`) is one ``EditSettings`` plus the count, and candidate
@@ -43,12 +46,17 @@ DEFAULT_STEPS = 25
 DEFAULT_GUIDANCE = 2.0
 DEFAULT_COORDINATOR_STRENGTH = 0.0
 DEFAULT_COORDINATOR_STEPS = 5
+#: How far (degrees, cm) the keys written for an edit may stray from its per-frame values (core.keys).
+DEFAULT_KEY_TOLERANCE_DEG = 0.5
+DEFAULT_KEY_TOLERANCE_CM = 0.5
 
 #: Largest accepted values (far beyond anything useful; they catch typos such as 1e9).
 MAX_GUIDANCE = 100.0
 MAX_COORDINATOR_STRENGTH = 1000.0
 MAX_STEPS = 1000
 MAX_SEED = 2 ** 63 - 1
+MAX_KEY_TOLERANCE_DEG = 90.0
+MAX_KEY_TOLERANCE_CM = 100.0
 #: Most candidates one variations run samples (one batched network call per step for all of them).
 MAX_VARIATIONS = 8
 
@@ -121,6 +129,8 @@ class EditSettings:
     coordinator_t_max: int | None = None
     clean_feet: bool = True
     keep_root_path: bool = False
+    key_tolerance_deg: float = DEFAULT_KEY_TOLERANCE_DEG
+    key_tolerance_cm: float = DEFAULT_KEY_TOLERANCE_CM
 
     def __post_init__(self):
         put = object.__setattr__
@@ -137,6 +147,8 @@ class EditSettings:
             put(self, "coordinator_t_max", _whole("coordinator_t_max", self.coordinator_t_max, -1, MAX_STEPS))
         put(self, "clean_feet", _flag("clean_feet", self.clean_feet))
         put(self, "keep_root_path", _flag("keep_root_path", self.keep_root_path))
+        put(self, "key_tolerance_deg", _number("key_tolerance_deg", self.key_tolerance_deg, 0.0, MAX_KEY_TOLERANCE_DEG))
+        put(self, "key_tolerance_cm", _number("key_tolerance_cm", self.key_tolerance_cm, 0.0, MAX_KEY_TOLERANCE_CM))
 
     # -- building --------------------------------------------------------------------------------
     @classmethod

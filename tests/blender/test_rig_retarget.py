@@ -402,7 +402,9 @@ def test_cli_edits_a_rigify_blend_on_its_fk_controls(rigify_file, tmp_path, caps
     bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "out.blend"))
     rig = bpy.data.objects["rig"]
     paths = {fc.data_path for fc in compat.action_fcurves(compat.assigned_action(rig), rig)}
-    assert 'pose.bones["upper_arm_parent.L"]["IK_FK"]' in paths and 'pose.bones["hand_fk.L"].rotation_quaternion' in paths
+    # the limbs were in FK already (IK_FK = 1, unkeyed): the switches need no keys (edit_keys)
+    assert 'pose.bones["upper_arm_parent.L"]["IK_FK"]' not in paths and rig.pose.bones["upper_arm_parent.L"]["IK_FK"] == 1
+    assert 'pose.bones["hand_fk.L"].rotation_quaternion' in paths
     assert not any(p.startswith('pose.bones["ORG-') for p in paths)
     after = evaluated_joints(rig, state, clip.frame_numbers)
     outside = (clip.frame_numbers < 12) | (clip.frame_numbers > 36)
