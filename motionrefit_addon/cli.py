@@ -9,7 +9,8 @@ Subcommands (``--help`` on each)::
 
     edit INPUT --instruction TEXT -o OUTPUT [--frames A:B] [--seed N] [--steps N] [--guidance W]
          [--root-guidance W] [--coordinator L] [--object NAME] [--action NAME] [--in-place] [--no-clean-feet]
-         [--keep-root-path] [--variations N] [--weights DIR] [--rig-map FILE|auto|FAMILY]
+         [--keep-root-path] [--key-tolerance DEG] [--key-tolerance-cm CM] [--variations N] [--weights DIR]
+         [--rig-map FILE|auto|FAMILY]
     batch JOBS.json [--workers N | --cluster ADDRESS] [--skip-existing] [--part K/N] [--weights DIR]
     export-usd INPUT.blend -o OUT.usda [--object NAME] [--action NAME]
     import-bvh IN.bvh -o OUT.blend [--rig-map FILE|auto|FAMILY]
@@ -102,6 +103,11 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--no-clean-feet", action="store_true", help="skip the foot-contact cleanup")
     p.add_argument("--keep-root-path", action="store_true",
                    help="keep the original's path over the ground (the edit still sets pelvis height, facing and body)")
+    p.add_argument("--key-tolerance", type=float, default=None, metavar="DEG",
+                   help="for .blend outputs: how far (degrees) a bone's keys may stray from the edit at any frame "
+                        "(default 0.5; 0 keys every frame); bones the edit moves less keep their own keys")
+    p.add_argument("--key-tolerance-cm", type=float, default=None, metavar="CM",
+                   help="the same for the pelvis location, in cm (default 0.5)")
     p.add_argument("--rig-map", default="auto", metavar="FILE|auto|FAMILY",
                    help="bone map for a .bvh input that is not on the SMPL-X tree: auto (detect by joint names; "
                         "default), a family (mixamo, unreal, cmu, bandai, ...) or a JSON map file")
@@ -114,7 +120,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p = sub.add_parser("batch", help="run a JSON list of edit jobs",
                        description="Run every job of JOBS.json (a list of objects with input, instruction, output "
                                    "and optional frames, seed, steps, guidance, root_guidance, coordinator, object, action, "
-                                   "in_place, clean_feet, keep_root_path, variations; or {\"defaults\": {...}, \"jobs\": [...]}). Relative paths are relative to the "
+                                   "in_place, clean_feet, keep_root_path, key_tolerance, key_tolerance_cm, variations; or {\"defaults\": {...}, \"jobs\": [...]}). Relative paths are relative to the "
                                    "JSON file's folder; absolute paths and '..' are honoured as written (the job file is "
                                    "trusted like a shell script), and an existing output is replaced (atomically; the "
                                    "result line says so; --skip-existing keeps it). \"input\" may be a glob or a list, "
@@ -180,6 +186,9 @@ def _setting_values(args) -> dict:
     for key in ("frames", "keep_root_path"):
         if hasattr(args, key):
             values[key] = getattr(args, key) or None
+    for key in ("key_tolerance", "key_tolerance_cm"):
+        if getattr(args, key, None) is not None:
+            values[key] = getattr(args, key)
     if getattr(args, "no_clean_feet", False):
         values["clean_feet"] = False
     return values

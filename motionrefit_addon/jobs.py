@@ -27,7 +27,9 @@ SETTING_OPTIONS = {"frames": ("frames", "--frames"), "seed": ("seed", "--seed"),
                    "guidance": ("guidance", "--guidance"), "root_guidance": ("root_guidance", "--root-guidance"),
                    "coordinator": ("coordinator_strength", "--coordinator"),
                    "clean_feet": ("clean_feet", "--no-clean-feet"),
-                   "keep_root_path": ("keep_root_path", "--keep-root-path")}
+                   "keep_root_path": ("keep_root_path", "--keep-root-path"),
+                   "key_tolerance": ("key_tolerance_deg", "--key-tolerance"),
+                   "key_tolerance_cm": ("key_tolerance_cm", "--key-tolerance-cm")}
 #: Batch keys that are not edit settings: the files and where in them.
 FILE_KEYS = ("input", "instruction", "output", "object", "action", "in_place")
 #: Batch keys of the run itself: ``variations`` (``--variations``), candidates sampled in one batched run.

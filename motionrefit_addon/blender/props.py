@@ -14,7 +14,7 @@ from __future__ import annotations
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..core.settings import MAX_VARIATIONS
+from ..core.settings import DEFAULT_KEY_TOLERANCE_CM, DEFAULT_KEY_TOLERANCE_DEG, MAX_VARIATIONS
 
 #: Quality preset -> DDIM sampling steps (None: the shipped model's default, normally 25).
 QUALITY_STEPS: dict[str, int | None] = {"DRAFT": 10, "STANDARD": None, "HIGH": 50}
@@ -33,7 +33,9 @@ class MOTIONREFIT_PG_settings(bpy.types.PropertyGroup):
     frame_mode: EnumProperty(
         name="Frames", default="ACTION",
         items=[("ACTION", "Whole Action", "Edit every frame of the active action"),
-               ("RANGE", "Range", "Edit only frames A..B (inclusive); frames outside keep their keys exactly")])
+               ("RANGE", "Range", "Edit only frames A..B (inclusive); outside them the new action has the source's "
+                "own keys (the one key each side that the range cuts gets its inward handle shortened), so every "
+                "frame outside plays exactly as before")])
     # No ``update=`` callbacks and no methods on PropertyGroups: with either, the Blender 4.2 module
     # segfaults at interpreter exit (helpers are module functions below).
     frame_start: IntProperty(name="Start", default=1, description="First frame to edit (inclusive)")
@@ -61,20 +63,29 @@ class MOTIONREFIT_PG_settings(bpy.types.PropertyGroup):
         name="Keep Root Path", default=False,
         description="The character keeps the original's path over the ground (the edit still sets pelvis "
                     "height, facing and the body); for arm or upper-body edits of a clip already placed in a shot")
+    key_tolerance_deg: FloatProperty(
+        name="Key Tolerance", default=DEFAULT_KEY_TOLERANCE_DEG, min=0.0, max=90.0, soft_max=5.0, precision=2,
+        description="How closely the new keys follow the edit: a bone's rotation may be this many degrees off the "
+                    "edit at any frame (fewer keys for a larger value; 0 keys every frame). A bone the edit moves "
+                    "less than this keeps its original keys")
+    key_tolerance_cm: FloatProperty(
+        name="cm", default=DEFAULT_KEY_TOLERANCE_CM, min=0.0, max=100.0, soft_max=5.0, precision=2,
+        description="The same for the pelvis location, in centimetres")
 
 
 def edit_overrides(settings: MOTIONREFIT_PG_settings) -> dict:
     """What the panel sets on top of the model's defaults, as :class:`~motionrefit_addon.core.settings.EditSettings`
     field names (``None`` = the model's default): ``frames`` (``None``: the whole action), ``seed``,
     ``steps`` (from the quality preset), ``guidance`` and ``coordinator_strength`` (only with Custom
-    Guidance), ``keep_root_path``. Root guidance is not on the panel: it follows the model's default."""
+    Guidance), ``keep_root_path``, ``key_tolerance_deg``/``key_tolerance_cm`` (how the result is keyed). Root guidance is not on the panel: it follows the model's default."""
     custom = bool(settings.use_custom_sampler)
     ranged = settings.frame_mode == "RANGE"
     return {"frames": (int(settings.frame_start), int(settings.frame_end)) if ranged else None,
             "seed": int(settings.seed), "steps": QUALITY_STEPS[settings.quality],
             "guidance": float(settings.guidance) if custom else None,
             "coordinator_strength": float(settings.coordinator_strength) if custom else None,
-            "keep_root_path": bool(settings.keep_root_path)}
+            "keep_root_path": bool(settings.keep_root_path),
+            "key_tolerance_deg": float(settings.key_tolerance_deg), "key_tolerance_cm": float(settings.key_tolerance_cm)}
 
 
 class MOTIONREFIT_PG_runtime(bpy.types.PropertyGroup):

@@ -275,10 +275,12 @@ def _write_edit(writer, obj, source_action, frames, new_channels: dict, motion, 
             kind = "scalar"
         else:
             kind = pose_bones[bone].rotation_mode
-            if src is not None and ia:   # continue the source's branch / hemisphere into the range
-                q = _read_rotation_values(values, kind)
-                values = np.array(values, dtype=np.float64)
-                values[ia:] = _quaternions_to_mode(q[ia:], Q.to_matrix(q[ia:]), kind, reference=src[ia - 1])
+            # continuous over time, and continuing the source's branch / hemisphere into the range
+            q = _read_rotation_values(values, kind)
+            values = np.array(values, dtype=np.float64)
+            ref = None if src is None else src[max(ia - 1, 0)]
+            values[ia:] = _quaternions_to_mode(q[ia:], Q.to_matrix(q[ia:]), kind, reference=ref)
+            if src is not None and ia:
                 values[:ia] = src[:ia]
         channels.append(Channel(bone=bone, prop=prop, kind=kind, values=np.asarray(values, dtype=np.float64),
                                 source=src, cm_per_unit=100.0 * motion.scale))

@@ -50,6 +50,9 @@ class MOTIONREFIT_PT_edit(bpy.types.Panel):
         col.prop(settings, "variations")
         col.prop(settings, "quality")
         col.prop(settings, "keep_root_path")
+        row = col.row(align=True)
+        row.prop(settings, "key_tolerance_deg")
+        row.prop(settings, "key_tolerance_cm")
         col.prop(settings, "use_custom_sampler")
         sub = col.column(align=True)
         sub.enabled = settings.use_custom_sampler

@@ -197,3 +197,25 @@ def test_edit_variations_into_one_blend_and_in_place(demo_dir, tmp_path, tiny_we
     assert run(["edit", str(inplace), "-i", "kick", "--in-place", "--variations", "2", "--steps", "2",
                 "--weights", str(tiny_weights), "-q"]) == 0
     assert set(_actions_of(inplace)) == {"demo_walk", "demo_walk | kick (v1)", "demo_walk | kick (v2)"}
+
+
+def test_key_tolerance_options(demo_dir, tmp_path, tiny_weights, capsys):
+    """``--key-tolerance``/``--key-tolerance-cm`` reach the writer (stored with the edit) and are checked."""
+    from motionrefit_addon.cli import run
+    src = demo_dir / "demo_source.blend"
+    counts = {}
+    for tol in ("0.2", "3"):
+        out = tmp_path / f"tol{tol}.blend"
+        assert run(["edit", src, "-i", "kick higher", "-o", out, "--weights", tiny_weights, "--frames", "20:60",
+                    "--key-tolerance", tol, "--key-tolerance-cm", tol, "-q"]) == 0
+        meta = _actions_of(out)["demo_walk | kick higher"][1]
+        assert meta["settings"]["key_tolerance_deg"] == float(tol) == meta["settings"]["key_tolerance_cm"]
+        keys = meta["keys"]
+        assert keys["max_error_deg"] <= float(tol) and keys["max_error_cm"] <= float(tol)
+        assert keys["range_frames"] == 41 and keys["range_keys"] < keys["range_keys_unreduced"]
+        counts[tol] = keys["range_keys"]
+    assert counts["0.2"] > counts["3"]
+    capsys.readouterr()
+    assert run(["edit", src, "-i", "kick", "-o", tmp_path / "x.blend", "--weights", tiny_weights,
+                "--key-tolerance", "-1", "-q"]) == 2
+    assert "--key-tolerance" in capsys.readouterr().err
