@@ -16,15 +16,17 @@ drag them.
 
 The reduction is a Douglas-Peucker split, vectorised: start with the first and last frame (plus any
 frames the caller pins), evaluate every segment's curve at every frame, add the frame of the largest
-error in each segment that exceeds the tolerance, repeat. The bound holds at the frames given
-(whole frames for an edit), not between them.
+error in each segment that exceeds the tolerance (on the channel furthest off there: each F-curve keeps
+its own keys), fit the key tangents to all frames by least squares, repeat; then drop the keys the
+splitting added that are no longer needed. The bound holds at the frames given (whole frames for an
+edit), measured on the bone (its rotation angle), not per channel.
 
 ``split_bezier`` cuts one Bézier segment at a frame without changing its shape (de Casteljau, after
 Blender's own handle correction), which is how the writer joins an edited range to the source's keys.
 
-Measured on the demo edit (``tools/bench_keys.py``; numbers in ``docs/keys.md``): against
-Blender's ``graph.decimate`` at the same error bound this reducer keeps fewer keys, and it shares key
-frames between the channels of one bone (decimate keys each channel separately).
+Measured on the demo edit (``tools/bench_keys.py``; ``docs/keys.md``): at the same 0.5 degree / 0.5 cm
+bound it keeps about a third fewer keys than Blender's ``graph.decimate`` (2,715 against 4,238 on the
+whole action, 986 against 1,502 on frames 40-90), in about the same time.
 """
 from __future__ import annotations
 

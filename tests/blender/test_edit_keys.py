@@ -190,6 +190,8 @@ def test_range_edit_keeps_the_source_keys_outside_and_reduces_inside(empty_blend
     report = new["motionrefit"]["keys"].to_dict()
     assert report["channels_keyed"] == 3 and report["range_frames"] == b - a + 1
     assert report["max_error_deg"] <= 0.5 and report["max_error_cm"] <= 0.5
+    # Blender's evaluation of the new keys is the reducer's curve model: the pose errors are the ones it measured
+    assert abs(deg[inside].max() - report["max_error_deg"]) < 0.01 and abs(cm[inside].max() - report["max_error_cm"]) < 0.01
     assert report["range_keys"] * 4 < report["range_keys_unreduced"]
     with capsys.disabled():
         print(f"\nRange {a}-{b}: {report['range_keys']} keys inside the range on the {report['channels_keyed']} "
