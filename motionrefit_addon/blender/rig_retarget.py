@@ -34,7 +34,7 @@ from ..core.retarget import Retarget, RigMotion, clip_to_rig, rig_to_clip
 from ..core.rigmap import RigMatch, detect_rig_map
 from ..io.humanoid_bvh import guess_unit, rig_leg_length
 from . import compat
-from .action_io import (_channels, _curve_map, _edit_channel, _quaternions_to_mode, _read_rotation,
+from .action_io import (_channels, _curve_map, _quaternions_to_mode, _read_rotation,
                         _rotation_property, _sample_curves, key_bone_channels)
 from .edit_keys import Channel, bone_of, channel_path, copy_fcurve, write_edit_channels
 from .rig import RigError, object_scale_rotation, scene_fps, scene_of
