@@ -14,6 +14,8 @@ Commands:
 * ``pack [--out FILE] [--text]``: the train and val splits in one file for another machine
   (``cache/pack/corpus-v<version>.npz``, 10.4 MB; see ``pack.py``); ``--text`` adds the
   instruction-embedding table gathered so far (float16, about 0.7 kB per sentence).
+* ``examples``: write the panel's example instructions, ``motionrefit_addon/instruction_examples.json``, from
+  the train phrasings of ``annotations/instructions.json`` (``examples.py``).
 * ``text-coverage``: for held-out instructions, the share whose nearest training instruction (shipped text
   encoder, cosine) asks for the right content / part / side / amount (``text_coverage.py``).
 """
@@ -136,6 +138,13 @@ def cmd_text_coverage(args) -> int:
     return 0
 
 
+def cmd_examples(args) -> int:
+    from .examples import EXAMPLES_PATH, write_examples
+    out = write_examples(Path(args.out) if args.out else EXAMPLES_PATH)
+    print(f"wrote {out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m models.data", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -169,6 +178,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--text", action="store_true",
                    help="include the instruction-embedding table of cache/text (the newest)")
     p.set_defaults(func=cmd_pack)
+    p = sub.add_parser("examples", help="write the panel's example instructions (motionrefit_addon/instruction_examples.json)")
+    p.add_argument("--out", help="output file (default: the add-on's instruction_examples.json)")
+    p.set_defaults(func=cmd_examples)
     p = sub.add_parser("text-coverage", help="held-out instructions whose nearest training instruction is right")
     p.add_argument("--train", type=int, default=10000, help="training instructions drawn per kind")
     p.add_argument("--heldout", type=int, default=2000, help="held-out instructions drawn per kind")
