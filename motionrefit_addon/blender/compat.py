@@ -1,4 +1,4 @@
-"""Blender version differences for actions and F-curves (4.2 LTS, 4.4/4.5, 5.0).
+"""Blender version differences for actions and F-curves (4.2 LTS, 4.4/4.5, 5.0), and the panel's one UI one.
 
 * 4.2: legacy actions, ``action.fcurves.new(data_path, index=, action_group=)``.
 * 4.4/4.5: slotted (layered) actions; ``action.fcurves`` still exists as a proxy of the first
@@ -8,6 +8,9 @@
   takes ``group_name=``. ``bpy_extras.anim_utils.action_ensure_channelbag_for_slot`` (public in
   5.2's ``__all__``, present since 5.0) makes the layer, keyframe strip and channelbag of a slot: it
   is used wherever it exists, so a new action is laid out exactly as Blender's own importers do.
+
+* UI: ``UILayout.prop(..., placeholder=)`` (a greyed hint in an empty text field) exists in 4.2.23, 5.0.1
+  and 5.2.3 (it came in 4.1); :func:`prop_with_placeholder` leaves it out where a build lacks it.
 
 Everything that differs between these versions lives here; ``action_io`` only calls these
 helpers. Verified on bpy 4.2.23, 5.0.1 and 5.2.3 by ``tests/blender``; the 4.4/4.5 branches follow
@@ -162,3 +165,14 @@ def interpolation_value(name: str) -> int:
     except KeyError:
         valid = ", ".join(i.identifier for i in items)
         raise ValueError(f"Unknown keyframe interpolation {name!r}; use one of {valid}") from None
+
+
+#: Whether ``UILayout.prop`` takes ``placeholder=`` (Blender 4.1+; every supported version has it).
+PROP_HAS_PLACEHOLDER: bool = "placeholder" in bpy.types.UILayout.bl_rna.functions["prop"].parameters.keys()
+
+
+def prop_with_placeholder(layout, data, prop: str, placeholder: str, **kwargs):
+    """``layout.prop(data, prop, placeholder=..., **kwargs)``; without the hint where this Blender lacks it."""
+    if PROP_HAS_PLACEHOLDER:
+        kwargs["placeholder"] = placeholder
+    return layout.prop(data, prop, **kwargs)

@@ -6,7 +6,8 @@ Used by the panel's operator (``operators.apply_result``) and by the command lin
   ID limit, :func:`edited_action_name`), assigned to the armature, and kept with a fake user; so is the
   source action, which is never modified;
 * its ``"motionrefit"`` custom property group (:data:`EDIT_PROPERTY`) holds the provenance: instruction,
-  source / previous action, object, model version, the frames written, and the edit's
+  source / previous action (``source_kind``: ``"action"`` when ``source_action`` names the action that was
+  edited, ``"file"`` for a clip read from a file; :func:`source_action_of` finds it again), object, model version, the frames written, and the edit's
   :class:`~motionrefit_addon.core.settings.EditSettings` whole as the ``settings`` sub-group (settings
   that are ``None`` -- the whole action, ``root_guidance`` as ``guidance``, no noise limit -- are left
   out: ID properties cannot hold ``None``; :func:`stored_settings` reads them back);
@@ -65,6 +66,22 @@ def stored_settings(action) -> EditSettings | None:
     if meta is None or not isinstance(meta.get("settings"), dict):
         return None
     return EditSettings.from_dict(meta["settings"])
+
+
+def source_action_of(action):
+    """``(source, why)``: the action the edit ``action`` was made from (``None`` and a reason when it is not
+    an edit, came from a file, or its source was deleted or renamed). Edits stored before ``source_kind``
+    existed name their source action the same way."""
+    meta = edit_metadata(action)
+    if meta is None:
+        return None, f"'{action.name if action is not None else ''}' is not a MotionReFit edit"
+    name = str(meta.get("source_action") or "")
+    if meta.get("source_kind", "action") != "action" or not name:
+        return None, f"'{action.name}' was made from a file, not from an action in this scene"
+    source = bpy.data.actions.get(name)
+    if source is None:
+        return None, f"the source action '{name}' of '{action.name}' no longer exists (deleted or renamed)"
+    return source, ""
 
 
 def _snapshot(obj) -> dict:
@@ -133,7 +150,8 @@ def write_edited_actions(obj, source_action, results, *, extra: dict | None = No
                 frames = (result.start_frame, result.start_frame + result.num_frames - 1)
                 _, rig_state = read_rig_action(obj, source_action, frames)
                 action = write_rig_action(obj, rig_state, result, name, source_action=source_action)
-            meta = {"instruction": instruction, "source_action": source_name, "object": obj.name,
+            meta = {"instruction": instruction, "source_action": source_name,
+                    "source_kind": "action" if source_action is not None else "file", "object": obj.name,
                     "previous_action": previous.name if previous is not None else "",
                     "model_version": str(result.meta.get("model_version", "")),
                     "frame_start": int(result.start_frame), "frame_count": int(result.num_frames),

@@ -1,10 +1,14 @@
-"""MotionReFit operators: edit the active armature's action, cancel a running edit, go back to the
-source action, preview / keep / remove variations, export actions as UsdSkel.
+"""MotionReFit operators: edit the active armature's action (or, for an edit, its source action again),
+cancel a running edit, go back to the source action, preview / keep / remove variations, fill in an example
+or recent instruction, take the model's guidance values, show the last result in full, export actions as
+UsdSkel (with the mesh on request).
 
 Threading (``motionrefit.edit``): ``invoke`` reads every bpy input on the main thread (the action as a
 :class:`~motionrefit_addon.core.clip.Clip`), runs ``core.engine.edit`` in a worker thread that touches
 only numpy/onnxruntime, and polls it from a modal timer (progress into
-``WindowManager.motionrefit_runtime``; ESC or the Cancel button sets the cancel event). The result is
+``WindowManager.motionrefit_runtime``; ESC or the Cancel button sets the cancel event). Each tick redraws
+every area that shows the armature or its animation (:data:`REDRAW_AREA_TYPES`, in every window) and the
+status bar, which shows a progress bar of its own while the edit runs. The result is
 applied on the main thread: a **new** action assigned to the armature, named
 ``"<source> | <instruction>"``, carrying the settings in its ``"motionrefit"`` custom property group
 (written by :func:`.edited_action.write_edited_action`, the same writer the command line uses).
@@ -14,6 +18,12 @@ result fails half way, everything it did is rolled back (:func:`apply_result`).
 
 The panel's values become one :class:`~motionrefit_addon.core.settings.EditSettings` in :func:`prepare_job`
 (on the main thread, on the weights manifest's defaults), which the worker passes unchanged to the engine.
+"Edit from Source" (``motionrefit.edit`` with ``from_source``) edits the action the active edit was made
+from, with the panel's current settings, instead of editing the edit again (chaining).
+
+Result messages: ``last_message`` holds the whole text (also reported to the Info log); ``last_label`` a short
+form that fits the sidebar at its default width (:func:`short_label`); the panel draws the label as a
+button whose tooltip, and click, give the whole text (``motionrefit.show_result``).
 
 Variations (the panel's Variations count N > 1): one Edit samples N candidates in one batched run
 (``core.engine.edit_variations``, seeds Seed .. Seed + N - 1) and creates N new actions
@@ -34,15 +44,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import bpy
-from bpy.props import EnumProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
 from ..core.clip import Clip
 from ..core.settings import EditSettings
 from . import compat
-from .edited_action import (EDIT_PROPERTY, MAX_ID_INT, edit_metadata, edited_action_name, is_kept, remove_unkept,  # noqa: F401
-                            set_kept, variation_actions, write_edited_action, write_edited_actions)
+from .edited_action import (EDIT_PROPERTY, MAX_ID_INT, edit_metadata, edited_action_name, is_kept,  # noqa: F401
+                            remove_unkept, set_kept, source_action_of, variation_actions, write_edited_action,
+                            write_edited_actions)
 from .props import addon_preferences, edit_overrides
+from .status import show_progress
 
 USD_EXTENSIONS = (".usd", ".usda", ".usdc")
 
@@ -100,6 +112,53 @@ def _weights_folder(context) -> str | None:
     prefs = addon_preferences(context)
     folder = bpy.path.abspath(prefs.weights_folder) if prefs is not None and prefs.weights_folder else ""
     return folder or None
+
+
+_DEFAULTS_CACHE: dict = {}
+
+
+def model_defaults(context, weights_folder: str | None = None) -> tuple[EditSettings | None, str]:
+    """``(settings, "")``: the :class:`EditSettings` an edit with no overrides would run with -- the loaded
+    model's ``sampler_defaults`` (``weights_folder``, else the preference, else the bundled model) -- or
+    ``(None, why)`` when its manifest cannot be read. Cached per manifest file and modification time, so
+    the panel can ask on every redraw."""
+    from ..core.weights import DEFAULT_FOLDER, MANIFEST_NAME, load_manifest
+    folder = weights_folder or _weights_folder(context)
+    path = Path(folder) / MANIFEST_NAME if folder else Path(DEFAULT_FOLDER) / MANIFEST_NAME
+    try:
+        key = (str(path), path.stat().st_mtime_ns)
+    except OSError:
+        return None, f"no model at {path.parent} (manifest.json is missing)"
+    if key not in _DEFAULTS_CACHE:
+        try:
+            defaults = load_manifest(path.parent, verify=False).sampler_defaults
+            _DEFAULTS_CACHE.clear()
+            _DEFAULTS_CACHE[key] = (EditSettings.from_defaults(defaults), "")
+        except Exception as exc:  # shown on the panel, never raised from draw()
+            return None, describe_error(exc)
+    return _DEFAULTS_CACHE[key]
+
+
+#: Characters of a result label that fit the sidebar at its default width (with the icon).
+LABEL_CHARS = 30
+
+
+def short_label(text: str, limit: int = LABEL_CHARS) -> str:
+    """``text`` cut at a word boundary to ``limit`` characters, with an ellipsis when cut."""
+    text = " ".join(str(text).split())
+    if len(text) <= limit:
+        return text
+    cut = text[:limit - 1]
+    if " " in cut[limit // 2:]:
+        cut = cut[:cut.rindex(" ")]
+    return cut.rstrip(" ,.:;") + "\u2026"
+
+
+def set_result(context, message: str, *, error: bool, label: str | None = None) -> None:
+    """Store an edit's result for the panel: the whole ``message`` and its short ``label``."""
+    rt = context.window_manager.motionrefit_runtime
+    rt.last_message, rt.last_message_is_error = message, error
+    rt.last_label = short_label(label if label is not None else message)
 
 
 # --------------------------------------------------------------------------------------------
@@ -175,9 +234,12 @@ def cancel_running_jobs(timeout: float = 10.0) -> None:
         _RUNNING_JOBS.discard(job)
 
 
-def prepare_job(context, weights_folder: str | None = None) -> EditJob:
+def prepare_job(context, weights_folder: str | None = None, *, from_source: bool = False) -> EditJob:
     """Read everything the edit needs from bpy (main thread). Raises :class:`UserError` or the
-    Blender layer's errors with a message that says what to do."""
+    Blender layer's errors with a message that says what to do.
+
+    ``from_source``: the active action must be a MotionReFit edit; the edit runs on the action it was made
+    from (:func:`~.edited_action.source_action_of`), with the panel's current settings."""
     obj = active_armature(context)
     if obj is None:
         raise UserError("Select an SMPL-X armature first (the active object is not an armature)")
@@ -186,6 +248,11 @@ def prepare_job(context, weights_folder: str | None = None) -> EditJob:
     action = _active_action(obj)
     if action is None:
         raise UserError(f"'{obj.name}' has no action to edit: assign or import an animation first")
+    if from_source:
+        source, why = source_action_of(action)
+        if source is None:
+            raise UserError(f"Edit from Source: {why}; use Edit to edit the active action itself")
+        action = source
     panel = context.scene.motionrefit
     instruction = " ".join(panel.instruction.split())
     if not instruction:
@@ -237,11 +304,23 @@ def _runtime(context):
     return context.window_manager.motionrefit_runtime
 
 
-def _redraw(context) -> None:
-    screen = getattr(context, "screen", None)
-    for area in (screen.areas if screen is not None else ()):
-        if area.type == "VIEW_3D":
-            area.tag_redraw()
+#: Editors that show the armature or its animation, redrawn on every progress tick: 3D views, the dope
+#: sheet (the timeline is a dope sheet mode since 2.8x), graph editor, NLA and the properties editor.
+REDRAW_AREA_TYPES = frozenset({"VIEW_3D", "DOPESHEET_EDITOR", "GRAPH_EDITOR", "NLA_EDITOR", "PROPERTIES"})
+
+
+def areas_to_redraw(context) -> list:
+    """Every area of :data:`REDRAW_AREA_TYPES` in every window of ``context.window_manager``."""
+    wm = getattr(context, "window_manager", None)
+    return [area for window in (wm.windows if wm is not None else ())
+            for area in (window.screen.areas if window.screen is not None else ())
+            if area.type in REDRAW_AREA_TYPES]
+
+
+def _redraw(context, *, running: bool = True) -> None:
+    for area in areas_to_redraw(context):
+        area.tag_redraw()
+    show_progress(context, running)
 
 
 class MOTIONREFIT_OT_edit(bpy.types.Operator):
@@ -254,6 +333,17 @@ class MOTIONREFIT_OT_edit(bpy.types.Operator):
     weights_folder: StringProperty(
         name="Model Folder", default="", subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"},
         description="Weights folder to use instead of the add-on preference / the bundled model (scripts)")
+    from_source: BoolProperty(
+        name="From Source", default=False, options={"HIDDEN", "SKIP_SAVE"},
+        description="Edit the action the active edit was made from (with the current settings) instead of "
+                    "editing the edit again")
+
+    @classmethod
+    def description(cls, _context, properties):
+        if properties.from_source:
+            return ("Edit again from the action this edit was made from, with the current instruction and "
+                    "settings (a new action; this edit is kept)")
+        return cls.__doc__
 
     _job: EditJob | None = None
     _timer = None
@@ -272,10 +362,11 @@ class MOTIONREFIT_OT_edit(bpy.types.Operator):
     def _prepare(self, context) -> EditJob | None:
         rt = _runtime(context)
         try:
-            return prepare_job(context, bpy.path.abspath(self.weights_folder) if self.weights_folder else None)
+            return prepare_job(context, bpy.path.abspath(self.weights_folder) if self.weights_folder else None,
+                               from_source=self.from_source)
         except Exception as exc:
             message = describe_error(exc)
-            rt.last_message, rt.last_message_is_error = message, True
+            set_result(context, message, error=True)
             self.report({"ERROR"}, message)
             return None
 
@@ -288,11 +379,11 @@ class MOTIONREFIT_OT_edit(bpy.types.Operator):
         _RUNNING_JOBS.discard(job)
         if job.error is not None or cancelled:
             if cancelled or _is_cancellation(job.error):
-                rt.last_message, rt.last_message_is_error = "Edit cancelled: nothing was changed", False
+                set_result(context, "Edit cancelled: nothing was changed", error=False, label="Cancelled: nothing changed")
                 self.report({"INFO"}, rt.last_message)
                 return {"CANCELLED"}
             message = describe_error(job.error)
-            rt.last_message, rt.last_message_is_error = message, True
+            set_result(context, message, error=True)
             self.report({"ERROR"}, message)
             return {"CANCELLED"}
         try:
@@ -301,17 +392,20 @@ class MOTIONREFIT_OT_edit(bpy.types.Operator):
             if not is_known_error(exc):
                 traceback.print_exc()
             message = f"Could not store the edit: {describe_error(exc)}"
-            rt.last_message, rt.last_message_is_error = message, True
+            set_result(context, message, error=True)
             self.report({"ERROR"}, message)
             return {"CANCELLED"}
         rt.progress = 1.0
         if len(actions) == 1:
-            rt.last_message = f"Created '{actions[0].name}' in {job.seconds:.1f} s"
+            set_result(context, f"Created '{actions[0].name}' from '{job.action_name}' in {job.seconds:.1f} s",
+                       error=False, label=f"Edit created ({job.seconds:.1f} s)")
         else:
-            rt.last_message = (f"Created {len(actions)} variations in {job.seconds:.1f} s: previewing "
-                               f"'{actions[0].name}'; keep the ones you want, then Remove Unkept")
-        rt.last_message_is_error = False
+            set_result(context, f"Created {len(actions)} variations in {job.seconds:.1f} s: previewing "
+                                f"'{actions[0].name}'; keep the ones you want, then Remove Unkept",
+                       error=False, label=f"{len(actions)} variations ({job.seconds:.1f} s)")
         self.report({"INFO"}, rt.last_message)
+        from .examples import remember_instruction
+        remember_instruction(job.instruction)
         return {"FINISHED"}
 
     # -- synchronous (scripts, background mode, tests) ---------------------------------------
@@ -333,7 +427,7 @@ class MOTIONREFIT_OT_edit(bpy.types.Operator):
             return {"CANCELLED"}
         rt = _runtime(context)
         rt.running, rt.progress, rt.status, rt.cancel_requested = True, 0.0, "Starting", False
-        rt.last_message, rt.last_message_is_error = "", False
+        set_result(context, "", error=False)
         self._job = job
         job.start()
         wm = context.window_manager
@@ -361,7 +455,7 @@ class MOTIONREFIT_OT_edit(bpy.types.Operator):
         context.window_manager.event_timer_remove(self._timer)
         self._timer = None
         result = self._finish(context, job)
-        _redraw(context)
+        _redraw(context, running=False)
         return result
 
     def cancel(self, context):
@@ -373,6 +467,7 @@ class MOTIONREFIT_OT_edit(bpy.types.Operator):
             self._timer = None
         rt = _runtime(context)
         rt.running, rt.cancel_requested = False, False
+        show_progress(context, False)
 
 
 class MOTIONREFIT_OT_cancel_edit(bpy.types.Operator):
@@ -529,6 +624,70 @@ class MOTIONREFIT_OT_range_from_scene(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class MOTIONREFIT_OT_set_instruction(bpy.types.Operator):
+    """Use this instruction"""
+
+    bl_idname = "motionrefit.set_instruction"
+    bl_label = "Set Instruction"
+    bl_options = {"REGISTER", "UNDO", "INTERNAL"}
+
+    text: StringProperty(name="Instruction", default="", options={"SKIP_SAVE"},
+                         description="The instruction to put into the panel's instruction field")
+
+    @classmethod
+    def description(cls, _context, properties):
+        return f"Use \u201c{properties.text}\u201d as the instruction"
+
+    def execute(self, context):
+        context.scene.motionrefit.instruction = " ".join(self.text.split())
+        return {"FINISHED"}
+
+
+class MOTIONREFIT_OT_guidance_from_model(bpy.types.Operator):
+    """Set Guidance and Coordinator to the loaded model's defaults (what an edit uses with Custom Guidance off)"""
+
+    bl_idname = "motionrefit.guidance_from_model"
+    bl_label = "Model Defaults"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        defaults, why = model_defaults(context)
+        if defaults is None:
+            self.report({"ERROR"}, why)
+            return {"CANCELLED"}
+        panel = context.scene.motionrefit
+        panel.guidance, panel.coordinator_strength = defaults.guidance, defaults.coordinator_strength
+        return {"FINISHED"}
+
+
+class MOTIONREFIT_OT_show_result(bpy.types.Operator):
+    """Show the whole message of the last edit"""
+
+    bl_idname = "motionrefit.show_result"
+    bl_label = "Last Result"
+    bl_options = {"INTERNAL"}
+
+    @classmethod
+    def description(cls, context, _properties):
+        return _runtime(context).last_message or cls.__doc__
+
+    def execute(self, context):
+        rt = _runtime(context)
+        if not rt.last_message:
+            return {"CANCELLED"}
+        self.report({"WARNING" if rt.last_message_is_error else "INFO"}, rt.last_message)
+        if not bpy.app.background and context.window is not None:
+            import textwrap
+            lines = textwrap.wrap(rt.last_message, 70)
+
+            def draw(menu, _context):
+                for line in lines:
+                    menu.layout.label(text=line)
+            context.window_manager.popup_menu(draw, title="MotionReFit",
+                                              icon="ERROR" if rt.last_message_is_error else "INFO")
+        return {"FINISHED"}
+
+
 def ensure_pxr() -> None:
     """Make ``pxr`` importable: Blender's own bundled USD when it is not on ``sys.path`` already
     (the PyPI bpy module keeps it in a separate folder). Raises ``UsdUnavailableError`` otherwise."""
@@ -556,21 +715,28 @@ def actions_to_export(obj, scope: str) -> list:
 
 
 class MOTIONREFIT_OT_export_usd(bpy.types.Operator, ExportHelper):
-    """Export the armature's active action, or all its MotionReFit edits, as UsdSkel animation"""
+    """Export the armature's active action, or all its MotionReFit edits, as UsdSkel animation (optionally with
+    the mesh, through Blender's own USD exporter: :mod:`.usd_mesh`)"""
 
     bl_idname = "motionrefit.export_usd"
     bl_label = "Export USD"
     bl_options = {"REGISTER"}
 
     filename_ext = ".usda"
-    filter_glob: StringProperty(default="*.usd;*.usda;*.usdc", options={"HIDDEN"})
+    filter_glob: StringProperty(default="*.usd;*.usda;*.usdc", options={"HIDDEN"},
+                                description="Files the file browser lists")
     scope: EnumProperty(
-        name="Actions", default="ACTIVE",
+        name="Actions", default="ACTIVE", description="Which of the armature's actions go into the file",
         items=[("ACTIVE", "Active Action", "The armature's current action"),
                ("EDITED", "All MotionReFit Edits", "Every action MotionReFit created on this armature")])
     up_axis: EnumProperty(
         name="Up Axis", default="Z",
-        items=[("Z", "Z Up", "Blender's convention"), ("Y", "Y Up", "SMPL-X / most other tools")])
+        items=[("Z", "Z Up", "Blender's convention"), ("Y", "Y Up", "SMPL-X / most other tools")],
+        description="Which axis points up in the file")
+    include_mesh: BoolProperty(
+        name="Include Mesh", default=False,
+        description="Also write the armature's meshes (skinned, with materials) through Blender's own USD "
+                    "exporter, animated by the active action, under /MotionReFit/Mesh")
 
     @classmethod
     def poll(cls, context):
@@ -609,16 +775,36 @@ class MOTIONREFIT_OT_export_usd(bpy.types.Operator, ExportHelper):
                 meta = {**clip.meta, **(edit_metadata(action) or {}), "name": action.name}
                 meta = {k: v for k, v in meta.items() if isinstance(v, (str, int, float, bool))}
                 clips.append(clip.with_(meta=meta))
-            write_usd_skel(clips, path, up_axis=self.up_axis)
+            if self.include_mesh:
+                from .usd_mesh import MeshExport, rig_meshes
+                meshes = rig_meshes(obj)
+                active = _active_action(obj)
+                if not meshes:
+                    raise UserError(f"'{obj.name}' has no mesh parented to it or deformed by it; "
+                                    "untick Include Mesh to export the animation only")
+                if active is None:
+                    raise UserError(f"Include Mesh needs an action on '{obj.name}' (the mesh moves with it)")
+                first, last = (int(round(f)) for f in active.frame_range)
+                with MeshExport(context, obj, meshes, path, (first, last), self.up_axis) as mesh:
+                    write_usd_skel(clips, path, up_axis=self.up_axis, before_save=mesh.add_to)
+            else:
+                write_usd_skel(clips, path, up_axis=self.up_axis)
         except Exception as exc:
             if not is_known_error(exc):
                 traceback.print_exc()
             self.report({"ERROR"}, f"USD export failed: {describe_error(exc)}")
             return {"CANCELLED"}
-        self.report({"INFO"}, f"Wrote {len(clips)} action(s) to {path}")
+        mesh = " with the mesh" if self.include_mesh else ""
+        self.report({"INFO"}, f"Wrote {len(clips)} action(s){mesh} to {path}")
         return {"FINISHED"}
+
+
+def menu_export(menu, _context) -> None:
+    """File > Export > MotionReFit USD (``TOPBAR_MT_file_export``)."""
+    menu.layout.operator(MOTIONREFIT_OT_export_usd.bl_idname, text="MotionReFit USD (.usd, .usda, .usdc)")
 
 
 CLASSES = (MOTIONREFIT_OT_edit, MOTIONREFIT_OT_cancel_edit, MOTIONREFIT_OT_restore_source,
            MOTIONREFIT_OT_range_from_scene, MOTIONREFIT_OT_export_usd, MOTIONREFIT_OT_preview_variation,
-           MOTIONREFIT_OT_keep_variation, MOTIONREFIT_OT_remove_unkept)
+           MOTIONREFIT_OT_keep_variation, MOTIONREFIT_OT_remove_unkept, MOTIONREFIT_OT_set_instruction,
+           MOTIONREFIT_OT_guidance_from_model, MOTIONREFIT_OT_show_result)

@@ -1,10 +1,16 @@
 """Blender properties of the MotionReFit panel.
 
 * :class:`MOTIONREFIT_PG_settings` on ``Scene.motionrefit``: what the user asks for (saved with the
-  .blend): instruction, frame range, seed, variations, quality preset, guidance, coordinator strength.
+  .blend): instruction, frame range, seed, variations, quality preset, guidance, coordinator strength, foot
+  clean-up, keep root path.
 * :class:`MOTIONREFIT_PG_runtime` on ``WindowManager.motionrefit_runtime``: the state of a running
   edit (never saved): running flag, progress ``0..1``, status text, cancel request, last message.
 * :class:`MOTIONREFIT_AP_preferences`: an optional folder with other model weights.
+
+Every property has a description (the tooltip; ``tests/ui/test_panel.py`` fails on an empty one). Custom
+Guidance off: the panel shows, greyed, the loaded model's ``sampler_defaults`` (what the run will use), not
+these properties' values; the properties' own defaults are the core's fallbacks
+(:mod:`~motionrefit_addon.core.settings`).
 
 Always use attribute access (``scene.motionrefit.seed``): Blender 5.0 removed dict access to
 ``bpy.props`` values.
@@ -14,7 +20,7 @@ from __future__ import annotations
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..core.settings import MAX_VARIATIONS
+from ..core.settings import DEFAULT_COORDINATOR_STRENGTH, DEFAULT_GUIDANCE, MAX_VARIATIONS
 
 #: Quality preset -> DDIM sampling steps (None: the shipped model's default, normally 25).
 QUALITY_STEPS: dict[str, int | None] = {"DRAFT": 10, "STANDARD": None, "HIGH": 50}
@@ -32,6 +38,7 @@ class MOTIONREFIT_PG_settings(bpy.types.PropertyGroup):
         description="What to change, e.g. \"raise the left arm higher\" or \"walk like an old man\"")
     frame_mode: EnumProperty(
         name="Frames", default="ACTION",
+        description="Which frames of the active action the edit changes",
         items=[("ACTION", "Whole Action", "Edit every frame of the active action"),
                ("RANGE", "Range", "Edit only frames A..B (inclusive); frames outside keep their keys exactly")])
     # No ``update=`` callbacks and no methods on PropertyGroups: with either, the Blender 4.2 module
@@ -45,47 +52,58 @@ class MOTIONREFIT_PG_settings(bpy.types.PropertyGroup):
                     "preview and keep; a variation is the same as a single edit with its seed")
     quality: EnumProperty(
         name="Quality", default="STANDARD",
+        description="Sampling steps: fewer are faster, more are smoother (Standard: the model's default)",
         items=[("DRAFT", "Draft", f"{QUALITY_STEPS['DRAFT']} sampling steps: fastest"),
                ("STANDARD", "Standard", "The model's default number of sampling steps"),
                ("HIGH", "High", f"{QUALITY_STEPS['HIGH']} sampling steps: slowest, smoothest")])
     use_custom_sampler: BoolProperty(
         name="Custom Guidance", default=False,
-        description="Override the model's default guidance and coordinator strength")
+        description="Set guidance and coordinator strength yourself (off: the loaded model's defaults, shown greyed)")
     guidance: FloatProperty(
-        name="Guidance", default=2.5, min=0.0, soft_max=10.0,
+        name="Guidance", default=DEFAULT_GUIDANCE, min=0.0, soft_max=10.0,
         description="Classifier-free guidance weight: higher follows the instruction more strongly")
     coordinator_strength: FloatProperty(
-        name="Coordinator", default=1.0, min=0.0, soft_max=10.0,
+        name="Coordinator", default=DEFAULT_COORDINATOR_STRENGTH, min=0.0, soft_max=10.0,
         description="Strength of the body-coordinator guidance that keeps the motion natural (0 turns it off)")
     keep_root_path: BoolProperty(
         name="Keep Root Path", default=False,
         description="The character keeps the original's path over the ground (the edit still sets pelvis "
                     "height, facing and the body); for arm or upper-body edits of a clip already placed in a shot")
+    clean_feet: BoolProperty(
+        name="Clean Up Feet", default=True,
+        description="Pin the feet where they are planted in the result, so they do not slide (off: the model's "
+                    "feet as they come, the command line's --no-clean-feet)")
 
 
 def edit_overrides(settings: MOTIONREFIT_PG_settings) -> dict:
     """What the panel sets on top of the model's defaults, as :class:`~motionrefit_addon.core.settings.EditSettings`
     field names (``None`` = the model's default): ``frames`` (``None``: the whole action), ``seed``,
     ``steps`` (from the quality preset), ``guidance`` and ``coordinator_strength`` (only with Custom
-    Guidance), ``keep_root_path``. Root guidance is not on the panel: it follows the model's default."""
+    Guidance), ``keep_root_path``, ``clean_feet``. Root guidance is not on the panel: it follows the model's default."""
     custom = bool(settings.use_custom_sampler)
     ranged = settings.frame_mode == "RANGE"
     return {"frames": (int(settings.frame_start), int(settings.frame_end)) if ranged else None,
             "seed": int(settings.seed), "steps": QUALITY_STEPS[settings.quality],
             "guidance": float(settings.guidance) if custom else None,
             "coordinator_strength": float(settings.coordinator_strength) if custom else None,
-            "keep_root_path": bool(settings.keep_root_path)}
+            "keep_root_path": bool(settings.keep_root_path), "clean_feet": bool(settings.clean_feet)}
 
 
 class MOTIONREFIT_PG_runtime(bpy.types.PropertyGroup):
     """State of the running edit, on the window manager (not saved)."""
 
-    running: BoolProperty(name="Running", default=False)
-    progress: FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0, subtype="FACTOR")
-    status: StringProperty(name="Status", default="")
-    cancel_requested: BoolProperty(name="Cancel Requested", default=False)
-    last_message: StringProperty(name="Last Result", default="")
-    last_message_is_error: BoolProperty(name="Last Result Is Error", default=False)
+    running: BoolProperty(name="Running", default=False, description="An edit is running")
+    progress: FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0, subtype="FACTOR",
+                            description="How far the running edit is (0 to 1)")
+    status: StringProperty(name="Status", default="", description="What the running edit is doing")
+    cancel_requested: BoolProperty(name="Cancel Requested", default=False,
+                                   description="Cancel was pressed; the edit stops at its next step")
+    last_message: StringProperty(name="Last Result", default="",
+                                 description="The whole message of the last edit (the panel shows it shortened)")
+    last_message_is_error: BoolProperty(name="Last Result Is Error", default=False,
+                                        description="The last edit failed")
+    last_label: StringProperty(name="Last Result Label", default="",
+                               description="The last result, short enough for the sidebar")
 
 
 class MOTIONREFIT_AP_preferences(bpy.types.AddonPreferences):

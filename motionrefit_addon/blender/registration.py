@@ -12,12 +12,14 @@ def register() -> None:
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     props.register_properties()
+    bpy.types.TOPBAR_MT_file_export.append(operators.menu_export)
     cli_command.register()
 
 
 def unregister() -> None:
     operators.cancel_running_jobs()
     cli_command.unregister()
+    bpy.types.TOPBAR_MT_file_export.remove(operators.menu_export)
     props.unregister_properties()
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import os
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -103,7 +103,8 @@ def _matrices_from_translations(Gf, Vt, translations: np.ndarray):
 
 def write_usd_skel(clip_or_clips: Clip | Iterable[Clip], path: str | os.PathLike, *,
                    up_axis: str = "Z", names: Sequence[str] | None = None,
-                   joint_names: Sequence[str] | None = None) -> Path:
+                   joint_names: Sequence[str] | None = None,
+                   before_save: Callable[[object], None] | None = None) -> Path:
     """Write one or more clips as UsdSkel ``Skeleton`` + ``SkelAnimation`` prims.
 
     * ``clip_or_clips``: a :class:`Clip` or an iterable of clips; all must share one ``fps``
@@ -115,6 +116,8 @@ def write_usd_skel(clip_or_clips: Clip | Iterable[Clip], path: str | os.PathLike
       valid and unique).
     * ``joint_names``: the 55 joint names to write (default: SMPL-X names), e.g. a rig's own
       bone names.
+    * ``before_save``: called with the ``Usd.Stage`` once the clips are in it, before it is saved
+      (the Blender layer adds Blender's own mesh export there); an error in it leaves no file.
 
     Returns the written path. See the module docstring for the stage layout.
     """
@@ -163,6 +166,8 @@ def write_usd_skel(clip_or_clips: Clip | Iterable[Clip], path: str | os.PathLike
             wanted = names[i] if names is not None else str(clip.meta.get("name") or "Clip")
             _write_clip(stage, f"{ROOT_PRIM}/{_prim_name(wanted, taken, Tf.MakeValidIdentifier)}",
                         clip, jnames, up, (Usd, UsdGeom, UsdSkel, Vt, Gf, Sdf, Tf))
+        if before_save is not None:
+            before_save(stage)
         stage.GetRootLayer().Save()
     except BaseException:
         del stage

@@ -42,3 +42,19 @@ def test_a_new_format_is_one_registration(tmp_path):
         assert seen == [31] and (tmp_path / "x.PROBE").read_text() == "ok"
     finally:
         WRITERS.pop(".probe")
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o002, 0o077])
+def test_outputs_get_the_permissions_of_the_umask(tmp_path, umask):
+    """Every writer's file gets ``0666 & ~umask`` like any program's files (a ``mkstemp`` temporary file
+    moved into place would keep 0600); the .blend and the mesh export: tests/ui/test_panel.py."""
+    import importlib.util
+    import os
+    suffixes = [s for s in WRITERS if s in (".npz", ".bvh") or importlib.util.find_spec("pxr") is not None]
+    clip = walk_clip(1.0, 30.0)
+    old = os.umask(umask)
+    try:
+        written = [write_clip(clip, tmp_path / f"a{s}") for s in suffixes]
+    finally:
+        os.umask(old)
+    assert {p.suffix: oct(p.stat().st_mode & 0o777) for p in written} == {s: oct(0o666 & ~umask) for s in suffixes}

@@ -110,6 +110,11 @@ def main(zip_path: str, weights_dir: str) -> int:
     scene.motionrefit.instruction = "kick"
     result["edit_with_preferences"] = sorted(bpy.ops.motionrefit.edit())
     result["assigned_after_second_edit"] = obj.animation_data.action.name
+    examples = __import__(module_name + ".blender.examples", fromlist=["recent_instructions"])
+    result["recent"] = examples.recent_instructions()          # kept in the extension's own user folder
+    result["recent_file"] = str(examples.recent_file())
+    result["extension_user_dir"] = bpy.utils.extension_path_user(module_name, path="")
+    result["example_groups"] = [kind for kind, _label, _examples in examples.example_groups()]
     cli_command = sys.modules[module_name + ".blender.cli_command"]
     result["cli_help_exit"] = cli_command.motionrefit_command(["--help"])
     import addon_utils

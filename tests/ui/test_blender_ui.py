@@ -101,8 +101,11 @@ def test_panel_draws_every_state(rig_with_action, tiny_weights):
     assert "motionrefit.edit" in ops and "motionrefit.export_usd" in ops
     assert "motionrefit.cancel_edit" not in ops and not called(layout, "progress")
     props = {a[1] for a, _ in called(layout, "prop")}
-    assert {"instruction", "frame_mode", "seed", "quality", "guidance", "coordinator_strength"} <= props
-    assert "frame_start" not in props
+    assert {"instruction", "frame_mode", "seed", "quality", "use_custom_sampler", "clean_feet"} <= props
+    assert not {"frame_start", "guidance", "coordinator_strength"} & props     # Custom Guidance off: greyed values
+    bpy.context.scene.motionrefit.use_custom_sampler = True
+    assert {"guidance", "coordinator_strength"} <= {a[1] for a, _ in called(draw_panel(), "prop")}
+    bpy.context.scene.motionrefit.use_custom_sampler = False
 
     bpy.context.scene.motionrefit.frame_mode = "RANGE"
     rt = bpy.context.window_manager.motionrefit_runtime
@@ -114,7 +117,8 @@ def test_panel_draws_every_state(rig_with_action, tiny_weights):
     ops = [a[0] for a, _ in called(layout, "operator")]
     assert "motionrefit.cancel_edit" in ops and "motionrefit.edit" not in ops
     assert {"frame_start", "frame_end"} <= {a[1] for a, _ in called(layout, "prop")}
-    assert any(kw.get("icon") == "ERROR" and "500..600" in kw.get("text", "") for _, kw in called(layout, "label"))
+    assert any(a == ("motionrefit.show_result",) and kw.get("icon") == "ERROR" and "500..600" in kw.get("text", "")
+               for a, kw in called(layout, "operator"))
     check_layout_calls(layout)
 
     rt.running, rt.last_message = False, ""
@@ -133,6 +137,8 @@ def test_panel_draws_every_state(rig_with_action, tiny_weights):
 def check_layout_calls(layout) -> None:
     """What a real UILayout would reject: unknown icons, properties, operators."""
     icons = set(bpy.types.UILayout.bl_rna.functions["label"].parameters["icon"].enum_items.keys())
+    for args, _ in called(layout, "menu"):
+        assert hasattr(bpy.types, args[0]), args[0]
     for method in ("label", "operator", "prop"):
         for args, kwargs in called(layout, method):
             if "icon" in kwargs:

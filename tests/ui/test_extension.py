@@ -73,6 +73,7 @@ def test_zip_validates_and_holds_the_right_files(built_zip):
         names = zf.namelist()
         manifest = tomllib.loads(zf.read("blender_manifest.toml").decode())
     assert "__init__.py" in names and "core/engine.py" in names and "blender/operators.py" in names
+    assert "instruction_examples.json" in names
     # onnxruntime for each Blender Python, tokenizers once (stable ABI); none of the packages an inference
     # session does not need, which in 4.2-5.0 would land in the site-packages all extensions share.
     wheels = sorted(tuple(n.split("/")[1].split("-")[i].lower() for i in (0, 2, 3))
@@ -109,6 +110,10 @@ def test_installed_extension_runs_an_edit(built_zip, tiny_weights):
     assert result["edit_with_preferences"] == ["FINISHED"]
     assert result["assigned_after_second_edit"] == "Walk | wave with the right hand | kick"
     assert result["cli_help_exit"] == 0 and result["unregistered_on_disable"]
+    # The instruction menu's examples ship in the zip; recent instructions live in the extension's user folder.
+    assert result["example_groups"] == ["body_part", "style", "adjust"]
+    assert result["recent"] == ["kick", "wave with the right hand"]
+    assert result["recent_file"].startswith(result["extension_user_dir"])
     # The edit ran on the bundled wheels, unpacked into the extensions' shared site-packages.
     assert result["onnxruntime_from"].startswith(result["wheel_dir"])
     assert result["tokenizers_from"].startswith(result["wheel_dir"])
