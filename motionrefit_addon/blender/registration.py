@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import cli_command, operators, props, ui
+from . import cli_command, operators, props, status, ui
 
 CLASSES = (*props.CLASSES, *operators.CLASSES, *ui.CLASSES)
 
@@ -18,6 +18,7 @@ def register() -> None:
 
 def unregister() -> None:
     operators.cancel_running_jobs()
+    status.remove()
     cli_command.unregister()
     bpy.types.TOPBAR_MT_file_export.remove(operators.menu_export)
     props.unregister_properties()

@@ -3,15 +3,15 @@
 ``show_progress(context, True)`` installs :func:`draw_status_progress` with ``WorkSpace.status_text_set``
 (Blender's way for an add-on to draw into the status bar; it also tags the status bar for redraw, so the
 edit operator calls it on every progress tick), ``show_progress(context, False)`` puts Blender's own
-status bar back.
+status bar back; :func:`remove` does that when the add-on is unregistered.
 """
 from __future__ import annotations
 
 
 def draw_status_progress(header, context) -> None:
     """A progress bar of the running edit, then the status bar's usual content."""
-    rt = context.window_manager.motionrefit_runtime
-    if rt.running:
+    rt = getattr(context.window_manager, "motionrefit_runtime", None)
+    if rt is not None and rt.running:
         row = header.layout.row()
         row.ui_units_x = 12
         row.progress(factor=rt.progress, type="BAR", text=f"MotionReFit: {rt.status or 'Editing'}")
@@ -26,3 +26,11 @@ def show_progress(context, running: bool) -> None:
     workspace = getattr(context, "workspace", None)
     if workspace is not None:
         workspace.status_text_set(draw_status_progress if running else None)
+
+
+def remove() -> None:
+    """Put Blender's own status bar back wherever this module's drawing is still installed (``unregister``:
+    an add-on disabled mid-edit must not leave its draw function behind)."""
+    from bl_ui.space_statusbar import STATUSBAR_HT_header
+    if STATUSBAR_HT_header.draw is draw_status_progress:
+        STATUSBAR_HT_header.draw = STATUSBAR_HT_header._draw_orig

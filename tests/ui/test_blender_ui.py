@@ -139,7 +139,7 @@ def check_layout_calls(layout) -> None:
     icons = set(bpy.types.UILayout.bl_rna.functions["label"].parameters["icon"].enum_items.keys())
     for args, _ in called(layout, "menu"):
         assert hasattr(bpy.types, args[0]), args[0]
-    for method in ("label", "operator", "prop"):
+    for method in ("label", "operator", "prop", "menu"):
         for args, kwargs in called(layout, method):
             if "icon" in kwargs:
                 assert kwargs["icon"] in icons, kwargs["icon"]

@@ -129,6 +129,7 @@ def test_instruction_placeholder_and_example_menu(rig_with_action):
     menu = mock.MagicMock()
     ui.MOTIONREFIT_MT_instructions.draw(types.SimpleNamespace(layout=menu), bpy.context)
     assert [a[0] for a, _ in called(menu, "menu")] == [m.bl_idname for m in ui.EXAMPLE_MENUS]
+    check_layout_calls(menu)
     shipped = json.loads(EXAMPLES_FILE.read_text())["groups"]
     assert [(g["kind"], g["label"], tuple(g["examples"])) for g in shipped] == list(example_groups())
     for cls, group in zip(ui.EXAMPLE_MENUS, shipped):
@@ -263,6 +264,9 @@ def test_progress_redraws_every_editor_of_the_animation_and_the_status_bar(rig_w
     finally:
         rt.running = False
         status.show_progress(bpy.context, False)
+    assert STATUSBAR_HT_header.draw is original
+    status.show_progress(bpy.context, True)          # an add-on disabled mid-edit puts the status bar back
+    status.remove()
     assert STATUSBAR_HT_header.draw is original
 
 
