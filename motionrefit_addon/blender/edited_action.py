@@ -7,7 +7,8 @@ Used by the panel's operator (``operators.apply_result``) and by the command lin
   source action, which is never modified;
 * its ``"motionrefit"`` custom property group (:data:`EDIT_PROPERTY`) holds the provenance: instruction,
   source / previous action (``source_kind``: ``"action"`` when ``source_action`` names the action that was
-  edited, ``"file"`` for a clip read from a file; :func:`source_action_of` finds it again), object, model version, the frames written, and the edit's
+  edited, ``"file"`` for a clip read from a file; :func:`source_action_of` finds it again), object, model
+  version, the frames written, and the edit's
   :class:`~motionrefit_addon.core.settings.EditSettings` whole as the ``settings`` sub-group (settings
   that are ``None`` -- the whole action, ``root_guidance`` as ``guidance``, no noise limit -- are left
   out: ID properties cannot hold ``None``; :func:`stored_settings` reads them back);

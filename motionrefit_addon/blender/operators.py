@@ -379,7 +379,8 @@ class MOTIONREFIT_OT_edit(bpy.types.Operator):
         _RUNNING_JOBS.discard(job)
         if job.error is not None or cancelled:
             if cancelled or _is_cancellation(job.error):
-                set_result(context, "Edit cancelled: nothing was changed", error=False, label="Cancelled: nothing changed")
+                set_result(context, "Edit cancelled: nothing was changed", error=False,
+                           label="Cancelled: nothing changed")
                 self.report({"INFO"}, rt.last_message)
                 return {"CANCELLED"}
             message = describe_error(job.error)
@@ -715,8 +716,8 @@ def actions_to_export(obj, scope: str) -> list:
 
 
 class MOTIONREFIT_OT_export_usd(bpy.types.Operator, ExportHelper):
-    """Export the armature's active action, or all its MotionReFit edits, as UsdSkel animation (optionally with
-    the mesh, through Blender's own USD exporter: :mod:`.usd_mesh`)"""
+    """Export the armature's active action, or all its MotionReFit edits, as UsdSkel animation, optionally with
+    the armature's meshes through Blender's own USD exporter"""
 
     bl_idname = "motionrefit.export_usd"
     bl_label = "Export USD"
@@ -777,7 +778,7 @@ class MOTIONREFIT_OT_export_usd(bpy.types.Operator, ExportHelper):
                 clips.append(clip.with_(meta=meta))
             if self.include_mesh:
                 from .usd_mesh import MeshExport, rig_meshes
-                meshes = rig_meshes(obj)
+                meshes = rig_meshes(obj, context.view_layer)
                 active = _active_action(obj)
                 if not meshes:
                     raise UserError(f"'{obj.name}' has no mesh parented to it or deformed by it; "

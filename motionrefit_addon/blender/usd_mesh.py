@@ -11,8 +11,8 @@ materials and UVs -- and puts it into the same file:
    It runs headless in the bpy modules of Blender 4.2.23, 5.0.1 and 5.2.3 alike (``tests/ui/test_panel.py``).
 2. Its ``/root`` prim is copied (``Sdf.CopySpec``, which remaps the skinning relationships) to
    ``/MotionReFit/Mesh/Blender`` of the MotionReFit stage before that is saved; for a Y-up file the
-   ``/MotionReFit/Mesh`` Xform gets the Blender-to-model rotation, so the mesh stands where the skeletons stand. The temporary file is
-   removed; the result is one self-contained file.
+   ``/MotionReFit/Mesh`` Xform gets the Blender-to-model rotation, so the mesh stands where the skeletons
+   stand. The temporary file is removed; the result is one self-contained file.
 
 So the file holds two skeletons: the MotionReFit one(s) per exported action under ``/MotionReFit/<action>``,
 and Blender's (bone names, bound to the mesh, animated by the active action) under ``/MotionReFit/Mesh/Blender``.
@@ -37,13 +37,15 @@ MESH_PATH = MESH_PRIM + "/Blender"
 _BLENDER_ROOT = "/root"
 
 
-def rig_meshes(obj) -> list:
+def rig_meshes(obj, view_layer=None) -> list:
     """The meshes that move with armature ``obj``: its (grand)children and every mesh whose Armature
-    modifier uses it, sorted by name."""
-    found = {o for o in obj.children_recursive if o.type == "MESH"}
-    found |= {o for o in bpy.data.objects if o.type == "MESH"
-              and any(m.type == "ARMATURE" and m.object == obj for m in o.modifiers)}
-    return sorted(found, key=lambda o: o.name)
+    modifier uses it, among the objects of ``view_layer`` (default: the current one; Blender exports only
+    what it can select), sorted by name."""
+    objects = (view_layer or bpy.context.view_layer).objects
+    children = set(obj.children_recursive)
+    return sorted((o for o in objects if o.type == "MESH" and (
+        o in children or any(m.type == "ARMATURE" and m.object == obj for m in o.modifiers))),
+        key=lambda o: o.name)
 
 
 def export_blender_usd(context, obj, meshes, path: Path, frames: tuple[int, int]) -> Path:

@@ -210,7 +210,8 @@ def test_edit_from_source_replaces_instead_of_chaining(rig_with_action, tiny_wei
     first = obj.animation_data.action
     assert edit_metadata(first)["source_kind"] == "action"
     draw = draw_panel()
-    assert any(a == ("motionrefit.edit",) and kw.get("text") == "Edit from Source" for a, kw in called(draw, "operator"))
+    assert any(a == ("motionrefit.edit",) and kw.get("text") == "Edit from Source"
+               for a, kw in called(draw, "operator"))
     bpy.context.scene.motionrefit.seed = 3
     assert bpy.ops.motionrefit.edit(weights_folder=str(tiny_weights), from_source=True) == {"FINISHED"}
     redo = obj.animation_data.action
@@ -220,7 +221,8 @@ def test_edit_from_source_replaces_instead_of_chaining(rig_with_action, tiny_wei
     # the same as editing the source directly with these settings (not an edit of the edit)
     obj.animation_data.action = source
     run_edit(tiny_weights, instruction="raise the left arm", seed=3)
-    np.testing.assert_array_equal(read_action(obj, redo).rotations, read_action(obj, obj.animation_data.action).rotations)
+    direct = obj.animation_data.action
+    np.testing.assert_array_equal(read_action(obj, redo).rotations, read_action(obj, direct).rotations)
     # chaining still exists with Edit; Edit from Source on a non-edit or a lost source says why
     obj.animation_data.action = source
     with pytest.raises(RuntimeError, match="is not a MotionReFit edit"):
@@ -366,3 +368,18 @@ def test_outputs_honour_the_umask(rig_with_action, tmp_path, umask):
         os.umask(old)
     modes = {p.name: oct(p.stat().st_mode & 0o777) for p in written}
     assert modes == {p.name: oct(0o666 & ~umask) for p in written}
+
+
+def test_rig_meshes_are_children_or_deformed_by_the_rig(rig_with_action):
+    from motionrefit_addon.blender.usd_mesh import rig_meshes
+    obj, _ = rig_with_action
+    child = skinned_mesh(obj)
+    bpy.ops.mesh.primitive_plane_add()
+    deformed = bpy.context.active_object                       # not parented, only an Armature modifier
+    deformed.modifiers.new("Armature", "ARMATURE").object = obj
+    bpy.ops.mesh.primitive_plane_add()
+    unrelated = bpy.context.active_object
+    elsewhere = bpy.data.objects.new("Elsewhere", bpy.data.meshes.new("Elsewhere"))   # in no view layer
+    elsewhere.parent = obj
+    assert rig_meshes(obj, bpy.context.view_layer) == sorted([child, deformed], key=lambda o: o.name)
+    assert unrelated not in rig_meshes(obj)
