@@ -139,19 +139,43 @@ def model_defaults(context, weights_folder: str | None = None) -> tuple[EditSett
     return _DEFAULTS_CACHE[key]
 
 
-#: Characters of a result label that fit the sidebar at its default width (with the icon).
-LABEL_CHARS = 30
+#: Text width of a label in the sidebar at its default width and UI scale, next to an icon: what showed of a
+#: longer result label ("Created 'demo_w...arm higher'", 160 px at the UI's 11 pt).
+LABEL_PX = 160
+#: The same in characters, where text cannot be measured (~5.7 px a character of English text).
+LABEL_CHARS = 28
+#: Blender's UI text size (``UI_DEFAULT_TEXT_POINTS``).
+UI_TEXT_POINTS = 11
 
 
-def short_label(text: str, limit: int = LABEL_CHARS) -> str:
-    """``text`` cut at a word boundary to ``limit`` characters, with an ellipsis when cut."""
+def text_width(text: str) -> float | None:
+    """Width in pixels of ``text`` in Blender's UI font at UI scale 1 (``None`` where it cannot be measured).
+    Safe during drawing: the UI sets its font size again before each text it draws."""
+    try:
+        import blf
+        blf.size(0, UI_TEXT_POINTS)
+        return float(blf.dimensions(0, text)[0])
+    except Exception:
+        return None
+
+
+def short_label(text: str, width_px: float = LABEL_PX) -> str:
+    """``text`` cut at a word boundary (inside a word if it must) so that it, with an ellipsis when cut, is at
+    most ``width_px`` wide (:func:`text_width`; where that is unknown, :data:`LABEL_CHARS` characters)."""
     text = " ".join(str(text).split())
-    if len(text) <= limit:
+    if text_width(text) is None:
+        fits = lambda t: len(t) <= LABEL_CHARS  # noqa: E731
+    else:
+        fits = lambda t: text_width(t) <= width_px  # noqa: E731
+    if fits(text):
         return text
-    cut = text[:limit - 1]
-    if " " in cut[limit // 2:]:
-        cut = cut[:cut.rindex(" ")]
-    return cut.rstrip(" ,.:;") + "\u2026"
+    words = text.split(" ")
+    while len(words) > 1 and not fits(" ".join(words).rstrip(" ,.:;") + "\u2026"):
+        words.pop()
+    cut = " ".join(words).rstrip(" ,.:;")
+    while cut and not fits(cut + "\u2026"):
+        cut = cut[:-1]
+    return cut + "\u2026"
 
 
 def set_result(context, message: str, *, error: bool, label: str | None = None) -> None:

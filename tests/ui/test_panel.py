@@ -182,14 +182,27 @@ def test_clean_feet_toggle_reaches_the_run(rig_with_action, tiny_weights):
     assert edit_metadata(obj.animation_data.action)["settings"]["clean_feet"] is True
 
 
+#: Text width that shows in a sidebar label at the default width and UI scale: the part of "Created
+#: 'demo_walk | raise the left arm higher' in 1.2 s" Blender showed ("Created 'demo_w...arm higher'").
+SIDEBAR_TEXT_PX = 160
+
+
+def text_px(text: str) -> float:
+    import blf
+    blf.size(0, 11)                      # the UI's text size (UI_DEFAULT_TEXT_POINTS) at scale 1
+    return blf.dimensions(0, text)[0]
+
+
 def test_result_messages_fit_the_sidebar(rig_with_action, tiny_weights):
-    from motionrefit_addon.blender.operators import LABEL_CHARS, short_label
+    from motionrefit_addon.blender.operators import short_label
+    assert text_px("Created 'demo_w...arm higher'") <= SIDEBAR_TEXT_PX < text_px(
+        "Created 'demo_walk | raise the left arm higher' in 1.2 s")
     obj, _ = rig_with_action
     obj.animation_data.action.name = "demo_walk_source_take_3"
     run_edit(tiny_weights, instruction="raise the left arm higher while walking")
     rt = bpy.context.window_manager.motionrefit_runtime
     name = obj.animation_data.action.name
-    assert name in rt.last_message and len(rt.last_label) <= LABEL_CHARS and rt.last_label.startswith("Edit created")
+    assert name in rt.last_message and rt.last_label.startswith("Edit created")
     (args, kwargs), = [(a, kw) for a, kw in called(draw_panel(), "operator") if a == ("motionrefit.show_result",)]
     assert kwargs["text"] == rt.last_label and kwargs["icon"] == "CHECKMARK" and kwargs["emboss"] is False
     assert bpy.types.MOTIONREFIT_OT_show_result.description(bpy.context, None) == rt.last_message   # tooltip
@@ -197,9 +210,15 @@ def test_result_messages_fit_the_sidebar(rig_with_action, tiny_weights):
     with pytest.raises(RuntimeError):
         run_edit(tiny_weights, frame_mode="RANGE", frame_start=500, frame_end=600)
     assert rt.last_message_is_error and "500..600" in rt.last_message and "clip" in rt.last_message
-    assert len(rt.last_label) <= LABEL_CHARS and rt.last_label.endswith("\u2026")
+    assert rt.last_label.endswith("\u2026")
+    assert text_px(rt.last_label) <= SIDEBAR_TEXT_PX
+    for label in ("Edit created (123.4 s)", "Cancelled: nothing changed",
+                  short_label("Select an SMPL-X armature first (the active object is not an armature)"),
+                  short_label("the armature 'SMPLX-neutral' was removed or renamed during the edit")):
+        assert text_px(label) <= SIDEBAR_TEXT_PX, label
     assert short_label("a short one") == "a short one"
     assert short_label("word " * 20) == "word word word word word\u2026"
+    assert short_label("W" * 40).endswith("W\u2026") and text_px(short_label("W" * 40)) <= SIDEBAR_TEXT_PX
 
 
 # -- Edit from Source -------------------------------------------------------------------------------
