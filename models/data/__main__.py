@@ -178,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--text", action="store_true",
                    help="include the instruction-embedding table of cache/text (the newest)")
     p.set_defaults(func=cmd_pack)
-    p = sub.add_parser("examples", help="write the panel's example instructions (motionrefit_addon/instruction_examples.json)")
+    p = sub.add_parser("examples",
+                       help="write the panel's example instructions (motionrefit_addon/instruction_examples.json)")
     p.add_argument("--out", help="output file (default: the add-on's instruction_examples.json)")
     p.set_defaults(func=cmd_examples)
     p = sub.add_parser("text-coverage", help="held-out instructions whose nearest training instruction is right")

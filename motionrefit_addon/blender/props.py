@@ -79,7 +79,8 @@ def edit_overrides(settings: MOTIONREFIT_PG_settings) -> dict:
     """What the panel sets on top of the model's defaults, as :class:`~motionrefit_addon.core.settings.EditSettings`
     field names (``None`` = the model's default): ``frames`` (``None``: the whole action), ``seed``,
     ``steps`` (from the quality preset), ``guidance`` and ``coordinator_strength`` (only with Custom
-    Guidance), ``keep_root_path``, ``clean_feet``. Root guidance is not on the panel: it follows the model's default."""
+    Guidance), ``keep_root_path``, ``clean_feet``. Root guidance is not on the panel: it follows the model's
+    default."""
     custom = bool(settings.use_custom_sampler)
     ranged = settings.frame_mode == "RANGE"
     return {"frames": (int(settings.frame_start), int(settings.frame_end)) if ranged else None,
