@@ -560,7 +560,8 @@ class MOTIONREFIT_OT_preview_variation(bpy.types.Operator):
     bl_label = "Preview Variation"
     bl_options = {"REGISTER", "UNDO"}
 
-    action_name: StringProperty(name="Action", default="", options={"SKIP_SAVE"})
+    action_name: StringProperty(name="Action", default="", options={"SKIP_SAVE"},
+                                description="The variation to assign to the armature")
 
     def execute(self, context):
         try:
@@ -579,8 +580,9 @@ class MOTIONREFIT_OT_keep_variation(bpy.types.Operator):
     bl_label = "Keep Variation"
     bl_options = {"REGISTER", "UNDO"}
 
-    action_name: StringProperty(name="Action", default="", options={"SKIP_SAVE"})
-    keep: EnumProperty(name="Keep", default="TOGGLE",
+    action_name: StringProperty(name="Action", default="", options={"SKIP_SAVE"},
+                                description="The variation to keep or no longer keep")
+    keep: EnumProperty(name="Keep", default="TOGGLE", description="Keep the variation, no longer keep it, or toggle",
                        items=[("TOGGLE", "Toggle", "Keep it if not kept, else no longer"),
                               ("KEEP", "Keep", "Keep it"), ("UNKEEP", "Don't Keep", "No longer keep it")],
                        options={"SKIP_SAVE"})
