@@ -88,11 +88,15 @@ class MeshExport:
     def __init__(self, context, obj, meshes, output: Path, frames: tuple[int, int], up_axis: str = "Z"):
         self.up_axis = up_axis.upper()
         self.tmp = temp_path(output.with_name(f"{output.stem}_mesh.usdc"))
-        export_blender_usd(context, obj, meshes, self.tmp, frames)
+        try:
+            export_blender_usd(context, obj, meshes, self.tmp, frames)
+        except BaseException:
+            self.__exit__()
+            raise
 
     def add_to(self, stage) -> None:
         from pxr import Gf, Sdf, UsdGeom
-        layer = Sdf.Layer.FindOrOpen(str(self.tmp))
+        layer = Sdf.Layer.OpenAsAnonymous(str(self.tmp))  # not the registry: a later export reuses this name
         if layer is None or not layer.GetPrimAtPath(_BLENDER_ROOT):
             raise OSError(f"Blender's USD export {self.tmp.name} has no {_BLENDER_ROOT} prim")
         wrapper = UsdGeom.Xform.Define(stage, MESH_PRIM)

@@ -335,6 +335,13 @@ def test_export_with_the_mesh(rig_with_action, tmp_path, up_axis):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["with_mesh.usdc"]        # no temporary file left
     assert (scene.frame_start, scene.frame_end, scene.frame_current) == (5, 9, 7)  # the scene as it was
     assert cube.select_get() and not obj.select_get() and bpy.context.view_layer.objects.active == obj
+    if up_axis == "Z":      # a second export to the same file in this session writes the mesh as it is now
+        cube.data.vertices[0].co.x += 1.0
+        assert bpy.ops.motionrefit.export_usd(filepath=str(path), include_mesh=True) == {"FINISHED"}
+        again = Usd.Stage.Open(str(path))
+        points = next(UsdGeom.Mesh(p) for p in again.Traverse() if p.IsA(UsdGeom.Mesh)).GetPointsAttr().Get()
+        assert max(float(p[0]) for p in points) == pytest.approx(0.9, abs=1e-5)     # was 0.1 (a 0.2 m box)
+        del again
 
     stage = Usd.Stage.Open(str(path))
     assert UsdGeom.GetStageUpAxis(stage) == up_axis
