@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import cli_command, operators, props, ui
+from . import cli_command, operators, props, status, ui
 
 CLASSES = (*props.CLASSES, *operators.CLASSES, *ui.CLASSES)
 
@@ -12,12 +12,15 @@ def register() -> None:
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     props.register_properties()
+    bpy.types.TOPBAR_MT_file_export.append(operators.menu_export)
     cli_command.register()
 
 
 def unregister() -> None:
     operators.cancel_running_jobs()
+    status.remove()
     cli_command.unregister()
+    bpy.types.TOPBAR_MT_file_export.remove(operators.menu_export)
     props.unregister_properties()
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)
