@@ -55,8 +55,8 @@ class BatchError(Exception):
 class BatchJob:
     """One edit: absolute input and output paths, the instruction, and the edit settings
     (``frames``, ``seed``, ``steps``, ``guidance``, ``coordinator``, ``object``, ``action``,
-    ``in_place``, ``clean_feet``, ``keep_root_path``, ``key_tolerance``, ``key_tolerance_cm``, ``variations``:
-    whatever the job file gave)."""
+    ``in_place``, ``clean_feet``, ``keep_root_path``, ``key_tolerance``, ``key_tolerance_cm``, ``variations``,
+    ``rig_map``: whatever the job file gave)."""
     index: int                     # 1-based position in the expanded batch
     input: str
     output: str
@@ -177,6 +177,8 @@ def expand_jobs(entries: Sequence, defaults: dict, base: Path,
                 raise ValueError(f"{label}: instructions must be text")
             seeds = _seeds(spec.get("seed", 0), label)
             settings = {k: v for k, v in spec.items() if k not in ("input", "instruction", "output", "seed")}
+            if isinstance(settings.get("rig_map"), str) and settings["rig_map"].lower().endswith(".json"):
+                settings["rig_map"] = str(_resolve(settings["rig_map"], base))  # a preset file, like the inputs
             jobs = []
             for src in inputs:
                 for text in instructions:
@@ -252,7 +254,7 @@ def _cli_job(job: BatchJob, editor):
     settings = jobs.build_settings(editor, {k: s[k] for k in jobs.SETTING_OPTIONS if k in s}, batch=True)
     return jobs.make_job(job.input, job.instruction, job.output, settings, object=s.get("object"),
                          action=s.get("action"), in_place=s.get("in_place", False),
-                         variations=s.get("variations", 1))
+                         variations=s.get("variations", 1), rig_map=s.get("rig_map"))
 
 
 def execute(job: BatchJob, editor, worker: str = "", quiet: bool = True) -> Outcome:

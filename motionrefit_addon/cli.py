@@ -109,8 +109,10 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--key-tolerance-cm", type=float, default=None, metavar="CM",
                    help="the same for the pelvis location, in cm (default 0.5)")
     p.add_argument("--rig-map", default="auto", metavar="FILE|auto|FAMILY",
-                   help="bone map for a .bvh input that is not on the SMPL-X tree: auto (detect by joint names; "
-                        "default), a family (mixamo, unreal, cmu, bandai, ...) or a JSON map file")
+                   help="bone map for a .bvh input that is not on the SMPL-X tree or a .blend armature that is not "
+                        "SMPL-X: auto (detect by bone names, plus the mapping stored in the Rig Mapping panel; "
+                        "default), a family (mixamo, rigify, unreal, cmu, bandai, ...) or a JSON map file (a preset "
+                        "saved from the Rig Mapping panel)")
     p.add_argument("--variations", type=int, default=1, metavar="N",
                    help="sample N candidates (1..8) in one batched run, seeds SEED..SEED+N-1: a .blend output holds "
                         "one action per variation, other outputs become OUT_v1.EXT .. OUT_vN.EXT (default 1)")

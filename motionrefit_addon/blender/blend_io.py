@@ -111,18 +111,21 @@ def smplx_armatures() -> list:
                   key=lambda o: o.name)
 
 
-def humanoid_armatures() -> list:
-    """Armatures that are not SMPL-X but whose bones a rig map recognises (Mixamo, Unreal, ...)."""
-    from .rig_retarget import is_humanoid_armature
-    found = sorted((o for o in bpy.data.objects if o.type == "ARMATURE" and not is_smplx_armature(o)
-                    and is_humanoid_armature(o)), key=lambda o: o.name)
+def humanoid_armatures(rig_map=None) -> list:
+    """Armatures that are not SMPL-X but can be edited through the rig maps (Mixamo, Unreal, ...;
+    :func:`.rig_support.rig_support`, with ``rig_map`` if given)."""
+    from .rig_support import rig_support
+    found = sorted((o for o in bpy.data.objects if o.type == "ARMATURE"
+                    and rig_support(o, rig_map).kind == "humanoid"), key=lambda o: o.name)
     animated = [o for o in found if o.animation_data is not None and o.animation_data.action is not None]
     return animated or found  # e.g. a Rigify rig and its (unanimated) meta-rig: the rig
 
 
-def pick_armature(object_name: str | None = None):
+def pick_armature(object_name: str | None = None, rig_map=None):
     """The armature named ``object_name``, else the file's only SMPL-X armature, else its only other
-    humanoid armature (recognised through the rig maps)."""
+    humanoid armature (recognised through the rig maps; ``rig_map``: a family name or preset file
+    instead of detection plus the mapping stored on the armature)."""
+    from .rig_support import rig_support
     if object_name:
         obj = bpy.data.objects.get(object_name)
         if obj is None:
@@ -130,26 +133,28 @@ def pick_armature(object_name: str | None = None):
             raise BlendInputError(f"no object named {object_name!r} in the file (armatures: {names})")
         if obj.type != "ARMATURE":
             obj = obj.parent if obj.parent is not None and obj.parent.type == "ARMATURE" else obj
-        if obj.type != "ARMATURE" or not is_smplx_armature(obj):
-            from .rig_retarget import detect_humanoid
-            if obj.type == "ARMATURE" and detect_humanoid(obj).complete:
-                return obj
-            raise BlendInputError(f"{object_name!r} is neither an SMPL-X armature (it needs the 55 SMPL-X bone names) "
-                                  "nor a humanoid rig the rig maps recognise"
-                                  + (":\n" + detect_humanoid(obj).report() if obj.type == "ARMATURE" else ""))
+        support = rig_support(obj, rig_map)
+        if not support.supported:
+            raise BlendInputError(f"{object_name!r} cannot be edited: {support.reason} (it is neither an SMPL-X "
+                                  "armature nor a humanoid rig the rig maps recognise; set the missing joints in the "
+                                  "Rig Mapping panel, or pass --rig-map FILE)"
+                                  + (":\n" + support.detail if support.detail else ""))
         return obj
-    found = smplx_armatures()
+    found = smplx_armatures() if rig_map in (None, "auto") else []
     if not found:
-        found = humanoid_armatures()
+        found = humanoid_armatures(rig_map)
         if len(found) > 1:
             raise BlendInputError("the file has no SMPL-X armature but several humanoid ones ("
                                   + ", ".join(o.name for o in found) + "): choose one with --object NAME")
     if not found:
+        why = "; ".join(f"{o.name}: {rig_support(o, rig_map).reason}" for o in bpy.data.objects
+                        if o.type == "ARMATURE")
         raise BlendInputError("the file has no SMPL-X armature (an armature with the SMPL-X bone names: "
                               "pelvis, left_hip, ..., right_wrist) and no other humanoid armature the rig maps "
-                              "recognise (Mixamo, Unreal, Auto-Rig Pro deform bones, BVH imports; see "
-                              "motionrefit_addon/rigmaps/); create one with the SMPL-X add-on or "
-                              "`python -m motionrefit_addon import-bvh`")
+                              "recognise (Mixamo, Rigify, Unreal, Auto-Rig Pro deform bones, BVH imports; see "
+                              "motionrefit_addon/rigmaps/)" + (f" ({why})" if why else "")
+                              + "; map its joints in the Rig Mapping panel or pass --rig-map FILE, create an SMPL-X "
+                              "rig with the SMPL-X add-on or `python -m motionrefit_addon import-bvh`")
     if len(found) > 1:
         raise BlendInputError("the file has several SMPL-X armatures (" + ", ".join(o.name for o in found)
                               + "): choose one with --object NAME")
@@ -173,14 +178,16 @@ def pick_action(obj, action_name: str | None = None):
     return action
 
 
-def read_blend_clip(object_name: str | None = None, action_name: str | None = None):
-    """``(obj, action, Clip)`` from the current file."""
-    obj = pick_armature(object_name)
+def read_blend_clip(object_name: str | None = None, action_name: str | None = None, rig_map=None):
+    """``(obj, action, Clip)`` from the current file (``rig_map``: see :func:`pick_armature`)."""
+    from .rig_support import rig_support
+    obj = pick_armature(object_name, rig_map)
     action = pick_action(obj, action_name)
-    if is_smplx_armature(obj):
+    support = rig_support(obj, rig_map).require(f"Armature '{obj.name}'")
+    if support.match is None:
         return obj, action, read_action(obj, action)
     from .rig_retarget import read_rig_action
-    return obj, action, read_rig_action(obj, action)[0]
+    return obj, action, read_rig_action(obj, action, match=support.match)[0]
 
 
 def build_rig_file(source: Clip, source_name: str, rig_name: str = "SMPLX-neutral"):

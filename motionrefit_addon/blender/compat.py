@@ -176,3 +176,13 @@ def prop_with_placeholder(layout, data, prop: str, placeholder: str, **kwargs):
     if PROP_HAS_PLACEHOLDER:
         kwargs["placeholder"] = placeholder
     return layout.prop(data, prop, **kwargs)
+
+
+def stored_property(id_block, name: str):
+    """The stored value of the ``bpy.props`` property ``name`` on ``id_block`` as ID properties (a group
+    for a PointerProperty), whether or not the add-on that defines it is registered (e.g. the command
+    line reading a .blend saved from the panel); ``None`` if never set. Blender 5.0 moved these
+    "system" properties out of ``id_block[...]`` into ``id_block.bl_system_properties_get()``."""
+    getter = getattr(id_block, "bl_system_properties_get", None)
+    group = getter() if getter is not None else id_block
+    return group.get(name) if group is not None else None

@@ -34,8 +34,9 @@ from ..core.clip import Clip
 from ..core.settings import EditSettings
 from . import compat
 from .action_io import write_action
+from ..core.rigmap import RigMatch
 from .edit_keys import KeyReduction
-from .rig import is_smplx_armature
+from .rig_support import rig_support
 
 #: Name of the custom property group stored on every action MotionReFit creates.
 EDIT_PROPERTY = "motionrefit"
@@ -122,19 +123,22 @@ def _restore(obj, state: dict) -> None:
         obj.animation_data_clear()
 
 
-def write_edited_action(obj, source_action, result: Clip, *, extra: dict | None = None):
+def write_edited_action(obj, source_action, result: Clip, *, extra: dict | None = None, rig_map=None):
     """Key ``result`` (a :meth:`core.engine.Editor.edit` result: its ``meta`` holds ``instruction``,
     ``model_version`` and ``settings``) as a new action on ``obj`` and return it; see the module docstring.
 
     ``source_action``: the action that was edited (``None``: a clip from a file, named after ``obj``);
-    ``extra``: more plain-typed provenance entries (the panel adds ``quality`` and ``seconds``)."""
-    return write_edited_actions(obj, source_action, [result], extra=extra)[0]
+    ``extra``: more plain-typed provenance entries (the panel adds ``quality`` and ``seconds``);
+    ``rig_map``: for a rig that is not SMPL-X, the :class:`~..core.rigmap.RigMatch` it was read with, or a
+    map for :func:`.rig_support.rig_support` (default: detection plus the armature's stored mapping)."""
+    return write_edited_actions(obj, source_action, [result], extra=extra, rig_map=rig_map)[0]
 
 
-def write_edited_actions(obj, source_action, results, *, extra: dict | None = None) -> list:
+def write_edited_actions(obj, source_action, results, *, extra: dict | None = None, rig_map=None) -> list:
     """Key every result of one run (``Editor.edit_variations``; one result: exactly :func:`write_edited_action`)
     as a new action on ``obj``; returns them in order, the first assigned. All or nothing: if any fails,
-    none is left. With more than one result the actions are a variations run (see the module docstring)."""
+    none is left. With more than one result the actions are a variations run (see the module docstring).
+    ``rig_map``: as for :func:`write_edited_action`."""
     results = list(results)
     if not results:
         raise ValueError("write_edited_actions needs at least one result")
@@ -145,19 +149,23 @@ def write_edited_actions(obj, source_action, results, *, extra: dict | None = No
     group = uuid.uuid4().hex[:12] if many else None
     actions = []
     try:
+        if isinstance(rig_map, RigMatch):
+            match = rig_map
+        else:
+            match = rig_support(obj, rig_map).require(f"Armature '{obj.name}'").match
         for k, result in enumerate(results, 1):
             instruction = str(result.meta.get("instruction", ""))
             name = edited_action_name(source_name, instruction, f" (v{k})" if many else "")
             settings = result.meta.get("settings")
             stored = EditSettings.from_dict(settings) if isinstance(settings, dict) else EditSettings()
             keys = KeyReduction(tolerance_deg=stored.key_tolerance_deg, tolerance_cm=stored.key_tolerance_cm)
-            if is_smplx_armature(obj):
+            if match is None:  # SMPL-X
                 action = write_action(obj, result, name, keys=keys, edit_range=stored.frames,
                                       source_action=source_action)
-            else:  # any other humanoid: back onto the rig's own bones (the source read again gives the mapping)
+            else:  # any other humanoid: back onto the rig's own bones (the source read again gives the offsets)
                 from .rig_retarget import read_rig_action, write_rig_action
                 frames = (result.start_frame, result.start_frame + result.num_frames - 1)
-                _, rig_state = read_rig_action(obj, source_action, frames)
+                _, rig_state = read_rig_action(obj, source_action, frames, match=match)
                 action = write_rig_action(obj, rig_state, result, name, source_action=source_action, keys=keys,
                                           edit_range=stored.frames)
             meta = {"instruction": instruction, "source_action": source_name,
@@ -181,7 +189,7 @@ def write_edited_actions(obj, source_action, results, *, extra: dict | None = No
             actions.append(action)
             if source_action is not None:
                 source_action.use_fake_user = True
-            if many and source_action is not None and not is_smplx_armature(obj):
+            if many and source_action is not None and match is not None:
                 compat.assign_action(obj, source_action)   # the rig writer reads the source from the armature
         if many:
             compat.assign_action(obj, actions[0])

@@ -201,6 +201,7 @@ class EditJob:
     quality: str = "STANDARD"
     variations: int = 1
     weights_folder: str | None = None
+    rig_match: object = None      # the RigMatch a non-SMPL-X rig was read with (None: SMPL-X)
     progress: float = 0.0
     status: str = "Starting"
     cancel_event: threading.Event = field(default_factory=threading.Event)
@@ -266,9 +267,11 @@ def prepare_job(context, weights_folder: str | None = None, *, from_source: bool
     from (:func:`~.edited_action.source_action_of`), with the panel's current settings."""
     obj = active_armature(context)
     if obj is None:
-        raise UserError("Select an SMPL-X armature first (the active object is not an armature)")
-    from .rig import detect_rig
-    detect_rig(obj)  # raises NotSmplxRigError naming the missing bones
+        raise UserError("Select an armature first (an SMPL-X or another humanoid rig; the active object is not "
+                        "an armature)")
+    from .rig_support import rig_support
+    support = rig_support(obj)
+    support.require(f"Armature '{obj.name}'")  # the reason the Edit button shows, and what matched
     action = _active_action(obj)
     if action is None:
         raise UserError(f"'{obj.name}' has no action to edit: assign or import an animation first")
@@ -291,10 +294,15 @@ def prepare_job(context, weights_folder: str | None = None, *, from_source: bool
     if last_seed > MAX_ID_INT:
         raise UserError(f"Seed {settings.seed} with {variations} variations needs seeds up to {last_seed}, but an "
                         f"action can record seeds up to {MAX_ID_INT}: use a smaller seed")
-    from .action_io import read_action
-    clip = read_action(obj, action)
+    if support.match is None:
+        from .action_io import read_action
+        clip = read_action(obj, action)
+    else:  # any other humanoid: retargeted in, written back onto its own bones by apply_result
+        from .rig_retarget import read_rig_action
+        clip = read_rig_action(obj, action, match=support.match)[0]
     return EditJob(object_name=obj.name, action_name=action.name, clip=clip, instruction=instruction,
-                   settings=settings, quality=panel.quality, variations=variations, weights_folder=weights_folder)
+                   settings=settings, quality=panel.quality, variations=variations, weights_folder=weights_folder,
+                   rig_match=support.match)
 
 
 def apply_result(job: EditJob, result: Clip):
@@ -316,7 +324,7 @@ def apply_results(job: EditJob, results: list) -> list:
     if source is None:
         raise UserError(f"the action '{job.action_name}' was removed or renamed during the edit; "
                         "nothing was changed")
-    return write_edited_actions(obj, source, results,
+    return write_edited_actions(obj, source, results, rig_map=job.rig_match,
                                 extra={"quality": job.quality, "seconds": round(float(job.seconds), 3)})
 
 
@@ -348,7 +356,8 @@ def _redraw(context, *, running: bool = True) -> None:
 
 
 class MOTIONREFIT_OT_edit(bpy.types.Operator):
-    """Edit the active SMPL-X armature's action from the text instruction (creates a new action)"""
+    """Edit the active armature's action from the text instruction (creates a new action; SMPL-X or any
+    humanoid rig the rig maps or the Rig Mapping panel cover)"""
 
     bl_idname = "motionrefit.edit"
     bl_label = "Edit Motion"
@@ -377,8 +386,14 @@ class MOTIONREFIT_OT_edit(bpy.types.Operator):
         if _runtime(context).running:
             cls.poll_message_set("An edit is already running")
             return False
-        if active_armature(context) is None:
-            cls.poll_message_set("Select an SMPL-X armature")
+        obj = active_armature(context)
+        if obj is None:
+            cls.poll_message_set("Select an armature (an SMPL-X or another humanoid rig)")
+            return False
+        from .rig_support import rig_support
+        support = rig_support(obj)
+        if not support.supported:
+            cls.poll_message_set(support.reason)
             return False
         return True
 

@@ -31,13 +31,15 @@ from ..core.axes import MODEL_FROM_BLENDER
 from ..core.clip import Clip
 from ..core import quaternion as Q
 from ..core.retarget import Retarget, RigMotion, clip_to_rig, rig_to_clip
-from ..core.rigmap import RigMatch, detect_rig_map
+from ..core.rigmap import RigMatch
 from ..io.humanoid_bvh import guess_unit, rig_leg_length
 from . import compat
 from .action_io import (_channels, _curve_map, _quaternions_to_mode, _read_rotation,
                         _rotation_property, _sample_curves, key_bone_channels)
 from .edit_keys import Channel, bone_of, channel_path, copy_fcurve, write_edit_channels
 from .rig import RigError, object_scale_rotation, scene_fps, scene_of
+from .rig_support import (RIGIFY_FK_CONTROLS, RIGIFY_FK_LEVELS, RIGIFY_IK_FK, driven_bones,  # noqa: F401
+                          humanoid_match, rig_support, rigify_prefix)
 
 __all__ = ["detect_humanoid", "is_humanoid_armature", "write_rigify_fk_action", "RIGIFY_FK_LEVELS", "rig_motion", "read_rig_action", "write_rig_action", "bone_order"]
 
@@ -58,20 +60,18 @@ def bone_order(obj) -> list:
 
 
 def detect_humanoid(obj, rig_map="auto") -> RigMatch:
-    """The best rig-map match of the armature ``obj`` (check ``.complete``; ``.report()``)."""
+    """The best rig-map match of the armature ``obj`` (check ``.complete``; ``.report()``); with
+    ``rig_map="auto"`` completed by the mapping stored in the Rig Mapping panel
+    (:func:`.rig_support.humanoid_match`)."""
     if obj is None or getattr(obj, "type", None) != "ARMATURE":
         raise RigError(f"'{getattr(obj, 'name', obj)}' is not an armature: select the character's armature")
-    bones = obj.data.bones
-    parents = {b.name: (b.parent.name if b.parent is not None else None) for b in bones}
-    return detect_rig_map([b.name for b in bones], parents, rig_map=rig_map)
+    return humanoid_match(obj, rig_map)
 
 
 def is_humanoid_armature(obj) -> bool:
-    """True if a rig map recognises every required joint of armature ``obj``."""
-    try:
-        return detect_humanoid(obj).complete
-    except RigError:
-        return False
+    """True if armature ``obj`` is a humanoid other than SMPL-X that can be edited
+    (:func:`.rig_support.rig_support`: every required joint mapped, a writable rig)."""
+    return rig_support(obj).kind == "humanoid"
 
 
 def _frame_range(action) -> tuple[int, int]:
@@ -190,10 +190,10 @@ def write_rig_action(obj, state: Retarget, clip: Clip, name: str, *, source_acti
     (an :class:`~.edit_keys.KeyReduction`) and ``edit_range``: key the changed bones like
     :func:`~.action_io.write_action` does (reduced Bézier keys inside the range, the source's keys
     outside); ``None``: every frame, with ``interpolation``."""
-    if state.match.family == "rigify" and "torso" in obj.pose.bones:  # a generated Rigify rig: its controls
+    if rigify_prefix(obj, state.match) is not None:  # a generated Rigify rig: its controls
         return write_rigify_fk_action(obj, state, clip, name, source_action=source_action, assign=assign,
                                       keys=keys, edit_range=edit_range)
-    driven = [b for b in state.mapped_bones if len(obj.pose.bones[b].constraints)]
+    driven = driven_bones(obj, state.mapped_bones)
     if driven:
         raise RigError(f"Armature '{obj.name}': the bones {', '.join(driven[:4])}{', ...' if len(driven) > 4 else ''} "
                        "are driven by constraints, so keys on them would not play; writing onto a control rig is "
@@ -305,23 +305,6 @@ def _finish(writer, obj, report, assign):
 # --------------------------------------------------------------------------------------
 # Control rigs (Rigify): write where the rig is animated
 # --------------------------------------------------------------------------------------
-#: Rigify human: ORG bone (without ``ORG-``) -> the control that moves it in FK mode, by level
-#: (the ORG bones of one level do not depend on each other's controls, so a level is solved at once).
-RIGIFY_FK_LEVELS = (
-    (("spine", "torso"),),
-    (("spine.003", "chest"), ("thigh.L", "thigh_fk.L"), ("thigh.R", "thigh_fk.R")),
-    (("spine.004", "neck"), ("shoulder.L", "shoulder.L"), ("shoulder.R", "shoulder.R"),
-     ("shin.L", "shin_fk.L"), ("shin.R", "shin_fk.R")),
-    (("spine.006", "head"), ("upper_arm.L", "upper_arm_fk.L"), ("upper_arm.R", "upper_arm_fk.R"),
-     ("foot.L", "foot_fk.L"), ("foot.R", "foot_fk.R")),
-    (("forearm.L", "forearm_fk.L"), ("forearm.R", "forearm_fk.R")),
-    (("hand.L", "hand_fk.L"), ("hand.R", "hand_fk.R")),
-)
-RIGIFY_FK_CONTROLS = tuple(pair for level in RIGIFY_FK_LEVELS for pair in level)
-#: Rigify's IK/FK switches (1.0 = FK) on the limbs' parent bones.
-RIGIFY_IK_FK = ("upper_arm_parent.L", "upper_arm_parent.R", "thigh_parent.L", "thigh_parent.R")
-
-
 def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, source_action=None, passes: int = 1,
                            assign: bool = True, keys=None, edit_range=None):
     """Key ``clip`` on a generated Rigify rig's FK controls (``torso``, ``chest``, ``neck``, ``head``,
@@ -342,7 +325,7 @@ def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, sourc
         source_action = bpy.data.actions.get(state.motion.meta.get("action", "")) or compat.assigned_action(obj)
     motion = state.motion
     pose_bones = obj.pose.bones
-    prefix = state.match.prefix
+    prefix = rigify_prefix(obj, state.match) or ""
     pairs = [(prefix + org, ctrl) for org, ctrl in RIGIFY_FK_CONTROLS
              if prefix + org in pose_bones and ctrl in pose_bones]
     if len(pairs) < len(RIGIFY_FK_CONTROLS):

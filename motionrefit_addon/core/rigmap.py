@@ -36,7 +36,8 @@ from typing import Iterable, Sequence
 from .skeleton import JOINT_NAMES, PARENTS
 
 __all__ = ["RigMap", "RigMatch", "RigMapError", "BODY_JOINTS", "REQUIRED_BODY_JOINTS", "RIGMAP_DIR",
-           "builtin_maps", "load_rig_map", "match_rig", "detect_rig_map", "mirror_name", "save_rig_map"]
+           "builtin_maps", "load_rig_map", "match_rig", "detect_rig_map", "mirror_name", "save_rig_map",
+           "override_match", "FINGER_JOINTS"]
 
 RIGMAP_DIR = Path(__file__).resolve().parent.parent / "rigmaps"
 BODY_JOINTS: tuple[str, ...] = JOINT_NAMES[:22]
@@ -151,12 +152,18 @@ def load_rig_map(path: str | Path) -> RigMap:
     return RigMap.from_dict(data, str(path))
 
 
-def save_rig_map(mapping: dict, path: str | Path, *, label: str = "custom mapping") -> Path:
-    """Write an explicit ``{joint: bone}`` mapping as a rig map file (a preset) and return its path."""
+def save_rig_map(mapping: dict, path: str | Path, *, label: str = "custom mapping",
+                 rest_hand_frames: dict | None = None) -> Path:
+    """Write an explicit ``{joint: bone}`` mapping as a rig map file (a preset: the same format as the
+    built-in ``rigmaps/*.json``, loadable with ``rig_map=path`` / ``--rig-map FILE``) and return its path.
+    ``rest_hand_frames``: the detected family's, for rigs whose rest pose is not a T/A-pose."""
     path = Path(path)
     data = {"family": path.stem, "label": label, "priority": 0,
             "joints": {j: [mapping[j]] for j in JOINT_NAMES if mapping.get(j)}}
+    if rest_hand_frames:
+        data["rest_hand_frames"] = {k: [list(map(float, row)) for row in v] for k, v in rest_hand_frames.items()}
     RigMap.from_dict(data, str(path))  # validate
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
     return path
 
@@ -215,6 +222,20 @@ class RigMatch:
                                                      if len(self.unmapped) > 12 else "")
             lines.append(f"  kept as they are: {shown}")
         return "\n".join(lines)
+
+    def short_reason(self) -> str:
+        """One short line saying why the rig cannot be retargeted ("" when it can): for a panel's
+        disabled button, a poll message or a one-line log."""
+        if self.complete:
+            return ""
+        n = len(self.missing)
+        if n > len(REQUIRED_BODY_JOINTS) // 2:
+            return (f"Not a humanoid rig: {n} of {len(REQUIRED_BODY_JOINTS)} joints unmatched "
+                    "\u2014 set them under Rig Mapping")
+        if self.problems:
+            return f"Rig mapping problem: {self.problems[0]}"
+        shown = ", ".join(self.missing[:3]) + (", ..." if n > 3 else "")
+        return f"{n} of {len(REQUIRED_BODY_JOINTS)} joints unmatched ({shown}) \u2014 set them under Rig Mapping"
 
     def require_complete(self, what: str = "the rig") -> "RigMatch":
         """Raise :class:`RigMapError` naming every missing joint unless the match is complete."""
@@ -276,7 +297,13 @@ def match_rig(bone_names: Iterable[str], rig_map: RigMap, parents: dict | None =
         if pick is not None:
             bones[joint] = pick
             used.add(pick)
-    problems = []
+    return _finish_match(rig_map, names, bones, prefix, parents)
+
+
+def _finish_match(rig_map: RigMap, names: Sequence[str], bones: dict, prefix: str, parents: dict | None,
+                  problems: Sequence[str] = ()) -> RigMatch:
+    """The :class:`RigMatch` for ``bones`` (joint -> bone): hierarchy check, missing and unmapped."""
+    problems = list(problems)
     if parents is not None:
         # The nearest mapped bone above each mapped bone must play an SMPL-X ancestor of its joint
         # (a left knee under the right hip is a wrong match); unmapped bones in between (folded
@@ -295,10 +322,37 @@ def match_rig(bone_names: Iterable[str], rig_map: RigMap, parents: dict | None =
             if b is not None and b in joint_of and joint_of[b] not in ancestors:
                 problems.append(f"bone {bone!r} ({joint}) hangs below {b!r} ({joint_of[b]}), "
                                 f"which is not one of its SMPL-X parents")
+    used = set(bones.values())
     missing = tuple(j for j in REQUIRED_BODY_JOINTS if j not in bones)
     optional = tuple(j for j in ("spine2",) + FINGER_JOINTS if j not in bones)
     unmapped = tuple(n for n in names if n not in used)
-    return RigMatch(rig_map, bones, missing, optional, prefix, unmapped, tuple(problems))
+    return RigMatch(rig_map, dict(bones), missing, optional, prefix, unmapped, tuple(problems))
+
+
+def override_match(match: RigMatch, mapping: dict, bone_names: Iterable[str],
+                   parents: dict | None = None) -> RigMatch:
+    """``match`` with the joints of ``mapping`` (``{joint: bone}``, e.g. what the user picked in the
+    Rig Mapping panel; an empty bone leaves the detected one) set to those bones. The family, prefix
+    and rest hand frames stay the detected map's; a bone picked for one joint is taken from any
+    other joint that had it; a bone the rig does not have is reported as a problem."""
+    names = list(bone_names)
+    present = set(names)
+    bones = dict(match.bones)
+    problems = []
+    for joint, bone in mapping.items():
+        if joint not in JOINT_NAMES:
+            raise RigMapError(f"{joint!r} is not an SMPL-X joint name (e.g. pelvis, left_hip, left_index1)")
+        if not bone:
+            continue
+        if bone not in present:
+            problems.append(f"bone {bone!r} (set for {joint}) is not in the rig")
+            bones.pop(joint, None)
+            continue
+        for other, b in list(bones.items()):
+            if b == bone and other != joint:
+                del bones[other]
+        bones[joint] = bone
+    return _finish_match(match.rig_map, names, bones, match.prefix, parents, problems)
 
 
 def detect_rig_map(bone_names: Iterable[str], parents: dict | None = None, *,

@@ -8,7 +8,8 @@ import random
 import pytest
 
 from motionrefit_addon.core.rigmap import (BODY_JOINTS, REQUIRED_BODY_JOINTS, RigMapError, builtin_maps,
-                                           detect_rig_map, load_rig_map, mirror_name, save_rig_map)
+                                           detect_rig_map, load_rig_map, mirror_name, override_match,
+                                           save_rig_map)
 
 # Real bone names (public rigs): the Mixamo Y Bot, Epic's UE4 mannequin, UE5 Manny, CMU 01_02.bvh,
 # a generated Rigify human (ORG/DEF/MCH and controls), Auto-Rig Pro deform bones, VRM.
@@ -126,3 +127,29 @@ def test_user_map_file_round_trip(tmp_path):
     (tmp_path / "broken.json").write_text("{")
     with pytest.raises(RigMapError, match="not valid JSON"):
         load_rig_map(tmp_path / "broken.json")
+
+
+def test_short_reason_and_user_overrides():
+    """What the Edit button says on a rig it cannot edit, and the Rig Mapping panel's picks on top of
+    detection: missing joints filled, a wrong pick reported, a bone taken from the joint that had it."""
+    assert detect_rig_map(MIXAMO).short_reason() == ""
+    chain = ["Bone", "Bone.001", "Bone.002"]
+    assert detect_rig_map(chain).short_reason() == (
+        f"Not a humanoid rig: {len(REQUIRED_BODY_JOINTS)} of {len(REQUIRED_BODY_JOINTS)} joints unmatched "
+        "\u2014 set them under Rig Mapping")
+    names = [{"LeftUpLeg": "Oberschenkel_L", "RightHand": "Handgelenk_R"}.get(n, n) for n in MIXAMO]
+    match = detect_rig_map(names)
+    assert match.missing == ("left_hip", "right_wrist")
+    assert match.short_reason() == ("2 of 21 joints unmatched (left_hip, right_wrist) \u2014 set them under "
+                                    "Rig Mapping")
+    fixed = override_match(match, {"left_hip": "Oberschenkel_L", "right_wrist": "Handgelenk_R"}, names)
+    assert fixed.complete and fixed.family == "mixamo" and fixed.bones["left_hip"] == "Oberschenkel_L"
+    assert "Oberschenkel_L" not in fixed.unmapped
+    # a bone the rig lacks is a problem, named; an empty pick keeps detection's bone
+    wrong = override_match(fixed, {"left_knee": "Knie_L", "pelvis": ""}, names)
+    assert not wrong.complete and "'Knie_L'" in wrong.short_reason() and wrong.bones["pelvis"] == "Hips"
+    # a bone picked for another joint leaves the joint that had it
+    moved = override_match(fixed, {"spine3": "Spine1"}, names)
+    assert moved.bones["spine3"] == "Spine1" and moved.bones.get("spine2") != "Spine1"
+    with pytest.raises(RigMapError, match="not an SMPL-X joint"):
+        override_match(fixed, {"hips": "Hips"}, names)

@@ -266,7 +266,7 @@ def test_failing_edit_leaves_scene_unchanged(rig_with_action, tiny_weights, tmp_
         other = bpy.data.objects.new("Chain", arm)
         bpy.context.scene.collection.objects.link(other)
         bpy.context.view_layer.objects.active = other
-        expected = "SMPL-X"
+        expected = "poll.. Not a humanoid rig"  # the Edit button is disabled with the reason (rig_support)
     state = scene_state(obj)
     curves = fcurve_snapshot(source, obj)
     with pytest.raises(RuntimeError, match=expected):
@@ -275,7 +275,7 @@ def test_failing_edit_leaves_scene_unchanged(rig_with_action, tiny_weights, tmp_
     after = fcurve_snapshot(source, obj)
     assert all(np.array_equal(curves[k], after[k]) for k in curves)
     rt = bpy.context.window_manager.motionrefit_runtime
-    assert rt.last_message_is_error and not rt.running
+    assert (rt.last_message_is_error or case == "not smplx") and not rt.running
 
 
 def test_failure_while_storing_rolls_back(rig_with_action, tiny_weights):
