@@ -31,7 +31,7 @@ SETTING_OPTIONS = {"frames": ("frames", "--frames"), "seed": ("seed", "--seed"),
                    "key_tolerance": ("key_tolerance_deg", "--key-tolerance"),
                    "key_tolerance_cm": ("key_tolerance_cm", "--key-tolerance-cm")}
 #: Batch keys that are not edit settings: the files and where in them.
-FILE_KEYS = ("input", "instruction", "output", "object", "action", "in_place")
+FILE_KEYS = ("input", "instruction", "output", "object", "action", "in_place", "rig_map")
 #: Batch keys of the run itself: ``variations`` (``--variations``), candidates sampled in one batched run.
 RUN_KEYS = ("variations",)
 JOB_KEYS = frozenset(FILE_KEYS) | frozenset(SETTING_OPTIONS) | frozenset(RUN_KEYS)
@@ -97,16 +97,25 @@ def _need_bpy(what: str):
 def load_bvh_clip(path: str | Path, rig_map: str | None = "auto"):
     """A Clip from a BVH: SMPL-X-tree BVHs directly, any other humanoid skeleton through the rig
     maps (``rig_map``: ``"auto"``, a family name or a map file; see ``io/humanoid_bvh.py``)."""
+    return load_bvh(path, rig_map)[0]
+
+
+def load_bvh(path: str | Path, rig_map: str | None = "auto", *, own_skeleton: bool = False):
+    """``(clip, retarget state or None, BvhMotion)`` of a BVH (see :func:`load_bvh_clip`). With
+    ``own_skeleton`` (a .bvh output on the input's own hierarchy) a humanoid that is not on the SMPL-X
+    tree is always retargeted on its own proportions, so the state that writes it back exists (a Bandai
+    file then skips the dataset's own loader onto the neutral skeleton)."""
     from .io.bvh import BvhError, bvh_to_clip, read_bvh
 
     motion = read_bvh(path)
+    state = None
     if "pelvis" in motion.names and rig_map in (None, "auto"):
         clip = bvh_to_clip(motion)
     else:
         from .core.rigmap import RigMapError
         from .io.humanoid_bvh import load_humanoid_bvh
         try:
-            clip = load_humanoid_bvh(path, rig_map, motion=motion)[0]
+            clip, state, _ = load_humanoid_bvh(path, rig_map, motion=motion, generic=own_skeleton)
         except RigMapError as exc:
             from .io.bandai import BANDAI_TO_SMPLX
             missing = list(dict.fromkeys(n for names in BANDAI_TO_SMPLX.values() for n in names
@@ -119,7 +128,8 @@ def load_bvh_clip(path: str | Path, rig_map: str | None = "auto"):
                            "export it as a BVH with SMPL-X joint names") from exc
     # BVH stores the frame time with a few decimals (0.03333333 s): snap to the whole rate it means
     fps = round(clip.fps) if abs(clip.fps - round(clip.fps)) < 1e-3 * clip.fps else clip.fps
-    return clip.with_(fps=float(fps), start_frame=FIRST_FILE_FRAME, meta={**clip.meta, "name": Path(path).stem})
+    clip = clip.with_(fps=float(fps), start_frame=FIRST_FILE_FRAME, meta={**clip.meta, "name": Path(path).stem})
+    return clip, state, motion
 
 
 @dataclass
@@ -129,10 +139,15 @@ class Loaded:
     name: str                     # the source action's (or file's) name
     obj_name: str | None = None
     action_name: str | None = None
+    rig_map: str | None = "auto"  # how a non-SMPL-X armature or BVH was mapped (written back the same way)
+    rig_state: Any = None         # a non-SMPL-X BVH's Retarget (a .bvh output goes on its own hierarchy)
+    bvh: Any = None               # ... and its BvhMotion
 
 
 def load_input(path: str | Path, object_name: str | None = None, action_name: str | None = None,
-               rig_map: str | None = "auto") -> Loaded:
+               rig_map: str | None = "auto", *, own_skeleton: bool = False) -> Loaded:
+    """Read an input file; ``own_skeleton``: a .bvh input that is not on the SMPL-X tree keeps what writes
+    the edit back on its own hierarchy (:func:`load_bvh`)."""
     path = Path(path)
     kind = _suffix(path)
     if kind not in INPUT_SUFFIXES:
@@ -142,14 +157,16 @@ def load_input(path: str | Path, object_name: str | None = None, action_name: st
     if kind != ".blend" and (object_name or action_name):
         raise UsageError("--object/--action only apply to .blend inputs")
     if kind == ".bvh":
-        return Loaded(load_bvh_clip(path, rig_map), "bvh", path.stem)
+        clip, state, motion = load_bvh(path, rig_map, own_skeleton=own_skeleton)
+        return Loaded(clip, "bvh", path.stem, rig_map=rig_map, rig_state=state, bvh=motion if state else None)
     if kind == ".npz":
         from .io.npz import read_npz
         return Loaded(read_npz(path).with_(start_frame=FIRST_FILE_FRAME), "npz", path.stem)
     blend_io = _need_bpy("reading .blend files")
     blend_io.open_blend(path)
-    obj, action, clip = blend_io.read_blend_clip(object_name, action_name)
-    return Loaded(clip.with_(meta={**clip.meta, "name": action.name}), "blend", action.name, obj.name, action.name)
+    obj, action, clip = blend_io.read_blend_clip(object_name, action_name, rig_map)
+    return Loaded(clip.with_(meta={**clip.meta, "name": action.name}), "blend", action.name, obj.name, action.name,
+                  rig_map)
 
 
 def write_output(loaded: Loaded, edited, output: str | Path) -> Path:
@@ -161,10 +178,13 @@ def write_output(loaded: Loaded, edited, output: str | Path) -> Path:
         blend_io = _need_bpy("writing .blend files")
         from .blender.edited_action import write_edited_action
         obj, source = _blend_target(loaded, blend_io)
-        write_edited_action(obj, source, edited)
+        write_edited_action(obj, source, edited, rig_map=_blend_rig_map(loaded))
         return blend_io.save_blend_atomic(output)
     if kind not in WRITERS:
         raise UsageError(f"output {output.name!r}: unsupported type; use one of {', '.join(OUTPUT_SUFFIXES)}")
+    if kind == ".bvh" and loaded.rig_state is not None:  # a humanoid BVH: back on its own skeleton
+        from .io.humanoid_bvh import write_rig_bvh
+        return write_rig_bvh(loaded.bvh, loaded.rig_state, edited, output)
     name = f"{loaded.name} | {' '.join(str(edited.meta.get('instruction', '')).split())}"
     return write_clip(edited.with_(meta={**edited.meta, "name": name}), output)
 
@@ -190,9 +210,15 @@ def write_variations(loaded: Loaded, results: list, output: str | Path) -> list[
         blend_io = _need_bpy("writing .blend files")
         from .blender.edited_action import write_edited_actions
         obj, source = _blend_target(loaded, blend_io)
-        write_edited_actions(obj, source, results)
+        write_edited_actions(obj, source, results, rig_map=_blend_rig_map(loaded))
         return [blend_io.save_blend_atomic(output)]
     return [write_output(loaded, r, path) for r, path in zip(results, variation_outputs(output, len(results)))]
+
+
+def _blend_rig_map(loaded: Loaded):
+    """How a .blend input's armature was mapped (written back the same way); ``None`` for file inputs, which
+    are keyed on the neutral rig."""
+    return loaded.rig_map if loaded.kind == "blend" else None
 
 
 def _blend_target(loaded: Loaded, blend_io):
@@ -215,7 +241,7 @@ class Job:
     object: str | None = None
     action: str | None = None
     in_place: bool = False
-    rig_map: str = "auto"         # bone map for a non-SMPL-X .bvh input (see load_bvh_clip)
+    rig_map: str = "auto"         # bone map for a non-SMPL-X .bvh or .blend input (see check_rig_map)
     variations: int = 1           # candidates sampled in one batched run (seeds seed .. seed + N - 1)
 
     @property
@@ -277,7 +303,30 @@ def make_job(input: str | Path, instruction: str, output: str | Path | None, set
         raise UsageError(f"output {dst.name!r}: unsupported type; use one of {', '.join(OUTPUT_SUFFIXES)}")
     if _suffix(src) != ".blend" and (object or action):
         raise UsageError("--object/--action only apply to .blend inputs")
-    return Job(src, instruction, dst, settings, object, action, in_place, rig_map or "auto", variations)
+    rig_map = check_rig_map(rig_map, resolve)
+    return Job(src, instruction, dst, settings, object, action, in_place, rig_map, variations)
+
+
+def check_rig_map(rig_map, resolve=lambda p: Path(p)) -> str:
+    """``rig_map`` (``--rig-map``, a batch job's ``"rig_map"``) checked: ``"auto"`` (also for ``None``), a
+    built-in family name, or a rig map JSON file (resolved with ``resolve``; it must exist and parse)."""
+    from .core.rigmap import RigMapError, builtin_maps, load_rig_map
+    if rig_map in (None, "", "auto"):
+        return "auto"
+    if not isinstance(rig_map, (str, os.PathLike)):
+        raise UsageError(f"rig_map must be \"auto\", a rig family or a JSON file, got {rig_map!r}")
+    families = [m.family for m in builtin_maps()]
+    if str(rig_map) in families:
+        return str(rig_map)
+    path = resolve(rig_map)
+    if not Path(path).is_file():
+        raise UsageError(f"rig map {str(rig_map)!r}: no such file, and not a rig family ({', '.join(families)}, "
+                         "or auto)")
+    try:
+        load_rig_map(path)
+    except RigMapError as exc:
+        raise UsageError(str(exc)) from None
+    return str(path)
 
 
 def _progress_printer(label: str, quiet: bool):
@@ -298,7 +347,8 @@ def run_job(job: Job, editor, quiet: bool = False) -> JobResult:
     failures (returns ``ok=False`` with the message)."""
     t0 = time.perf_counter()
     try:
-        loaded = load_input(job.input, job.object, job.action, job.rig_map)
+        loaded = load_input(job.input, job.object, job.action, job.rig_map,
+                            own_skeleton=_suffix(job.output) == ".bvh")
         show = _progress_printer(job.input.name, quiet)
         if job.variations == 1:
             results = [editor.edit(loaded.clip, job.instruction, job.settings, progress=show)]

@@ -177,6 +177,23 @@ def from_euler(angles: np.ndarray, order: str) -> np.ndarray:
     return q
 
 
+def matrix_to_euler(m: np.ndarray, order: str) -> np.ndarray:
+    """The inverse of :func:`from_euler` for three distinct axes: rotation matrices ``(..., 3, 3)`` to
+    angles ``(..., 3)`` in radians about ``order[0]``, ``order[1]``, ``order[2]`` with
+    ``R = R_order[0] @ R_order[1] @ R_order[2]``; the middle angle in [-pi/2, pi/2] (at gimbal lock the
+    last angle is 0)."""
+    if len(order) != 3 or len(set(order)) != 3 or set(order) - set("XYZ"):
+        raise ValueError(f"matrix_to_euler needs three distinct axes such as 'ZXY', got {order!r}")
+    m = np.asarray(m, dtype=np.float64)
+    i, j, k = ("XYZ".index(c) for c in order)
+    s = 1.0 if (j - i) % 3 == 1 else -1.0        # +1 for XYZ, YZX, ZXY; -1 for the others
+    b = np.arcsin(np.clip(s * m[..., i, k], -1.0, 1.0))
+    regular = np.cos(b) > 1e-9
+    a = np.where(regular, np.arctan2(-s * m[..., j, k], m[..., k, k]), np.arctan2(s * m[..., k, j], m[..., j, j]))
+    c = np.where(regular, np.arctan2(-s * m[..., i, j], m[..., i, i]), 0.0)
+    return np.stack([a, b, c], axis=-1)
+
+
 def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Rotation angle (radians) of ``a^-1 b``, shape ``(...)``."""
     d = np.abs(np.sum(normalize(a) * normalize(b), axis=-1))

@@ -156,15 +156,7 @@ def euler_to_quaternions(angles_deg: np.ndarray, order: str) -> np.ndarray:
 
 def quaternions_to_euler_zxy(q: np.ndarray) -> np.ndarray:
     """wxyz quaternions ``(..., 4)`` to ``(..., 3)`` degrees ``(z, x, y)`` with ``R = Rz Rx Ry``."""
-    m = Q.to_matrix(q)
-    sx = np.clip(m[..., 2, 1], -1.0, 1.0)
-    x = np.arcsin(sx)
-    cx = np.cos(x)
-    regular = cx > 1e-9
-    y = np.where(regular, np.arctan2(-m[..., 2, 0], m[..., 2, 2]), 0.0)
-    z = np.where(regular, np.arctan2(-m[..., 0, 1], m[..., 1, 1]),
-                 np.arctan2(m[..., 1, 0], m[..., 0, 0]))  # gimbal lock: put everything in z
-    return np.degrees(np.stack([z, x, y], axis=-1))
+    return np.degrees(Q.matrix_to_euler(Q.to_matrix(q), "ZXY"))
 
 
 # ----------------------------------------------------------------------------- parsing

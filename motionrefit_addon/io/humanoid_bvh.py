@@ -101,3 +101,91 @@ def load_humanoid_bvh(path: str | Path, rig_map: str | Path | RigMap | None = "a
         scale, unit = guess_bvh_scale(motion, match)
     clip, state = rig_to_clip(bvh_rig_motion(motion, scale), match)
     return clip.with_(meta={**clip.meta, "bvh_unit": unit, "bvh_scale": scale}), state, match
+
+
+def rig_bvh_text(motion: BvhMotion, state: Retarget, clip: Clip) -> str:
+    """A BVH on ``motion``'s own hierarchy (names, offsets, channel orders, End Sites) animated by
+    ``clip`` -- the clip :func:`load_humanoid_bvh` read from it, possibly edited, same frames -- through
+    :func:`..core.retarget.clip_to_rig`. Joints the edit left alone keep their channel values exactly
+    (fingers, twist bones, folded spine joints, a root above the hips); changed joints get Euler angles
+    in their own channel order (continuous over time) and, where the file has position channels,
+    positions. Raises :class:`~..core.retarget.RetargetError` if a changed joint lacks the channels."""
+    from ..core import quaternion as Q
+    from ..core.retarget import RetargetError, clip_to_rig
+    if tuple(state.motion.names) != tuple(motion.names):
+        raise RetargetError("the retarget state was not read from this BVH (its joints differ)")
+    rot, loc, changed = clip_to_rig(state, clip)
+    frames = np.array(motion.frames, dtype=np.float64, copy=True)
+    pos_axes = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
+    for j in np.nonzero(changed)[0]:
+        chans = motion.channels[j]
+        start = motion._columns[j]
+        rot_cols = [(k, c[0]) for k, c in enumerate(chans) if c.endswith("rotation")]
+        pos_cols = [(k, pos_axes[c]) for k, c in enumerate(chans) if c in pos_axes]
+        new_rot = not np.allclose(rot[:, j], state.motion.basis_rot[:, j], atol=1e-9, rtol=0)
+        new_loc = not np.allclose(loc[:, j], state.motion.basis_loc[:, j], atol=1e-9 / state.motion.scale, rtol=0)
+        if new_rot:
+            if len(rot_cols) != 3:
+                raise RetargetError(f"BVH joint {motion.names[j]!r} has no three rotation channels but the edit "
+                                    "rotates it")
+            order = "".join(axis for _, axis in rot_cols)
+            angles = np.unwrap(Q.matrix_to_euler(rot[:, j], order), axis=0)
+            for (k, _), column in zip(rot_cols, angles.T):
+                frames[:, start + k] = np.degrees(column)
+        if new_loc:
+            if len(pos_cols) != 3:
+                raise RetargetError(f"BVH joint {motion.names[j]!r} has no position channels but the edit moves "
+                                    "it (the pelvis joint needs Xposition Yposition Zposition)")
+            value = loc[:, j] + motion.offsets[j]
+            for k, axis in pos_cols:
+                frames[:, start + k] = value[:, axis]
+    return _hierarchy_text(motion) + "".join(
+        ["MOTION\n", f"Frames: {motion.num_frames}\n", f"Frame Time: {motion.frame_time:.8f}\n"]
+        + [" ".join(f"{v:.6f}" for v in row) + "\n" for row in frames])
+
+
+def _hierarchy_text(motion: BvhMotion) -> str:
+    """The HIERARCHY section of ``motion`` (parents precede children, as read)."""
+    children: dict[int, list[int]] = {j: [] for j in range(motion.num_joints)}
+    for j, p in enumerate(motion.parents):
+        if p >= 0:
+            children[p].append(j)
+    lines = ["HIERARCHY"]
+
+    def fmt(v) -> str:
+        return " ".join(f"{x:.6f}" for x in v)
+
+    def emit(j: int, depth: int) -> None:
+        ind = "  " * depth
+        lines.append(f"{ind}{'ROOT' if motion.parents[j] < 0 else 'JOINT'} {motion.names[j]}")
+        lines.append(f"{ind}{{")
+        lines.append(f"{ind}  OFFSET {fmt(motion.offsets[j])}")
+        chans = motion.channels[j]
+        lines.append(f"{ind}  CHANNELS {len(chans)}" + "".join(f" {c}" for c in chans))
+        for c in children[j]:
+            emit(c, depth + 1)
+        if motion.end_sites[j] is not None:
+            lines.extend([f"{ind}  End Site", f"{ind}  {{", f"{ind}    OFFSET {fmt(motion.end_sites[j])}", f"{ind}  }}"])
+        lines.append(f"{ind}}}")
+
+    for j, p in enumerate(motion.parents):
+        if p < 0:
+            emit(j, 0)
+    return "\n".join(lines) + "\n"
+
+
+def write_rig_bvh(motion: BvhMotion, state: Retarget, clip: Clip, path: str | Path) -> Path:
+    """Write :func:`rig_bvh_text` to ``path`` atomically (a temporary file moved into place)."""
+    import os
+
+    from ..core.atomic import temp_path
+    path = Path(path)
+    text = rig_bvh_text(motion, state, clip)
+    tmp = temp_path(path)
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
