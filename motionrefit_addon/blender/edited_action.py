@@ -15,6 +15,9 @@ Used by the panel's operator (``operators.apply_result``) and by the command lin
 * the keys (:mod:`.edit_keys`): only the bone channels the edit changed get keys, Bézier keys reduced to the
   settings' ``key_tolerance_deg``/``key_tolerance_cm`` inside the edited frames, the source's own keys
   outside; every other F-curve is the source's, copied; what was written is the ``keys`` sub-group;
+* on an armature that is not SMPL-X (:func:`.rig_support.rig_support`: Mixamo, Rigify, BVH imports, a rig
+  completed in the Rig Mapping panel) the edit goes back onto the rig's own bones
+  (:func:`.rig_retarget.write_rig_action`; Rigify: its FK controls);
 * all or nothing: if anything fails half way the previous assignment, the action list and the fake-user
   flags are restored before the error propagates.
 

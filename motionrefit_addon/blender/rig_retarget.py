@@ -314,10 +314,11 @@ def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, sourc
     Per frame the controls are solved level by level (:data:`RIGIFY_FK_LEVELS`, parents first)
     against Blender's own evaluation of the rig (``passes`` sweeps; each sets a control so that its
     ORG bone lands on the target, as the rig's constraints carry it); every other curve (fingers, face, IK controls, tweaks) is copied from
-    the source action. Limit: ``ORG-spine.001/.002`` follow Rigify's own interpolation between
-    ``torso`` and ``chest`` (the ``spine_fk``/tweak controls are left as they are), so an edit that
-    bends the lower spine differently is met only approximately above the waist (3.7 cm at worst on
-    the test's edit; the limbs are then placed from where the chest is).
+    the source action. Limit: ``chest`` is keyed in rotation only, so where ``ORG-spine.003`` sits follows
+    Rigify's own torso-chest interpolation (``MCH-spine.00N``, Copy Transforms 0.5), and ``ORG-spine.001/.002``
+    hang under ``tweak_spine.001/.002``, which are left as they are; an edit that bends the lower spine
+    differently is met only approximately above the waist (4.2 cm at worst on the test's edit with model v2;
+    the whole upper body is offset by where the chest ends up).
     Cost: one evaluation of the rig per level and frame (about 0.1-0.4 s a frame for the human rig).
     ``keys``/``edit_range`` (see :func:`write_rig_action`): only the frames of the range are solved, and the
     controls (and switches) are keyed like every other edit (:mod:`.edit_keys`)."""
