@@ -38,8 +38,8 @@ from .action_io import (_channels, _curve_map, _quaternions_to_mode, _read_rotat
                         _rotation_property, _sample_curves, key_bone_channels)
 from .edit_keys import Channel, bone_of, channel_path, copy_fcurve, write_edit_channels
 from .rig import RigError, object_scale_rotation, scene_fps, scene_of
-from .rig_support import (RIGIFY_FK_CONTROLS, RIGIFY_FK_LEVELS, RIGIFY_IK_FK, driven_bones,  # noqa: F401
-                          humanoid_match, rig_support, rigify_prefix)
+from .rig_support import (RIGIFY_FK_CONTROLS, RIGIFY_FK_LEVELS, RIGIFY_IK_FK,  # noqa: F401
+                          RIGIFY_LOCATION_CONTROLS, driven_bones, humanoid_match, rig_support, rigify_prefix)
 
 __all__ = ["detect_humanoid", "is_humanoid_armature", "write_rigify_fk_action", "RIGIFY_FK_LEVELS", "rig_motion", "read_rig_action", "write_rig_action", "bone_order"]
 
@@ -307,18 +307,21 @@ def _finish(writer, obj, report, assign):
 # --------------------------------------------------------------------------------------
 def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, source_action=None, passes: int = 1,
                            assign: bool = True, keys=None, edit_range=None):
-    """Key ``clip`` on a generated Rigify rig's FK controls (``torso``, ``chest``, ``neck``, ``head``,
-    ``shoulder.*``, ``*_fk.*``) as a NEW action, with the limbs switched to FK (``IK_FK`` = 1) over the
-    clip's frames, so the ``ORG-`` bones (and the ``DEF-`` bones that follow them) take the clip's pose.
+    """Key ``clip`` on a generated Rigify rig's FK controls (``torso``, ``chest``, ``spine_fk.003``, ``neck``,
+    ``head``, ``shoulder.*``, ``*_fk.*``) and the lower spine's tweak bones (``tweak_spine.001/.002``) as a NEW
+    action, with the limbs switched to FK (``IK_FK`` = 1) over the clip's frames, so the ``ORG-`` bones (and
+    the ``DEF-`` bones that follow them) take the clip's pose.
 
     Per frame the controls are solved level by level (:data:`RIGIFY_FK_LEVELS`, parents first)
     against Blender's own evaluation of the rig (``passes`` sweeps; each sets a control so that its
-    ORG bone lands on the target, as the rig's constraints carry it); every other curve (fingers, face, IK controls, tweaks) is copied from
-    the source action. Limit: ``chest`` is keyed in rotation only, so where ``ORG-spine.003`` sits follows
-    Rigify's own torso-chest interpolation (``MCH-spine.00N``, Copy Transforms 0.5), and ``ORG-spine.001/.002``
-    hang under ``tweak_spine.001/.002``, which are left as they are; an edit that bends the lower spine
-    differently is met only approximately above the waist (4.2 cm at worst on the test's edit with model v2;
-    the whole upper body is offset by where the chest ends up).
+    ORG bone lands on the target, as the rig's constraints carry it); every other curve (fingers, face,
+    IK controls, the other tweaks) is copied from the source action. The targets are the clip's joint
+    frames at the clip's joint positions (:func:`..core.retarget.mapped_heads`): Rigify's ORG spine bones
+    do not hang under each other (``ORG-spine.003`` sits under ``tweak_spine.003``/``spine_fk.003`` and the
+    torso-chest interpolation), so ``chest`` gives the chest's rotation, ``spine_fk.003`` (rotation and
+    location) puts it where the clip has it, and the tweaks (rotation and location) bend
+    ``ORG-spine.001/.002``. Every body joint is then met (< 0.01 mm on the test's edit; 4.2 cm above the
+    waist when only torso and chest were keyed).
     Cost: one evaluation of the rig per level and frame (about 0.1-0.4 s a frame for the human rig).
     ``keys``/``edit_range`` (see :func:`write_rig_action`): only the frames of the range are solved, and the
     controls (and switches) are keyed like every other edit (:mod:`.edit_keys`)."""
@@ -333,9 +336,10 @@ def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, sourc
         missing = sorted({c for o, c in RIGIFY_FK_CONTROLS} - {c for _, c in pairs})
         raise RigError(f"Armature '{obj.name}' lacks the Rigify FK controls {', '.join(missing)}: regenerate it "
                        "from the human meta-rig, or bake the edit onto its DEF- bones")
-    from ..core.retarget import world_transforms
+    from ..core.retarget import mapped_heads, world_transforms
     rot, loc, _ = clip_to_rig(state, clip)
     wr, wp = world_transforms(motion.rest_local, motion.parents, rot, loc)
+    wp[:, list(state.bones)] = mapped_heads(state, clip)  # the ORG bones do not hang under each other
     target = {org: np.concatenate([np.concatenate([wr[:, motion.index(org)], wp[:, motion.index(org), :, None]], -1),
                                    np.tile([[[0.0, 0.0, 0.0, 1.0]]], (motion.num_frames, 1, 1))], 1)
               for org, _ in pairs}
@@ -366,7 +370,7 @@ def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, sourc
                         a_ctl = np.array(pose_bones[ctrl].matrix, dtype=np.float64)
                         pb = pose_bones[ctrl]
                         pb.matrix = _mathutils_matrix(target[org][k] @ np.linalg.inv(a_org) @ a_ctl)
-                        if ctrl != "torso":
+                        if ctrl not in RIGIFY_LOCATION_CONTROLS:
                             pb.location = (0.0, 0.0, 0.0)
             layer.update()
             for _, ctrl in pairs:
@@ -384,7 +388,8 @@ def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, sourc
         source_action.use_fake_user = True
     writer = compat.FCurveWriter(name)
     if keys is not None:
-        wanted = [(ctrl, _rotation_property(pose_bones[ctrl])[0]) for _, ctrl in pairs] + [("torso", "location")] \
+        wanted = [(ctrl, _rotation_property(pose_bones[ctrl])[0]) for _, ctrl in pairs] \
+            + [(ctrl, "location") for _, ctrl in pairs if ctrl in RIGIFY_LOCATION_CONTROLS] \
             + [(b, '["IK_FK"]') for b in saved_switch]
         src = _source_channels(obj, source_action, frames.astype(np.float64), wanted)
         new = {}
@@ -429,7 +434,7 @@ def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, sourc
             vals = _quaternions_to_mode(vals, None, "QUATERNION")
         for c in range(vals.shape[1]):
             key(compat.bone_data_path(ctrl, prop), c, ctrl, vals[:, c])
-        if ctrl == "torso":
+        if ctrl in RIGIFY_LOCATION_CONTROLS:
             locs = np.array(locations[ctrl])
             for c in range(3):
                 key(compat.bone_data_path(ctrl, "location"), c, ctrl, locs[:, c])

@@ -28,7 +28,8 @@ from . import compat
 from .rig import RigError, is_smplx_armature
 
 __all__ = ["RigSupport", "rig_support", "humanoid_match", "stored_mapping", "rigify_prefix", "MAPPING_PROPERTY",
-           "driven_bones", "RIGIFY_FK_LEVELS", "RIGIFY_FK_CONTROLS", "RIGIFY_IK_FK"]
+           "driven_bones", "RIGIFY_FK_LEVELS", "RIGIFY_FK_CONTROLS", "RIGIFY_IK_FK",
+           "RIGIFY_LOCATION_CONTROLS"]
 
 #: Name of the armature-data property holding the user's joint -> bone mapping.
 MAPPING_PROPERTY = "motionrefit_rig_mapping"
@@ -38,6 +39,8 @@ MAPPING_PROPERTY = "motionrefit_rig_mapping"
 RIGIFY_FK_LEVELS = (
     (("spine", "torso"),),
     (("spine.003", "chest"), ("thigh.L", "thigh_fk.L"), ("thigh.R", "thigh_fk.R")),
+    (("spine.003", "spine_fk.003"),),
+    (("spine.001", "tweak_spine.001"), ("spine.002", "tweak_spine.002")),
     (("spine.004", "neck"), ("shoulder.L", "shoulder.L"), ("shoulder.R", "shoulder.R"),
      ("shin.L", "shin_fk.L"), ("shin.R", "shin_fk.R")),
     (("spine.006", "head"), ("upper_arm.L", "upper_arm_fk.L"), ("upper_arm.R", "upper_arm_fk.R"),
@@ -46,6 +49,10 @@ RIGIFY_FK_LEVELS = (
     (("hand.L", "hand_fk.L"), ("hand.R", "hand_fk.R")),
 )
 RIGIFY_FK_CONTROLS = tuple(pair for level in RIGIFY_FK_LEVELS for pair in level)
+#: The controls keyed with their location too: ``torso`` (the pelvis path), ``spine_fk.003`` (the parent of
+#: ``ORG-spine.003``: where the chest sits, which ``chest`` alone leaves to Rigify's torso-chest interpolation)
+#: and the lower spine's tweak bones (the parents of ``ORG-spine.001/.002``).
+RIGIFY_LOCATION_CONTROLS = ("torso", "spine_fk.003", "tweak_spine.001", "tweak_spine.002")
 #: Rigify's IK/FK switches (1.0 = FK) on the limbs' parent bones.
 RIGIFY_IK_FK = ("upper_arm_parent.L", "upper_arm_parent.R", "thigh_parent.L", "thigh_parent.R")
 

@@ -47,7 +47,8 @@ from .fk import forward_kinematics_arrays
 from .rigmap import RigMapError, RigMatch
 from .skeleton import JOINT_INDEX, JOINT_NAMES, KEYPOINT_JOINTS, NEUTRAL_OFFSETS, NUM_JOINTS, PARENTS, Skeleton
 
-__all__ = ["RigMotion", "Retarget", "rig_to_clip", "clip_to_rig", "world_transforms", "RetargetError"]
+__all__ = ["RigMotion", "Retarget", "rig_to_clip", "clip_to_rig", "world_transforms", "RetargetError",
+           "mapped_heads"]
 
 _SLOT = {j: k for k, j in enumerate(KEYPOINT_JOINTS)}
 _ANKLE_HEIGHT = 0.075
@@ -347,3 +348,15 @@ def clip_to_rig(state: Retarget, clip: Clip) -> tuple[np.ndarray, np.ndarray, np
             target[b] = delta @ target[b]
     basis_rot, basis_loc, changed, _ = solve()
     return basis_rot, basis_loc, changed
+
+
+def mapped_heads(state: Retarget, clip: Clip) -> np.ndarray:
+    """``(F, n, 3)``: where ``clip`` puts the head of each mapped bone (``state.bones`` order), in the
+    rig's armature space and units -- the clip's joint positions, which :func:`rig_to_clip` placed on
+    the bone heads. A control rig whose mapped bones do not hang under each other (Rigify's ``ORG-spine.003``
+    sits under its tweak and FK chain, not under ``ORG-spine.002``) needs these: FK of
+    :func:`clip_to_rig`'s bases places such a bone through the unmapped chain's source pose."""
+    motion = state.motion
+    pos_c, _ = forward_kinematics_arrays(clip.skeleton, clip.rotations, clip.root_positions, joints=22)
+    K, s, o = np.asarray(motion.to_model, dtype=np.float64), float(motion.scale), np.asarray(motion.origin)
+    return ((pos_c[:, list(state.joints)] - o) / s) @ K

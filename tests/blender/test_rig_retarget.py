@@ -370,11 +370,9 @@ def test_rigify_rig_round_trip_and_edit_on_its_fk_controls(rigify_file):
     got = evaluated_joints(rig, state, frames)
     assert np.abs(joint_positions(edited)[:, :22] - joint_positions(clip)[:, :22]).max() > 0.02
     err = np.abs(got - joint_positions(edited)[:, :22]).max(axis=(0, 2))
-    # Legs and pelvis exactly; above the waist within 5 cm (4.2 cm for model v2's edit, 3.7 for step-7868's):
-    # ORG-spine.001/.002 follow Rigify's own torso-chest interpolation (the spine FK/tweak controls are not
-    # written yet), see the README. The error grows with how much the edit bends the spine.
-    legs = [JOINT_INDEX[f"{s}_{j}"] for s in ("left", "right") for j in ("hip", "knee", "ankle", "foot")]
-    assert err[[0] + legs].max() < 0.01 and err.max() < 0.05
+    # Every body joint within 1 mm (< 0.01 mm measured; 4.2 cm above the waist before the chest's FK control
+    # and the lower spine's tweaks were written from the clip's joint positions)
+    assert err.max() < 1e-3
     curves = {(fc.data_path, fc.array_index): fc for fc in compat.action_fcurves(action, rig)}
     assert curves[('pose.bones["upper_arm_parent.L"]["IK_FK"]', 0)].evaluate(10) == 1.0
     finger = [fc for fc in compat.action_fcurves(source, rig) if '"f_index.01.L"' in fc.data_path]
@@ -382,6 +380,30 @@ def test_rigify_rig_round_trip_and_edit_on_its_fk_controls(rigify_file):
     for fc in finger:  # a bone the edit does not drive keeps its source keys
         new = curves[(fc.data_path, fc.array_index)]
         assert [tuple(k.co) for k in new.keyframe_points] == [tuple(k.co) for k in fc.keyframe_points]
+
+
+def test_rigify_spine_bend_is_met_exactly(rigify_file):
+    """A lower-spine bend the torso-chest interpolation cannot make (spine1 and spine2 each 20 degrees
+    forward): the chest's FK control carries the chest to where the clip puts it, the tweaks bend
+    ORG-spine.001/.002, and the whole upper body follows (4-16 cm off when only torso and chest were keyed)."""
+    from motionrefit_addon.blender.rig_retarget import write_rigify_fk_action
+    from motionrefit_addon.core import quaternion as Q
+
+    bpy.ops.wm.open_mainfile(filepath=str(rigify_file))
+    rig = bpy.data.objects["rig"]
+    key_rigify_fk_motion(rig)
+    clip, state = read_rig_action(rig)
+    rot = clip.rotations.copy()
+    for j in ("spine1", "spine2"):
+        rot[:, JOINT_INDEX[j]] = Q.multiply(Q.from_axis_angle(np.array([0.35, 0.0, 0.1])), rot[:, JOINT_INDEX[j]])
+    bent = clip.with_(rotations=rot)
+    action = write_rigify_fk_action(rig, state, bent, "bent")
+    got = evaluated_joints(rig, state, clip.frame_numbers)
+    assert np.abs(joint_positions(bent)[:, :22] - joint_positions(clip)[:, :22]).max() > 0.1
+    assert np.abs(got - joint_positions(bent)[:, :22]).max() < 1e-3
+    paths = {fc.data_path for fc in compat.action_fcurves(action, rig)}
+    assert {'pose.bones["spine_fk.003"].location', 'pose.bones["tweak_spine.001"].rotation_euler',
+            'pose.bones["tweak_spine.002"].location'} <= paths
 
 
 def test_cli_edits_a_rigify_blend_on_its_fk_controls(rigify_file, tmp_path, capsys):

@@ -166,3 +166,21 @@ def test_cli_rig_map_option(takes, tmp_path, capsys):
     from motionrefit_addon.io.npz import read_npz
     a, c = read_npz(tmp_path / "a.npz"), read_npz(tmp_path / "c.npz")
     assert a.num_frames == c.num_frames
+
+
+def test_mapped_heads_are_the_clip_joints_on_the_rig(takes):
+    """``mapped_heads``: where the clip puts each mapped bone's head, in the rig's own units and axes; on a
+    rig whose mapped bones hang under each other it is where clip_to_rig's bases put them (with and
+    without an edit), and with no edit it is the source's heads."""
+    from motionrefit_addon.core.retarget import mapped_heads
+    clip, state, _ = load_humanoid_bvh(takes[0], generic=True)
+    m = state.motion
+    src = world_transforms(m.rest_local, m.parents, m.basis_rot, m.basis_loc)[1][:, list(state.bones)]
+    assert np.abs(mapped_heads(state, clip) - src).max() < 1e-6 / m.scale
+    rot = clip.rotations.copy()
+    rot[:, JOINT_INDEX["spine1"]] = Q.multiply(Q.from_axis_angle(np.array([0.4, 0.0, 0.0])), rot[:, JOINT_INDEX["spine1"]])
+    edited = clip.with_(rotations=rot)
+    r, loc, _ = clip_to_rig(state, edited)
+    fk = world_transforms(m.rest_local, m.parents, r, loc)[1][:, list(state.bones)]
+    heads = mapped_heads(state, edited)
+    assert np.abs(heads - src).max() * m.scale > 0.05 and np.abs(heads - fk).max() < 1e-6 / m.scale
