@@ -40,7 +40,8 @@ class MOTIONREFIT_PG_joint_bone(bpy.types.PropertyGroup):
 class MOTIONREFIT_PG_rig_mapping(bpy.types.PropertyGroup):
     """The user's joint -> bone mapping of one armature."""
 
-    joints: CollectionProperty(type=MOTIONREFIT_PG_joint_bone)
+    joints: CollectionProperty(type=MOTIONREFIT_PG_joint_bone, name="Joints",
+                               description="One row per SMPL-X joint: the bone that plays it")
     show_all: BoolProperty(name="Show All", default=False,
                            description="List every joint, not only those without a bone")
 
@@ -121,7 +122,7 @@ class MOTIONREFIT_OT_rig_mapping_save(bpy.types.Operator, ExportHelper):
     bl_options = {"REGISTER"}
 
     filename_ext = ".json"
-    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"}, description="Show only rig map files")
 
     @classmethod
     def poll(cls, context):
@@ -172,7 +173,7 @@ class MOTIONREFIT_OT_rig_mapping_load(bpy.types.Operator, ImportHelper):
     bl_options = {"REGISTER", "UNDO"}
 
     filename_ext = ".json"
-    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"}, description="Show only rig map files")
 
     @classmethod
     def poll(cls, context):
