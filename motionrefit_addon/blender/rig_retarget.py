@@ -31,13 +31,15 @@ from ..core.axes import MODEL_FROM_BLENDER
 from ..core.clip import Clip
 from ..core import quaternion as Q
 from ..core.retarget import Retarget, RigMotion, clip_to_rig, rig_to_clip
-from ..core.rigmap import RigMatch, detect_rig_map
+from ..core.rigmap import RigMatch
 from ..io.humanoid_bvh import guess_unit, rig_leg_length
 from . import compat
 from .action_io import (_channels, _curve_map, _quaternions_to_mode, _read_rotation,
                         _rotation_property, _sample_curves, key_bone_channels)
 from .edit_keys import Channel, bone_of, channel_path, copy_fcurve, write_edit_channels
 from .rig import RigError, object_scale_rotation, scene_fps, scene_of
+from .rig_support import (RIGIFY_FK_CONTROLS, RIGIFY_FK_LEVELS, RIGIFY_IK_FK,  # noqa: F401
+                          RIGIFY_LOCATION_CONTROLS, driven_bones, humanoid_match, rig_support, rigify_prefix)
 
 __all__ = ["detect_humanoid", "is_humanoid_armature", "write_rigify_fk_action", "RIGIFY_FK_LEVELS", "rig_motion", "read_rig_action", "write_rig_action", "bone_order"]
 
@@ -58,20 +60,18 @@ def bone_order(obj) -> list:
 
 
 def detect_humanoid(obj, rig_map="auto") -> RigMatch:
-    """The best rig-map match of the armature ``obj`` (check ``.complete``; ``.report()``)."""
+    """The best rig-map match of the armature ``obj`` (check ``.complete``; ``.report()``); with
+    ``rig_map="auto"`` completed by the mapping stored in the Rig Mapping panel
+    (:func:`.rig_support.humanoid_match`)."""
     if obj is None or getattr(obj, "type", None) != "ARMATURE":
         raise RigError(f"'{getattr(obj, 'name', obj)}' is not an armature: select the character's armature")
-    bones = obj.data.bones
-    parents = {b.name: (b.parent.name if b.parent is not None else None) for b in bones}
-    return detect_rig_map([b.name for b in bones], parents, rig_map=rig_map)
+    return humanoid_match(obj, rig_map)
 
 
 def is_humanoid_armature(obj) -> bool:
-    """True if a rig map recognises every required joint of armature ``obj``."""
-    try:
-        return detect_humanoid(obj).complete
-    except RigError:
-        return False
+    """True if armature ``obj`` is a humanoid other than SMPL-X that can be edited
+    (:func:`.rig_support.rig_support`: every required joint mapped, a writable rig)."""
+    return rig_support(obj).kind == "humanoid"
 
 
 def _frame_range(action) -> tuple[int, int]:
@@ -190,10 +190,10 @@ def write_rig_action(obj, state: Retarget, clip: Clip, name: str, *, source_acti
     (an :class:`~.edit_keys.KeyReduction`) and ``edit_range``: key the changed bones like
     :func:`~.action_io.write_action` does (reduced Bézier keys inside the range, the source's keys
     outside); ``None``: every frame, with ``interpolation``."""
-    if state.match.family == "rigify" and "torso" in obj.pose.bones:  # a generated Rigify rig: its controls
+    if rigify_prefix(obj, state.match) is not None:  # a generated Rigify rig: its controls
         return write_rigify_fk_action(obj, state, clip, name, source_action=source_action, assign=assign,
                                       keys=keys, edit_range=edit_range)
-    driven = [b for b in state.mapped_bones if len(obj.pose.bones[b].constraints)]
+    driven = driven_bones(obj, state.mapped_bones)
     if driven:
         raise RigError(f"Armature '{obj.name}': the bones {', '.join(driven[:4])}{', ...' if len(driven) > 4 else ''} "
                        "are driven by constraints, so keys on them would not play; writing onto a control rig is "
@@ -305,36 +305,23 @@ def _finish(writer, obj, report, assign):
 # --------------------------------------------------------------------------------------
 # Control rigs (Rigify): write where the rig is animated
 # --------------------------------------------------------------------------------------
-#: Rigify human: ORG bone (without ``ORG-``) -> the control that moves it in FK mode, by level
-#: (the ORG bones of one level do not depend on each other's controls, so a level is solved at once).
-RIGIFY_FK_LEVELS = (
-    (("spine", "torso"),),
-    (("spine.003", "chest"), ("thigh.L", "thigh_fk.L"), ("thigh.R", "thigh_fk.R")),
-    (("spine.004", "neck"), ("shoulder.L", "shoulder.L"), ("shoulder.R", "shoulder.R"),
-     ("shin.L", "shin_fk.L"), ("shin.R", "shin_fk.R")),
-    (("spine.006", "head"), ("upper_arm.L", "upper_arm_fk.L"), ("upper_arm.R", "upper_arm_fk.R"),
-     ("foot.L", "foot_fk.L"), ("foot.R", "foot_fk.R")),
-    (("forearm.L", "forearm_fk.L"), ("forearm.R", "forearm_fk.R")),
-    (("hand.L", "hand_fk.L"), ("hand.R", "hand_fk.R")),
-)
-RIGIFY_FK_CONTROLS = tuple(pair for level in RIGIFY_FK_LEVELS for pair in level)
-#: Rigify's IK/FK switches (1.0 = FK) on the limbs' parent bones.
-RIGIFY_IK_FK = ("upper_arm_parent.L", "upper_arm_parent.R", "thigh_parent.L", "thigh_parent.R")
-
-
 def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, source_action=None, passes: int = 1,
                            assign: bool = True, keys=None, edit_range=None):
-    """Key ``clip`` on a generated Rigify rig's FK controls (``torso``, ``chest``, ``neck``, ``head``,
-    ``shoulder.*``, ``*_fk.*``) as a NEW action, with the limbs switched to FK (``IK_FK`` = 1) over the
-    clip's frames, so the ``ORG-`` bones (and the ``DEF-`` bones that follow them) take the clip's pose.
+    """Key ``clip`` on a generated Rigify rig's FK controls (``torso``, ``chest``, ``spine_fk.003``, ``neck``,
+    ``head``, ``shoulder.*``, ``*_fk.*``) and the lower spine's tweak bones (``tweak_spine.001/.002``) as a NEW
+    action, with the limbs switched to FK (``IK_FK`` = 1) over the clip's frames, so the ``ORG-`` bones (and
+    the ``DEF-`` bones that follow them) take the clip's pose.
 
     Per frame the controls are solved level by level (:data:`RIGIFY_FK_LEVELS`, parents first)
     against Blender's own evaluation of the rig (``passes`` sweeps; each sets a control so that its
-    ORG bone lands on the target, as the rig's constraints carry it); every other curve (fingers, face, IK controls, tweaks) is copied from
-    the source action. Limit: ``ORG-spine.001/.002`` follow Rigify's own interpolation between
-    ``torso`` and ``chest`` (the ``spine_fk``/tweak controls are left as they are), so an edit that
-    bends the lower spine differently is met only approximately above the waist (3.7 cm at worst on
-    the test's edit; the limbs are then placed from where the chest is).
+    ORG bone lands on the target, as the rig's constraints carry it); every other curve (fingers, face,
+    IK controls, the other tweaks) is copied from the source action. The targets are the clip's joint
+    frames at the clip's joint positions (:func:`..core.retarget.mapped_heads`): Rigify's ORG spine bones
+    do not hang under each other (``ORG-spine.003`` sits under ``tweak_spine.003``/``spine_fk.003`` and the
+    torso-chest interpolation), so ``chest`` gives the chest's rotation, ``spine_fk.003`` (rotation and
+    location) puts it where the clip has it, and the tweaks (rotation and location) bend
+    ``ORG-spine.001/.002``. Every body joint is then met (< 0.01 mm on the test's edit; 4.2 cm above the
+    waist when only torso and chest were keyed).
     Cost: one evaluation of the rig per level and frame (about 0.1-0.4 s a frame for the human rig).
     ``keys``/``edit_range`` (see :func:`write_rig_action`): only the frames of the range are solved, and the
     controls (and switches) are keyed like every other edit (:mod:`.edit_keys`)."""
@@ -342,16 +329,17 @@ def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, sourc
         source_action = bpy.data.actions.get(state.motion.meta.get("action", "")) or compat.assigned_action(obj)
     motion = state.motion
     pose_bones = obj.pose.bones
-    prefix = state.match.prefix
+    prefix = rigify_prefix(obj, state.match) or ""
     pairs = [(prefix + org, ctrl) for org, ctrl in RIGIFY_FK_CONTROLS
              if prefix + org in pose_bones and ctrl in pose_bones]
     if len(pairs) < len(RIGIFY_FK_CONTROLS):
         missing = sorted({c for o, c in RIGIFY_FK_CONTROLS} - {c for _, c in pairs})
         raise RigError(f"Armature '{obj.name}' lacks the Rigify FK controls {', '.join(missing)}: regenerate it "
                        "from the human meta-rig, or bake the edit onto its DEF- bones")
-    from ..core.retarget import world_transforms
+    from ..core.retarget import mapped_heads, world_transforms
     rot, loc, _ = clip_to_rig(state, clip)
     wr, wp = world_transforms(motion.rest_local, motion.parents, rot, loc)
+    wp[:, list(state.bones)] = mapped_heads(state, clip)  # the ORG bones do not hang under each other
     target = {org: np.concatenate([np.concatenate([wr[:, motion.index(org)], wp[:, motion.index(org), :, None]], -1),
                                    np.tile([[[0.0, 0.0, 0.0, 1.0]]], (motion.num_frames, 1, 1))], 1)
               for org, _ in pairs}
@@ -382,7 +370,7 @@ def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, sourc
                         a_ctl = np.array(pose_bones[ctrl].matrix, dtype=np.float64)
                         pb = pose_bones[ctrl]
                         pb.matrix = _mathutils_matrix(target[org][k] @ np.linalg.inv(a_org) @ a_ctl)
-                        if ctrl != "torso":
+                        if ctrl not in RIGIFY_LOCATION_CONTROLS:
                             pb.location = (0.0, 0.0, 0.0)
             layer.update()
             for _, ctrl in pairs:
@@ -400,7 +388,8 @@ def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, sourc
         source_action.use_fake_user = True
     writer = compat.FCurveWriter(name)
     if keys is not None:
-        wanted = [(ctrl, _rotation_property(pose_bones[ctrl])[0]) for _, ctrl in pairs] + [("torso", "location")] \
+        wanted = [(ctrl, _rotation_property(pose_bones[ctrl])[0]) for _, ctrl in pairs] \
+            + [(ctrl, "location") for _, ctrl in pairs if ctrl in RIGIFY_LOCATION_CONTROLS] \
             + [(b, '["IK_FK"]') for b in saved_switch]
         src = _source_channels(obj, source_action, frames.astype(np.float64), wanted)
         new = {}
@@ -445,7 +434,7 @@ def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, sourc
             vals = _quaternions_to_mode(vals, None, "QUATERNION")
         for c in range(vals.shape[1]):
             key(compat.bone_data_path(ctrl, prop), c, ctrl, vals[:, c])
-        if ctrl == "torso":
+        if ctrl in RIGIFY_LOCATION_CONTROLS:
             locs = np.array(locations[ctrl])
             for c in range(3):
                 key(compat.bone_data_path(ctrl, "location"), c, ctrl, locs[:, c])
