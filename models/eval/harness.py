@@ -5,7 +5,8 @@ Methods (rows)
 ``real``      the test targets themselves (E2T against themselves, E2S = targets vs sources);
 ``mdm_bp``    MDM-BP-style inpainting baseline: the *shipped denoiser* run through the shipped sampler,
               but every step's x0 prediction is overwritten with the source on the keypoints outside the
-              ground-truth body-part mask (MDM's inpainting rule), no coordinator. Only tasks whose test
+              ground-truth body-part mask (MDM's inpainting rule: the add-on's body-part hold,
+              :func:`motionrefit_addon.core.affect.hold_denoise_fn`), no coordinator. Only tasks whose test
               cases carry a body-part mask get this row;
 ``no_mcm``    ours trained on fixed (un-mixed) pairs only: needs the ``no_mcm`` checkpoint;
 ``no_coord``  ours with ``coordinator_strength = 0``;
@@ -23,6 +24,7 @@ from typing import Callable
 
 import numpy as np
 
+from motionrefit_addon.core.affect import hold_denoise_fn
 from motionrefit_addon.core.axes import MODEL_FPS
 from motionrefit_addon.core.canonical import canonicalize
 from motionrefit_addon.core.diffusion import NoiseSchedule
@@ -137,26 +139,6 @@ def keypoints_moved_by(joints_mask: np.ndarray, soft_mask: np.ndarray | None = N
     return out
 
 
-def inpainting_denoise_fn(denoise_fn: Callable, keep_keypoints: np.ndarray, schedule: NoiseSchedule,
-                          prediction: str) -> Callable:
-    """Wrap an (unbatched-signature) denoiser so that its prediction on ``keep_keypoints (28,)`` equals the
-    source: MDM's inpainting (x0 := source outside the mask at every step). ``original`` is the source
-    window's features, in the same canonical frame as ``x_t`` for the first window."""
-    keep = np.repeat(np.asarray(keep_keypoints, dtype=bool), 3)  # (84,)
-
-    def fn(x_t, original, t, text, progress):
-        out = np.array(denoise_fn(x_t, original, t, text, progress), dtype=np.float32)
-        if prediction == "x0":
-            out[..., keep] = original[..., keep]
-        else:
-            eps = schedule.eps_from_x0(np.asarray(x_t, np.float64), np.asarray(t).astype(np.int64),
-                                       np.asarray(original, np.float64))
-            out[..., keep] = eps[..., keep]
-        return out
-
-    return fn
-
-
 def generate(nets: Networks, test: TestSet, *, run: int, settings: EditSettings,
              inpaint: bool = False) -> tuple[np.ndarray, int]:
     """Edit every test case once with ``settings`` (case ``i`` with seed ``1000 * run + i``); returns
@@ -171,7 +153,7 @@ def generate(nets: Networks, test: TestSet, *, run: int, settings: EditSettings,
         def go(get):
             dfn = get("denoise")
             if inpaint:
-                dfn = inpainting_denoise_fn(dfn, ~test.regen_keypoints[i], nets.schedule, nets.prediction)
+                dfn = hold_denoise_fn(dfn, ~test.regen_keypoints[i], nets.schedule, nets.prediction)
             cfn = get("coord") if guided else None
             out = edit_keypoints(test.original[i], test.text_emb[i], dfn, cfn, nets.normalizer,
                                  settings.replace(seed=1000 * run + i), scheduler=nets.scheduler,

@@ -5,10 +5,13 @@ Pipeline (all numpy + onnxruntime; the add-on never imports torch)::
     clip (any fps, the user's skeleton)
       -> keypoints (F, 28, 3) full rate                       core/fk.py
       -> resample to MODEL_FPS (10)                           core/resample.py
+      -> Affect: the parts the edit may change                core/affect.py (part head / word rule)
       -> edit_keypoints (windows, DDIM, CFG, coordinator)     core/sampler.py + onnxruntime
+         with the other parts held at every step              core/affect.py hold_denoise_fn
       -> back to the clip's rate + the original's full-rate detail where nothing changed
       -> foot-contact cleanup (planted feet pinned)           core/contacts.py
-      -> fit_rotations onto the clip's own skeleton           core/fit.py (fingers/jaw from the original)
+      -> fit_rotations onto the clip's own skeleton           core/fit.py (fingers/jaw from the original;
+                                                              held parts: the source's own rotations)
       -> temporal splice: frames outside ``frames`` are the original's keys exactly
       -> Clip (same fps, skeleton, start_frame as the input)
 
@@ -289,8 +292,16 @@ class Editor:
             self.denoiser = W.open_session(manifest.path("denoiser"), threads=threads)
             self.coordinator = (W.open_session(manifest.path("coordinator"), threads=threads)
                                 if manifest.has("coordinator") else None)
+            part_head = W.open_session(manifest.path("part_head"), threads=1) if manifest.has("part_head") else None
         except W.WeightsError as exc:
             raise WeightsUnavailableError(str(exc)) from exc
+        self.part_head = None    # Affect = Auto: the part head's probabilities, else the word rule
+        if part_head is not None:
+            from .affect import PartHead
+            try:
+                self.part_head = PartHead(part_head, const.get("edit_parts"), where=str(where))
+            except ValueError as exc:
+                raise WeightsUnavailableError(f"{exc}; re-export the weights with `python -m exporter all`") from None
         self.manifest = manifest
         #: what the coordinator graph's ``grad`` is of, and so the sampler's guidance rule (``core.sampler``)
         self.coordinator_gradient = manifest.coordinator_gradient
@@ -352,6 +363,16 @@ class Editor:
                                    "strength to 0 or reinstall the extension's weights")
         return score, grad
 
+    def affect(self, instruction: str, choice: str = "auto"):
+        """The :class:`core.affect.Affect` of an edit: the parts ``instruction`` may change under ``choice``
+        (Auto: this model's part head when it ships one, else the word rule)."""
+        from .affect import resolve_affect
+
+        text = check_instruction(instruction)
+        head = self.part_head if self.text_encoder is not None else None
+        return resolve_affect(choice, text, embedding=self._embed_checked(text) if head is not None else None,
+                              part_head=head)
+
     # -- the edit ---------------------------------------------------------------------------------
     def edit(self, clip: Clip, instruction: str, settings: EditSettings | None = None, *,
              progress: ProgressFn | None = None, cancel=None) -> Clip:
@@ -370,6 +391,7 @@ class Editor:
                     progress: ProgressFn | None, cancel) -> list[Clip]:
         """The edit pipeline for ``count`` candidates (seeds ``settings.seed + i``): one batched sampler run,
         then the reconstruction per candidate."""
+        from .affect import held_keypoints, hold_coordinator_grad_fn, hold_denoise_fn
         from .sampler import edit_keypoints_batch
 
         text = check_instruction(instruction)
@@ -402,6 +424,15 @@ class Editor:
 
             t1 = time.perf_counter()
             embedding = self._embed_checked(text)
+            affect = self.affect(text, settings.affect)
+            keep = held_keypoints(affect.held)
+            denoise_fn = self.denoise_fn
+            coordinator_fn = (self.coordinator_grad_fn if (self.coordinator is not None
+                                                           and settings.coordinator_strength != 0.0) else None)
+            if keep.any():   # the held parts are the source at every step (every candidate's rows alike)
+                denoise_fn = hold_denoise_fn(denoise_fn, keep, self.schedule, self.prediction)
+                if coordinator_fn is not None:
+                    coordinator_fn = hold_coordinator_grad_fn(coordinator_fn, keep)
             stats.stages["text_s"] = time.perf_counter() - t1
 
             def on_step(done: int, total: int) -> None:
@@ -409,11 +440,9 @@ class Editor:
 
             t2 = time.perf_counter()
             edited_models = edit_keypoints_batch(
-                model_kp, embedding, self.denoise_fn,
-                self.coordinator_grad_fn if (self.coordinator is not None and settings.coordinator_strength != 0.0)
-                else None, self.normalizer, settings, count, edit_frames=mask, scheduler=self.scheduler,
-                prediction=self.prediction, coordinator_gradient=self.coordinator_gradient, progress=on_step,
-                cancel=is_cancelled)
+                model_kp, embedding, denoise_fn, coordinator_fn, self.normalizer, settings, count, edit_frames=mask,
+                scheduler=self.scheduler, prediction=self.prediction, coordinator_gradient=self.coordinator_gradient,
+                progress=on_step, cancel=is_cancelled)
             stats.stages["sampler_s"] = time.perf_counter() - t2
             stats.windows_sampled = stats.denoiser_calls // settings.steps
             if not np.isfinite(edited_models).all():
@@ -425,7 +454,8 @@ class Editor:
                 part = EditStats()
                 results.append(self.reconstruct(clip, model_kp, edited_model, indices,
                                                  clean_feet=settings.clean_feet, full_keypoints=full, stats=part,
-                                                 checkpoint=checkpoint, keep_root_path=settings.keep_root_path))
+                                                 checkpoint=checkpoint, keep_root_path=settings.keep_root_path,
+                                                 hold=affect.held))
                 for key, seconds in part.stages.items():   # reconstruction stages: summed over the candidates
                     stats.stages[key] = stats.stages.get(key, 0.0) + seconds
                 stats.max_contact_correction_m = max(stats.max_contact_correction_m, part.max_contact_correction_m)
@@ -433,7 +463,8 @@ class Editor:
         out = []
         for result, candidate in zip(results, candidates):
             meta = dict(clip.meta)
-            meta.update({"instruction": text, "model_version": self.model_version, "settings": candidate.as_dict()})
+            meta.update({"instruction": text, "model_version": self.model_version, "settings": candidate.as_dict(),
+                         "affect_parts": ",".join(affect.parts), "affect": affect.as_dict()})
             out.append(result.with_(meta=meta))
         report(1.0, "done")
         return out
@@ -443,8 +474,13 @@ class Editor:
                     indices: tuple[int, int] | None, *, clean_feet: bool = True,
                     full_keypoints: np.ndarray | None = None, stats: EditStats | None = None,
                     checkpoint: Callable[[], None] | None = None, fit_iterations: int | None = None,
-                    restore_detail: bool = True, keep_root_path: bool = False) -> Clip:
+                    restore_detail: bool = True, keep_root_path: bool = False,
+                    hold: tuple[str, ...] = ()) -> Clip:
         """Model-rate edited keypoints -> a Clip at the clip's own rate and skeleton.
+
+        ``hold``: body parts (:data:`core.skeleton.EDIT_PARTS` names, legs and root together) that follow
+        ``clip`` exactly: the fit keeps their joints' own local rotations at every frame (and the root
+        positions when ``"root"`` is held; then the held keypoints' targets are the source's too).
 
         Detail restoration (:func:`restore_full_rate`), with ``keep_root_path`` the original's ground
         path (:func:`hold_root_path`, at the clip's rate), foot-contact cleanup (inside the edited range), :func:`core.fit.fit_rotations` onto ``clip.skeleton`` with ``clip`` as reference
@@ -465,6 +501,16 @@ class Editor:
             target = full + weight[:, None, None] * (target - full)
         if keep_root_path:
             target = hold_root_path(full, target)
+        hold_joints = None
+        if hold:
+            from .affect import closed_parts, held_joints, held_keypoints
+
+            hold = closed_parts(hold)
+            hold_joints = held_joints(hold)
+            if "root" in hold:   # every held joint hangs off the source's pelvis: its world positions are the source's
+                kp_mask = held_keypoints(hold)
+                target = np.array(target)
+                target[:, kp_mask] = full[:, kp_mask]
         stats.stages["detail_s"] = time.perf_counter() - t0
         if clean_feet:
             t1 = time.perf_counter()
@@ -475,7 +521,7 @@ class Editor:
         if checkpoint is not None:
             checkpoint()
         t2 = time.perf_counter()
-        kwargs = {"reference": clip, "fps": clip.fps}
+        kwargs = {"reference": clip, "fps": clip.fps, "hold_joints": hold_joints}
         if fit_iterations is not None:
             kwargs["iterations"] = fit_iterations
         fitted = fit_rotations(target, clip.skeleton, **kwargs)
@@ -515,19 +561,24 @@ def edit(clip: Clip, instruction: str, settings: EditSettings | None = None, *, 
     """Edit ``clip`` (any fps, any SMPL-X-tree skeleton) by a text ``instruction``; returns a new Clip.
 
     * ``settings``: one :class:`~core.settings.EditSettings` (frame range, seed, steps, guidance, root
-      guidance, coordinator, clean feet, keep root path); build it on the model's defaults with
+      guidance, coordinator, clean feet, keep root path, affect); build it on the model's defaults with
       ``get_editor(weights).settings(seed=3, frames=(20, 80), ...)``; ``None``: the model's defaults.
       ``frames=(first, last)`` is inclusive, in the clip's own frame numbers (``clip.start_frame``
       based): only those frames change, every frame outside is the original's keys exactly. The result
       is deterministic for a seed. ``keep_root_path``: the pelvis keeps the original's ground path
       (:func:`hold_root_path`); the edit still sets its height, heading and the body around it.
+      ``affect``: the body parts the edit may change (:mod:`core.affect`; ``"auto"`` decides from the
+      instruction); every other part follows the source exactly, held while sampling and at full rate.
     * ``progress(fraction in [0, 1], stage: str)`` is called as the edit advances; ``cancel`` is a
       callable returning True or a ``threading.Event`` (checked before every denoising step and
       between stages) and raises :class:`Cancelled`.
     * ``weights``: weights folder / Manifest / :class:`Editor` (default: the shipped weights).
 
     The result has the input's fps, skeleton and start_frame; ``meta`` records the instruction, the
-    model version and the settings that ran (``meta["settings"]``, :meth:`EditSettings.as_dict`).
+    model version, the settings that ran (``meta["settings"]``, :meth:`EditSettings.as_dict`) and the parts
+    the edit was free to change (``meta["affect_parts"]``, comma-separated :data:`core.skeleton.EDIT_PARTS`
+    names, e.g. ``"right_arm"``; ``meta["affect"]``: the whole :meth:`core.affect.Affect.as_dict`, how Auto
+    decided included).
     Errors: :class:`InstructionError`, :class:`ClipTooShortError`, :class:`FrameRangeError`,
     :class:`SettingsError`, :class:`WeightsUnavailableError`, :class:`ModelOutputError` (all
     :class:`EditError`)."""

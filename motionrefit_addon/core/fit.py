@@ -138,9 +138,10 @@ def _polar_rotation(b: np.ndarray, fallback: np.ndarray, iterations: int) -> np.
 
 class _Fitter:
     def __init__(self, kp: np.ndarray, skeleton: Skeleton, iterations: int,
-                 reference_local: np.ndarray | None = None) -> None:
+                 reference_local: np.ndarray | None = None, hold: np.ndarray | None = None) -> None:
         self.kp = kp
         self.reference_local = reference_local  # (F, 55, 3, 3) or None
+        self.hold = hold                        # (55,) bool: joints that keep the reference's local rotation
         self.off = skeleton.offsets
         self.iterations = iterations
         self.F = kp.shape[0]
@@ -171,7 +172,17 @@ class _Fitter:
             b = b + np.einsum("fi,j->fij", tgt[c], rest[c])
         return _polar_rotation(b, r0, self.iterations)
 
+    def _held(self, joint: int, parent: int | None) -> bool:
+        """Give a held joint the reference's local rotation (its children are then solved below it)."""
+        if self.hold is None or not self.hold[joint]:
+            return False
+        self.local[joint] = self.reference_local[:, joint]
+        self.glob[joint] = self.local[joint] if parent is None else self.glob[parent] @ self.local[joint]
+        return True
+
     def set_global(self, joint: int, parent: int | None, world: np.ndarray) -> None:
+        if self._held(joint, parent):
+            return
         self.glob[joint] = world
         self.local[joint] = world if parent is None else np.swapaxes(self.glob[parent], 1, 2) @ world
 
@@ -183,6 +194,8 @@ class _Fitter:
         with a reference clip, where the reference's local rotation puts it); a hinge axis
         (perpendicular to the bone, unchanged by the joint's main bend) keeps the prior
         meaningful at large bends."""
+        if self._held(joint, parent):
+            return
         gp = self.glob[parent]
         gpt = np.swapaxes(gp, 1, 2)
         d = self.off[child] / max(np.linalg.norm(self.off[child]), _EPS)
@@ -253,6 +266,7 @@ class _Fitter:
         self.swing_twist(3, 0, 6, [(_EX, _unit(2 * g0[:, :, 0] + chest[:, :, 0], _EX), 1.0)], prior_axis=_EX)
         self.swing_twist(6, 3, 9, [(_EX, _unit(g0[:, :, 0] + 2 * chest[:, :, 0], _EX), 1.0)], prior_axis=_EX)
         self.set_global(9, 6, chest)
+        chest = self.glob[9]
         self.swing_twist(12, 9, 15, [(_EX, _unit(chest[:, :, 0] + head[:, :, 0], _EX), 1.0)], prior_axis=_EX)
         self.set_global(15, 12, head)
         # Arms.
@@ -276,7 +290,8 @@ class _Fitter:
 
 
 def fit_rotations(keypoints: np.ndarray, skeleton: Skeleton, *, reference: Clip | None = None,
-                  iterations: int = 8, fps: float | None = None, start_frame: int = 0) -> Clip:
+                  iterations: int = 8, fps: float | None = None, start_frame: int = 0,
+                  hold_joints: np.ndarray | None = None) -> Clip:
     """Fit local rotations on ``skeleton`` to ``keypoints``.
 
     * ``keypoints``: ``(F, 28, 3)`` MotionReFit keypoints, metres, model space (Y-up).
@@ -288,6 +303,10 @@ def fit_rotations(keypoints: np.ndarray, skeleton: Skeleton, *, reference: Clip 
     * ``iterations``: Newton steps of the least-squares refinement of the multi-child joints
       (0 keeps the plain two-vector frames).
     * ``fps``: the returned clip's frame rate (default ``reference.fps``, else 1.0 placeholder).
+    * ``hold_joints``: ``(55,)`` bool, joints that keep ``reference``'s local rotations exactly (the body-part
+      lock, :mod:`core.affect`); the other joints are fitted below them. A held pelvis (joint 0) also keeps
+      the reference's root positions, so every joint whose chain up to the pelvis is held equals the
+      reference's in world space.
 
     Returns a :class:`Clip` with ``rotations (F, 55, 4)`` (sign-continuous over time) and
     ``root_positions`` = the pelvis keypoints.
@@ -304,18 +323,27 @@ def fit_rotations(keypoints: np.ndarray, skeleton: Skeleton, *, reference: Clip 
     if reference is not None and reference.num_frames != F:
         raise ValueError(f"reference clip has {reference.num_frames} frames but keypoints have {F}; "
                          "resample the reference to the keypoints' frames first")
+    hold = None
+    if hold_joints is not None:
+        hold = np.asarray(hold_joints, dtype=bool)
+        if hold.shape != (NUM_JOINTS,):
+            raise ValueError(f"hold_joints must be a ({NUM_JOINTS},) bool mask, got shape {hold.shape}")
+        if reference is None and hold.any():
+            raise ValueError("hold_joints needs the reference clip whose rotations the held joints keep")
+        hold = hold if hold.any() else None
     ref_local = None if reference is None else Q.to_matrix(reference.rotations)
-    fitter = _Fitter(kp, skeleton, int(iterations), ref_local)
+    fitter = _Fitter(kp, skeleton, int(iterations), ref_local, hold)
     fitter.run()
     rot = (np.array(reference.rotations) if reference is not None else Q.identity((F, NUM_JOINTS)))
-    joints = sorted(fitter.local)
+    joints = [j for j in sorted(fitter.local) if hold is None or not hold[j]]
     mats = np.stack([fitter.local[j] for j in joints], axis=1)  # (F, n, 3, 3)
-    rot[:, joints] = Q.from_matrix(mats)
+    rot[:, joints] = Q.from_matrix(mats)                        # held joints: the reference's own quaternions
     rot = Q.make_continuous(rot, axis=0)
+    root = kp[:, 0].copy() if hold is None or not hold[0] else np.array(reference.root_positions, np.float64)
     if fps is None:
         fps = reference.fps if reference is not None else 1.0
     meta = dict(reference.meta) if reference is not None else {}
-    return Clip(fps, skeleton, rot, kp[:, 0].copy(), start_frame=start_frame, meta=meta)
+    return Clip(fps, skeleton, rot, root, start_frame=start_frame, meta=meta)
 
 
 def bone_direction_errors(kp_a: np.ndarray, kp_b: np.ndarray) -> np.ndarray:

@@ -27,6 +27,9 @@ Fields
 ``key_tolerance_deg``    how the result is keyed in Blender (:mod:`core.keys`): a bone's rotation may differ this
 ``key_tolerance_cm``     much (degrees) and its location this much (cm) from the unreduced edit at any frame of the
                          range; a bone that stays this close to the source keeps the source's keys. 0: key every frame.
+``affect``               the body parts the edit may change (:data:`core.affect.CHOICES`: ``auto``, the default,
+                         decides from the instruction; ``whole_body`` locks nothing); the others follow the source
+                         exactly.
 
 Variations (:meth:`core.engine.Editor.edit_variations`) are not a field: a run of ``count`` candidates
 (:func:`check_variations`, 1 .. :data:`MAX_VARIATIONS`) is one ``EditSettings`` plus the count, and candidate
@@ -99,6 +102,16 @@ def _flag(name: str, value: Any) -> bool:
     return value
 
 
+def _affect(value: Any) -> str:
+    from .affect import CHOICES, choice_id
+
+    choice = choice_id(value)
+    if choice is None:
+        shown = f"{value!r}" if isinstance(value, str) else f"{type(value).__name__} {value!r}"
+        raise SettingsError("affect", f"affect must be one of {', '.join(CHOICES)}, got {shown}")
+    return choice
+
+
 def _frames(value: Any) -> tuple[int, int] | None:
     if value is None:
         return None
@@ -131,6 +144,7 @@ class EditSettings:
     keep_root_path: bool = False
     key_tolerance_deg: float = DEFAULT_KEY_TOLERANCE_DEG
     key_tolerance_cm: float = DEFAULT_KEY_TOLERANCE_CM
+    affect: str = "auto"
 
     def __post_init__(self):
         put = object.__setattr__
@@ -149,6 +163,7 @@ class EditSettings:
         put(self, "keep_root_path", _flag("keep_root_path", self.keep_root_path))
         put(self, "key_tolerance_deg", _number("key_tolerance_deg", self.key_tolerance_deg, 0.0, MAX_KEY_TOLERANCE_DEG))
         put(self, "key_tolerance_cm", _number("key_tolerance_cm", self.key_tolerance_cm, 0.0, MAX_KEY_TOLERANCE_CM))
+        put(self, "affect", _affect(self.affect))
 
     # -- building --------------------------------------------------------------------------------
     @classmethod
@@ -230,8 +245,10 @@ class EditSettings:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "EditSettings":
-        """The inverse of :meth:`as_dict` (unknown keys raise ``TypeError``)."""
+        """The inverse of :meth:`as_dict` (unknown keys raise ``TypeError``). A dict stored before the body-part
+        lock existed (no ``affect``) reads as ``affect="whole_body"``: what those edits ran with."""
         d = dict(d)
+        d.setdefault("affect", "whole_body")
         if d.get("frames") is not None:
             d["frames"] = tuple(d["frames"])
         return cls(**d)

@@ -69,18 +69,32 @@ def _mirror_index(names) -> tuple[int, ...]:
 KEYPOINT_MIRROR: tuple[int, ...] = _mirror_index(KEYPOINT_NAMES)
 
 #: the body parts an edit can change, as model v2's part head predicts them from the instruction (and the
-#: add-on's automatic body-part lock reads them): keypoint indices of each part; "root" is the pelvis's path
+#: add-on's body-part lock, :mod:`core.affect`, reads them): keypoint indices of each part; "root" is the
+#: pelvis's path
 _HAND = ("index", "middle", "pinky", "ring", "thumb")
+
+
+def _edit_part(name: str) -> str | None:
+    """The edit part a joint/keypoint name belongs to (``None``: none)."""
+    for side in ("left_", "right_"):
+        if name.startswith(side) and (name[len(side):] in ("collar", "shoulder", "elbow", "wrist")
+                                      or name[len(side):].startswith(_HAND)):
+            return side + "arm"
+    if name.split("_")[-1] in ("hip", "knee", "ankle", "foot"):
+        return "legs"
+    if name.startswith(("spine", "neck", "head", "jaw")) or "eye" in name:
+        return "head_torso"
+    return "root" if name == "pelvis" else None
+
+
+_PART_NAMES = ("left_arm", "right_arm", "legs", "head_torso", "root")
 EDIT_PARTS: dict[str, tuple[int, ...]] = {
-    "left_arm": tuple(i for i, n in enumerate(KEYPOINT_NAMES) if n.startswith("left_") and
-                      (n[5:] in ("collar", "shoulder", "elbow", "wrist") or n[5:].startswith(_HAND))),
-    "right_arm": tuple(i for i, n in enumerate(KEYPOINT_NAMES) if n.startswith("right_") and
-                       (n[6:] in ("collar", "shoulder", "elbow", "wrist") or n[6:].startswith(_HAND))),
-    "legs": tuple(i for i, n in enumerate(KEYPOINT_NAMES) if n.split("_")[-1] in ("hip", "knee", "ankle", "foot")),
-    "head_torso": tuple(i for i, n in enumerate(KEYPOINT_NAMES) if n.startswith(("spine", "neck", "head", "jaw"))
-                        or "eye" in n),
-    "root": (0,),
-}
+    part: tuple(i for i, n in enumerate(KEYPOINT_NAMES) if _edit_part(n) == part) for part in _PART_NAMES}
+#: the SMPL-X joints (0..54) whose *local rotations* belong to each edit part: a joint's rotation goes with
+#: the part of its own keypoint (it turns the bones below it), fingers with their arm, jaw and eyes with the
+#: head; "root" is the pelvis (its rotation and, as the root of the tree, its position)
+EDIT_PART_JOINTS: dict[str, tuple[int, ...]] = {
+    part: tuple(j for j, n in enumerate(JOINT_NAMES) if _edit_part(n) == part) for part in _PART_NAMES}
 
 #: Alternative bone names accepted when reading user rigs (Meshcapade naming).
 NAME_ALIASES: dict[str, tuple[str, ...]] = {

@@ -66,8 +66,9 @@ def test_hold_root_path_moves_only_along_the_ground():
 def test_keep_root_path_follows_the_original_over_the_ground(editor, walk6):
     """Random tiny weights wander off anywhere; with keep_root_path the pelvis keeps the walk's ground path
     (to the fit's and detail restoration's precision), and the body is still the edit."""
-    free = editor.edit(walk6, "raise the left arm higher", editor.settings(seed=4, clean_feet=False))
-    held = editor.edit(walk6, "raise the left arm higher", editor.settings(seed=4, clean_feet=False, keep_root_path=True))
+    whole = dict(seed=4, clean_feet=False, affect="whole_body")   # Auto would hold the root of an arm edit
+    free = editor.edit(walk6, "raise the left arm higher", editor.settings(**whole))
+    held = editor.edit(walk6, "raise the left arm higher", editor.settings(keep_root_path=True, **whole))
     pelvis = lambda c: joint_positions(c)[:, JOINT_INDEX["pelvis"]]   # noqa: E731
     off = lambda c: np.linalg.norm((pelvis(c) - pelvis(walk6))[:, [0, 2]], axis=-1)   # noqa: E731 (Y-up model space)
     assert off(free).max() > 0.05

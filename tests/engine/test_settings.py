@@ -120,23 +120,25 @@ def test_editor_refuses_anything_but_edit_settings(editor, walk6):
 # ---------------------------------------------------------------------------- byte identity
 def test_same_seed_gives_the_bytes_of_the_code_before_the_redesign(editor):
     """``golden_tiny_edits.npz`` was written by the engine before EditSettings existed (commit 58fa234:
-    ``engine.edit(clip, text, frames, weights=tiny, **kw)``) on a 2 s, 30 fps walk."""
+    ``engine.edit(clip, text, frames, weights=tiny, **kw)``) on a 2 s, 30 fps walk; those edits locked no body
+    part (``affect="whole_body"``: the default since is Auto)."""
     golden = np.load(GOLDEN)
     clip = walk_clip(2.0, 30.0)
     cases = {"default": {}, "range_coord": dict(frames=(10, 50), seed=3, steps=6, guidance=0.5,
                                                 coordinator_strength=2.0, keep_root_path=True),
              "no_feet": dict(seed=11, clean_feet=False, steps=5, guidance=3.0)}
     for name, kw in cases.items():
-        out = editor.edit(clip, "raise the left arm higher", editor.settings(**kw))
+        out = editor.edit(clip, "raise the left arm higher", editor.settings(affect="whole_body", **kw))
         np.testing.assert_array_equal(out.rotations, golden[f"{name}_rotations"], err_msg=name)
         np.testing.assert_array_equal(out.root_positions, golden[f"{name}_root"], err_msg=name)
 
 
 # ---------------------------------------------------------------------------- root guidance
 def test_root_guidance_equal_to_guidance_is_byte_identical(editor, walk6):
-    plain = editor.edit(walk6, "raise the left arm", editor.settings(seed=5, guidance=2.0))
-    same = editor.edit(walk6, "raise the left arm", editor.settings(seed=5, guidance=2.0, root_guidance=2.0))
-    other = editor.edit(walk6, "raise the left arm", editor.settings(seed=5, guidance=2.0, root_guidance=0.5))
+    whole = dict(seed=5, guidance=2.0, affect="whole_body")      # Auto would hold the root of an arm edit
+    plain = editor.edit(walk6, "raise the left arm", editor.settings(**whole))
+    same = editor.edit(walk6, "raise the left arm", editor.settings(root_guidance=2.0, **whole))
+    other = editor.edit(walk6, "raise the left arm", editor.settings(root_guidance=0.5, **whole))
     np.testing.assert_array_equal(plain.rotations, same.rotations)
     np.testing.assert_array_equal(plain.root_positions, same.root_positions)
     assert not np.array_equal(plain.root_positions, other.root_positions)

@@ -35,7 +35,7 @@ def test_lower_body_mask_frees_legs_and_pelvis_not_the_torso():
 @pytest.mark.torch
 def test_inpainting_keeps_unmasked_keypoints_equal_to_the_source():
     torch = pytest.importorskip("torch")
-    from models.eval.harness import inpainting_denoise_fn
+    from motionrefit_addon.core.affect import hold_denoise_fn as inpainting_denoise_fn
     from models.networks import Denoiser, DenoiserConfig, numpy_denoise_fn
     from motionrefit_addon.core.canonical import canonicalize
     from motionrefit_addon.core.clip import Clip
