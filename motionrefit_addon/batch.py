@@ -55,8 +55,8 @@ class BatchError(Exception):
 class BatchJob:
     """One edit: absolute input and output paths, the instruction, and the edit settings
     (``frames``, ``seed``, ``steps``, ``guidance``, ``coordinator``, ``object``, ``action``,
-    ``in_place``, ``clean_feet``, ``keep_root_path``, ``key_tolerance``, ``key_tolerance_cm``, ``variations``,
-    ``rig_map``: whatever the job file gave)."""
+    ``in_place``, ``clean_feet``, ``keep_root_path``, ``affect``, ``key_tolerance``, ``key_tolerance_cm``,
+    ``variations``, ``rig_map``: whatever the job file gave)."""
     index: int                     # 1-based position in the expanded batch
     input: str
     output: str

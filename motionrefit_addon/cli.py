@@ -9,7 +9,7 @@ Subcommands (``--help`` on each)::
 
     edit INPUT --instruction TEXT -o OUTPUT [--frames A:B] [--seed N] [--steps N] [--guidance W]
          [--root-guidance W] [--coordinator L] [--object NAME] [--action NAME] [--in-place] [--no-clean-feet]
-         [--keep-root-path] [--key-tolerance DEG] [--key-tolerance-cm CM] [--variations N] [--weights DIR]
+         [--keep-root-path] [--affect PART] [--key-tolerance DEG] [--key-tolerance-cm CM] [--variations N] [--weights DIR]
          [--rig-map FILE|auto|FAMILY]
     batch JOBS.json [--workers N | --cluster ADDRESS] [--skip-existing] [--part K/N] [--weights DIR]
     export-usd INPUT.blend -o OUT.usda [--object NAME] [--action NAME]
@@ -103,6 +103,10 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--no-clean-feet", action="store_true", help="skip the foot-contact cleanup")
     p.add_argument("--keep-root-path", action="store_true",
                    help="keep the original's path over the ground (the edit still sets pelvis height, facing and body)")
+    from .core.affect import CHOICES as _AFFECT
+    p.add_argument("--affect", default=None, choices=list(_AFFECT), metavar="PART",
+                   help="the body parts the edit may change; the others follow the source exactly: "
+                        + ", ".join(_AFFECT) + " (default auto: decided from the instruction; whole_body locks nothing)")
     p.add_argument("--key-tolerance", type=float, default=None, metavar="DEG",
                    help="for .blend outputs: how far (degrees) a bone's keys may stray from the edit at any frame "
                         "(default 0.5; 0 keys every frame); bones the edit moves less keep their own keys")
@@ -122,7 +126,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p = sub.add_parser("batch", help="run a JSON list of edit jobs",
                        description="Run every job of JOBS.json (a list of objects with input, instruction, output "
                                    "and optional frames, seed, steps, guidance, root_guidance, coordinator, object, action, "
-                                   "in_place, clean_feet, keep_root_path, key_tolerance, key_tolerance_cm, variations; or {\"defaults\": {...}, \"jobs\": [...]}). Relative paths are relative to the "
+                                   "in_place, clean_feet, keep_root_path, affect, key_tolerance, key_tolerance_cm, variations; or {\"defaults\": {...}, \"jobs\": [...]}). Relative paths are relative to the "
                                    "JSON file's folder; absolute paths and '..' are honoured as written (the job file is "
                                    "trusted like a shell script), and an existing output is replaced (atomically; the "
                                    "result line says so; --skip-existing keeps it). \"input\" may be a glob or a list, "
@@ -185,7 +189,7 @@ def _setting_values(args) -> dict:
     """The edit settings given on the command line, as batch keys (``None``: not given)."""
     values = {"seed": args.seed, "steps": args.steps, "guidance": args.guidance,
               "root_guidance": args.root_guidance, "coordinator": args.coordinator}
-    for key in ("frames", "keep_root_path"):
+    for key in ("frames", "keep_root_path", "affect"):
         if hasattr(args, key):
             values[key] = getattr(args, key) or None
     for key in ("key_tolerance", "key_tolerance_cm"):

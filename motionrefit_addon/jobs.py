@@ -29,7 +29,8 @@ SETTING_OPTIONS = {"frames": ("frames", "--frames"), "seed": ("seed", "--seed"),
                    "clean_feet": ("clean_feet", "--no-clean-feet"),
                    "keep_root_path": ("keep_root_path", "--keep-root-path"),
                    "key_tolerance": ("key_tolerance_deg", "--key-tolerance"),
-                   "key_tolerance_cm": ("key_tolerance_cm", "--key-tolerance-cm")}
+                   "key_tolerance_cm": ("key_tolerance_cm", "--key-tolerance-cm"),
+                   "affect": ("affect", "--affect")}
 #: Batch keys that are not edit settings: the files and where in them.
 FILE_KEYS = ("input", "instruction", "output", "object", "action", "in_place", "rig_map")
 #: Batch keys of the run itself: ``variations`` (``--variations``), candidates sampled in one batched run.
