@@ -211,7 +211,9 @@ def main(argv=None) -> int:
               f"(targets {issue['sides']['real']:.1f} %), {time.time() - t0:.0f}s")
         save()
     if "full" in nets and not args.skip_walks:
-        issue["walks"] = evaluate_walks(nets["full"], embed, runs=args.runs)
+        from .walks import auto_affect
+        auto = auto_affect(args.weights, embed) if args.checkpoints is None else None
+        issue["walks"] = evaluate_walks(nets["full"], embed, runs=args.runs, affect=auto)
         save()
     if args.checkpoints is None:
         issue["part_head"] = evaluate_part_head(args.weights, embed, args.part_cases, threads=args.threads)

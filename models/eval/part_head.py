@@ -93,3 +93,42 @@ def evaluate_part_head(folder: Path, embed, cases: int = 512, *, threads: int = 
     out["by_kind"] = {k: X.part_accuracy(probs[kinds == k], data["parts"][kinds == k])["exact"]
                       for k in sorted(set(kinds))}
     return out
+
+
+def affect_agreement(free: list[tuple[str, ...]], labels: np.ndarray, kinds: list[str]) -> dict:
+    """How Affect = Auto's resolved free parts ``free`` (one closed tuple per case) compare with the parts the test
+    triplets' edits changed (``labels (n, 5)``, closed the same way: legs and root together), per kind:
+    ``exact`` % (the same set), ``no wrong lock`` % (every changed part is free: the lock took nothing the edit
+    needed) and ``locks nothing`` % (Auto freed the whole body)."""
+    from motionrefit_addon.core.affect import PARTS, closed_parts
+
+    truth = [closed_parts(n for n, v in zip(EDIT_PARTS, row) if v > 0.5) for row in np.asarray(labels)]
+    out = {}
+    for kind in sorted(set(kinds)):
+        idx = [i for i, k in enumerate(kinds) if k == kind]
+        out[kind] = {"cases": len(idx),
+                     "exact": 100.0 * float(np.mean([set(free[i]) == set(truth[i]) for i in idx])),
+                     "no wrong lock": 100.0 * float(np.mean([set(truth[i]) <= set(free[i]) for i in idx])),
+                     "locks nothing": 100.0 * float(np.mean([tuple(free[i]) == PARTS for i in idx]))}
+    return out
+
+
+def evaluate_affect(folder: Path, embed, cases: int = 512, *, split: str = "test", corpus=None) -> dict:
+    """Affect = Auto on the test split's triplets (:func:`part_test_cases`), for the weights' part head (when they
+    ship one) and for the word rule (:class:`motionrefit_addon.core.affect.WordRule`, what weights without a part
+    head get): ``{"part_head": agreement or None, "word_rule": agreement}`` (:func:`affect_agreement`)."""
+    from motionrefit_addon.core.affect import parts_from_probabilities, resolve_affect
+
+    data = part_test_cases(embed, cases, split=split, corpus=corpus)
+    out = {"cases": cases, "split": split, "part_head": None}
+    path = find_part_head(folder)
+    if path is not None:
+        head = PartHead(path)
+        probs = head(data["text_emb"])
+        order = (json.loads((Path(folder) / "manifest.json").read_text()).get("constants") or {}).get("edit_parts")
+        if order is not None:
+            probs = probs[:, [order.index(name) for name in EDIT_PARTS]]
+        out["part_head"] = affect_agreement([parts_from_probabilities(p) for p in probs], data["parts"], data["kind"])
+    words = [resolve_affect("auto", t).parts for t in data["instruction"]]
+    out["word_rule"] = affect_agreement(words, data["parts"], data["kind"])
+    return out

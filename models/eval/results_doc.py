@@ -156,8 +156,13 @@ def write_results(path: Path, data: dict) -> None:
     if walks.get("runs"):
         from .metrics import mean_ci95
         ref = walks["reference"]
-        cells = [_cell(c, *mean_ci95([r[c] for r in walks["runs"]])) if all(r.get(c) is not None for r in walks["runs"])
-                 else "–" for c in WALK_COLUMNS]
+        def walk_cells(runs):
+            return [_cell(c, *mean_ci95([r[c] for r in runs])) if all(r.get(c) is not None for r in runs)
+                    else "–" for c in WALK_COLUMNS]
+
+        table = [("model alone (Affect = Whole body)", walks["runs"])]
+        if walks.get("auto_runs"):
+            table.append(("Affect = Auto (the product default)", walks["auto_runs"]))
         lines += ["## Captured walks, default settings (Keep Root Path off)", "",
                   f"The test split's captured normal walks ({', '.join(f'`{c}`' for c in walks['clips'])}), whole clips at"
                   f" 30 fps, each edited with {', '.join(repr(t) for t in walks['instructions'])} exactly as the add-on's"
@@ -175,8 +180,12 @@ def write_results(path: Path, data: dict) -> None:
                   f" {ref['left']['amplitude_cm']:.1f} cm ({ref['left']['clips']} clips), right"
                   f" {ref['right']['frequency_hz']:.2f} Hz / {ref['right']['amplitude_cm']:.1f} cm"
                   f" ({ref['right']['clips']} clips), medians over every split.", "",
-                  "| " + " | ".join(WALK_COLUMNS) + " | time |", "|" + "---|" * (len(WALK_COLUMNS) + 1),
-                  "| " + " | ".join(cells) + f" | {walks.get('seconds', 0):.0f} s |", ""]
+                  "| row | " + " | ".join(WALK_COLUMNS) + " |", "|" + "---|" * (len(WALK_COLUMNS) + 1)]
+        lines += ["| " + " | ".join([label] + walk_cells(runs)) + " |" for label, runs in table]
+        lines += [f"({walks.get('seconds', 0):.0f} s.)", ""]
+        if walks.get("auto_parts"):
+            lines += ["Affect = Auto freed: " + "; ".join(f"{t!r} → {', '.join(p)}" for t, p in walks["auto_parts"].items())
+                      + " (every other part held to the source, while sampling and at full rate).", ""]
     sides = issue.get("sides") or {}
     if sides.get("edits"):
         from .metrics import mean_ci95

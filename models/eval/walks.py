@@ -104,9 +104,36 @@ def _model_rate(clip):
     return full, resample_keypoints(full, clip.fps, MODEL_FPS, length=model_rate_length(clip))
 
 
-def edit_walks(net, clips, embed, *, run: int, instructions=tuple(ARM_INSTRUCTIONS)) -> list[dict]:
+def auto_affect(folder, embed):
+    """``instruction -> core.affect.Affect`` as the add-on's Affect = Auto resolves it for the weights in ``folder``:
+    their part head when they ship one (:func:`models.eval.part_head.find_part_head`), else the word rule."""
+    import json
+    from pathlib import Path
+
+    from motionrefit_addon.core.affect import PartHead, resolve_affect
+    from motionrefit_addon.core.weights import open_session
+
+    from .part_head import find_part_head
+
+    path = find_part_head(Path(folder))
+    head = None
+    if path is not None:
+        order = (json.loads((Path(folder) / "manifest.json").read_text()).get("constants") or {}).get("edit_parts")
+        head = PartHead(open_session(path, threads=1), order, where=str(path))
+
+    def resolve(text: str):
+        emb = np.asarray(embed([text]), np.float32)[0] if head is not None else None
+        return resolve_affect("auto", text, embedding=emb, part_head=head)
+
+    return resolve
+
+
+def edit_walks(net, clips, embed, *, run: int, instructions=tuple(ARM_INSTRUCTIONS), affect=None) -> list[dict]:
     """Edit every clip with every instruction once (default settings, see the module docstring). Returns one
-    ``{"clip", "instruction", "source" (F,28,3), "edited" (F,28,3)}`` per edit, world keypoints at 30 fps."""
+    ``{"clip", "instruction", "source" (F,28,3), "edited" (F,28,3), "affect"}`` per edit, world keypoints at
+    30 fps. ``affect``: ``instruction -> core.affect.Affect`` (e.g. :func:`auto_affect`): the held parts are held
+    while sampling and at full rate, as ``Editor.edit`` does; ``None``: nothing is held (the model alone)."""
+    from motionrefit_addon.core.affect import held_keypoints, hold_denoise_fn
     from motionrefit_addon.core.engine import Editor
     from motionrefit_addon.core.fk import keypoints as clip_keypoints
     from motionrefit_addon.core.sampler import edit_keypoints
@@ -120,13 +147,18 @@ def edit_walks(net, clips, embed, *, run: int, instructions=tuple(ARM_INSTRUCTIO
         settings = settings.replace(coordinator_strength=0.0)
     prepared = [(cid, clip) + _model_rate(clip) for cid, clip in clips]
     emb = np.asarray(embed(list(instructions)), np.float32)
+    affects = {text: affect(text) if affect is not None else None for text in instructions}
     jobs, keys = [], []
     for ci, (cid, clip, full, model_kp) in enumerate(prepared):
         for ti, text in enumerate(instructions):
             i = len(jobs)
+            keep = held_keypoints(affects[text].held) if affects[text] is not None else None
 
-            def job(get, model_kp=model_kp, e=emb[ti], seed=1000 * run + i):
-                return edit_keypoints(model_kp, e, get("denoise"), get("coord") if strength else None,
+            def job(get, model_kp=model_kp, e=emb[ti], seed=1000 * run + i, keep=keep):
+                dfn = get("denoise")
+                if keep is not None and keep.any():
+                    dfn = hold_denoise_fn(dfn, keep, net.schedule, net.prediction)
+                return edit_keypoints(model_kp, e, dfn, get("coord") if strength else None,
                                       net.normalizer, settings.replace(seed=seed), scheduler=net.scheduler,
                                       prediction=net.prediction, coordinator_gradient=net.coordinator_gradient)
             jobs.append(job)
@@ -138,9 +170,11 @@ def edit_walks(net, clips, embed, *, run: int, instructions=tuple(ARM_INSTRUCTIO
     results = []
     for (ci, text), edited_model in zip(keys, outs):
         cid, clip, full, model_kp = prepared[ci]
+        held = affects[text].held if affects[text] is not None else ()
         fitted = Editor.reconstruct(clip, model_kp, edited_model, None, clean_feet=True, full_keypoints=full,
-                                    keep_root_path=False)
-        results.append({"clip": cid, "instruction": text, "source": full, "edited": clip_keypoints(fitted)})
+                                    keep_root_path=False, hold=held)
+        results.append({"clip": cid, "instruction": text, "source": full, "edited": clip_keypoints(fitted),
+                        "affect": list(affects[text].parts) if affects[text] is not None else None})
     return results
 
 
@@ -171,16 +205,25 @@ def measure_walk_edits(edits: list[dict], reference: dict, fps: float = SOURCE_F
             "edits": per}
 
 
-def evaluate_walks(net, embed, *, runs: int, split: str = "test", log=print) -> dict:
+def evaluate_walks(net, embed, *, runs: int, split: str = "test", log=print, affect=None) -> dict:
     """All runs of the walk edits: ``{"runs": [per-run measures], "reference": captured waves, "clips": ids,
-    "instructions": [...], "sources": the source walks' own swing, "seconds"}``."""
+    "instructions": [...], "sources": the source walks' own swing, "seconds"}``: the model alone (nothing
+    held). With ``affect`` (``instruction -> Affect``, :func:`auto_affect`: the product default, Affect = Auto)
+    also ``"auto_runs"`` (the same edits with the parts Auto holds held) and ``"auto_parts"`` (instruction ->
+    the free parts)."""
     t0 = time.time()
     clips = walk_clips(split)
     reference = captured_wave_reference()
-    per_run = []
-    for r in range(runs):
-        per_run.append(measure_walk_edits(edit_walks(net, clips, embed, run=r), reference))
-        log(f"  walks run {r}: legs {per_run[-1]['Legs cm']:.1f} cm, end x{per_run[-1]['End ÷ source']:.2f}, "
-            f"wave {per_run[-1]['Wave Hz']:.2f} Hz / {per_run[-1]['Wave cm']:.1f} cm")
-    return {"runs": per_run, "reference": reference, "clips": [c for c, _ in clips],
-            "instructions": list(ARM_INSTRUCTIONS), "seconds": round(time.time() - t0, 1)}
+    out = {"runs": [], "reference": reference, "clips": [c for c, _ in clips], "instructions": list(ARM_INSTRUCTIONS)}
+    rows = [("runs", None)] + ([("auto_runs", affect)] if affect is not None else [])
+    for key, resolve in rows:
+        out[key] = []
+        for r in range(runs):
+            out[key].append(measure_walk_edits(edit_walks(net, clips, embed, run=r, affect=resolve), reference))
+            m = out[key][-1]
+            log(f"  walks {'auto ' if resolve else ''}run {r}: legs {m['Legs cm']:.1f} cm, "
+                f"end x{m['End ÷ source']:.2f}, wave {m['Wave Hz']:.2f} Hz / {m['Wave cm']:.1f} cm")
+    if affect is not None:
+        out["auto_parts"] = {t: list(affect(t).parts) for t in ARM_INSTRUCTIONS}
+    out["seconds"] = round(time.time() - t0, 1)
+    return out

@@ -31,6 +31,23 @@ def test_a_model_that_copies_its_source_keeps_the_walk(small_clips, shipped_cons
     assert len([e for e in m["edits"] if "frequency_hz" in e]) == 1      # only the wave is a wave
 
 
+def test_the_auto_row_holds_what_affect_holds(small_clips, shipped_constants):
+    """A "model" that drifts the root: alone the walk ends elsewhere; with an Affect that frees the right arm only
+    (as Auto does for a right-hand wave) the legs and the root are the source's."""
+    from motionrefit_addon.core.affect import resolve_affect
+
+    clips = [(lab.id, clip) for lab, clip in small_clips if lab.id == "dataset-2_walk_normal_001"]
+    net = copy_source_networks(shipped_constants, pelvis_drift=0.02)
+    texts = ("wave with the right hand",)
+    alone = W.edit_walks(net, clips, _fake_embed, run=0, instructions=texts)[0]
+    held = W.edit_walks(net, clips, _fake_embed, run=0, instructions=texts,
+                        affect=lambda t: resolve_affect("right_arm", t))[0]
+    assert alone["affect"] is None and held["affect"] == ["right_arm"]
+    assert np.linalg.norm(alone["edited"][-1, 0] - alone["source"][-1, 0]) > 0.1
+    np.testing.assert_allclose(held["edited"][:, list(W.X.LEG_KEYPOINTS) + [0]],
+                               held["source"][:, list(W.X.LEG_KEYPOINTS) + [0]], atol=1e-6)
+
+
 def test_walk_measures_on_a_constructed_wave():
     from motionrefit_addon.core.clip import Clip
     from motionrefit_addon.core.fk import keypoints
@@ -176,3 +193,10 @@ def test_results_page_renders_from_json(tmp_path):
     assert "| Ours (full) | – | – | – | 80.00 ± 1.00 |" in page
     assert "Ours (full) 5.2 ± 2.2 cm" in page or "Ours (full) 5.3 ± 2.2 cm" in page
     assert "## Captured walks" in page and "## Left/right" in page
+    assert "| model alone (Affect = Whole body) | 3.0" in page and "Affect = Auto" not in page
+    data["issue11"]["walks"]["auto_runs"] = [dict(data["issue11"]["walks"]["runs"][0], **{"Legs cm": 0.0})] * 2
+    data["issue11"]["walks"]["auto_parts"] = {"x": ["right_arm"]}
+    (tmp_path / "results.json").write_text(json.dumps(data))
+    rerender(tmp_path / "results.json", tmp_path / "results.md")
+    page = (tmp_path / "results.md").read_text()
+    assert "| Affect = Auto (the product default) | 0.0" in page and "'x' → right_arm" in page
