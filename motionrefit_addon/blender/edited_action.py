@@ -11,7 +11,9 @@ Used by the panel's operator (``operators.apply_result``) and by the command lin
   version, the frames written, and the edit's
   :class:`~motionrefit_addon.core.settings.EditSettings` whole as the ``settings`` sub-group (settings
   that are ``None`` -- the whole action, ``root_guidance`` as ``guidance``, no noise limit -- are left
-  out: ID properties cannot hold ``None``; :func:`stored_settings` reads them back);
+  out: ID properties cannot hold ``None``; :func:`stored_settings` reads them back), and what the edit's
+  Affect resolved to: ``affect_parts`` (the free parts, comma-separated) and ``affect_source`` (``choice``,
+  ``part_head`` or ``word_rule``; :func:`affect_summary` is the panel's line);
 * the keys (:mod:`.edit_keys`): only the bone channels the edit changed get keys, Bézier keys reduced to the
   settings' ``key_tolerance_deg``/``key_tolerance_cm`` inside the edited frames, the source's own keys
   outside; every other F-curve is the source's, copied; what was written is the ``keys`` sub-group;
@@ -91,6 +93,24 @@ def source_action_of(action):
     if source is None:
         return None, f"the source action '{name}' of '{action.name}' no longer exists (deleted or renamed)"
     return source, ""
+
+
+def affect_summary(meta: dict | None) -> str:
+    """One line for the panel: what an edited action's Affect was and what it resolved to, e.g.
+    ``"Affect: Auto → right arm (part head)"``; ``""`` for an edit stored without it."""
+    from ..core.affect import CHOICES, choice_id, describe_parts
+
+    if not meta or "affect_parts" not in meta:
+        return ""
+    choice = choice_id((meta.get("settings") or {}).get("affect", "")) or "auto"
+    parts = [p for p in str(meta["affect_parts"]).split(",") if p]
+    try:
+        what = describe_parts(parts)
+    except ValueError:
+        what = str(meta["affect_parts"])
+    source = {"part_head": " (part head)", "word_rule": " (word rule)"}.get(str(meta.get("affect_source", "")), "")
+    return f"Affect: {CHOICES[choice][0]} → {what}{source}" if choice == "auto" else \
+        f"Affect: {CHOICES[choice][0]} ({what})"
 
 
 def _snapshot(obj) -> dict:
@@ -182,6 +202,9 @@ def write_edited_actions(obj, source_action, results, *, extra: dict | None = No
                 meta["keys"] = report.to_dict() if hasattr(report, "to_dict") else dict(report)
             if isinstance(settings, dict):
                 meta["settings"] = {k: v for k, v in settings.items() if v is not None}
+            if isinstance(result.meta.get("affect_parts"), str):   # what Affect resolved to (Auto's choice)
+                meta["affect_parts"] = result.meta["affect_parts"]
+                meta["affect_source"] = str((result.meta.get("affect") or {}).get("source", ""))
             if many:
                 meta.update(variation=k, variations=len(results), variation_group=group, kept=False)
             for key, value in (extra or {}).items():

@@ -2,7 +2,7 @@
 
 * :class:`MOTIONREFIT_PG_settings` on ``Scene.motionrefit``: what the user asks for (saved with the
   .blend): instruction, frame range, seed, variations, quality preset, guidance, coordinator strength, foot
-  clean-up, keep root path.
+  clean-up, keep root path, Affect.
 * :class:`MOTIONREFIT_PG_runtime` on ``WindowManager.motionrefit_runtime``: the state of a running
   edit (never saved): running flag, progress ``0..1``, status text, cancel request, last message.
 * :class:`MOTIONREFIT_AP_preferences`: an optional folder with other model weights.
@@ -20,6 +20,7 @@ from __future__ import annotations
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
+from ..core.affect import CHOICES as AFFECT_CHOICES, DEFAULT_AFFECT
 from ..core.settings import (DEFAULT_COORDINATOR_STRENGTH, DEFAULT_GUIDANCE, DEFAULT_KEY_TOLERANCE_CM,
                               DEFAULT_KEY_TOLERANCE_DEG, MAX_VARIATIONS)
 
@@ -84,13 +85,22 @@ class MOTIONREFIT_PG_settings(bpy.types.PropertyGroup):
     key_tolerance_cm: FloatProperty(
         name="cm", default=DEFAULT_KEY_TOLERANCE_CM, min=0.0, max=100.0, soft_max=5.0, precision=2,
         description="The same for the pelvis location, in centimetres")
+    affect: EnumProperty(
+        name="Affect", default=DEFAULT_AFFECT,
+        description="The body parts the edit may change; every other part follows the source exactly",
+        items=[(key, label, "Decided from the instruction (the model's part head, else a word rule); a style "
+                            "frees the whole body" if parts is None else
+                 "Nothing is locked" if key == "whole_body" else
+                 f"Only the {label.lower()} change{'s' if key in ('left_arm', 'right_arm') else ''}; the rest "
+                 f"follows the source exactly")
+               for key, (label, parts) in AFFECT_CHOICES.items()])
 
 
 def edit_overrides(settings: MOTIONREFIT_PG_settings) -> dict:
     """What the panel sets on top of the model's defaults, as :class:`~motionrefit_addon.core.settings.EditSettings`
     field names (``None`` = the model's default): ``frames`` (``None``: the whole action), ``seed``,
     ``steps`` (from the quality preset), ``guidance`` and ``coordinator_strength`` (only with Custom
-    Guidance), ``keep_root_path``, ``clean_feet``, ``key_tolerance_deg``/``key_tolerance_cm`` (how the result
+    Guidance), ``keep_root_path``, ``clean_feet``, ``affect``, ``key_tolerance_deg``/``key_tolerance_cm`` (how the result
     is keyed). Root guidance is not on the panel: it follows the model's default."""
     custom = bool(settings.use_custom_sampler)
     ranged = settings.frame_mode == "RANGE"
@@ -99,6 +109,7 @@ def edit_overrides(settings: MOTIONREFIT_PG_settings) -> dict:
             "guidance": float(settings.guidance) if custom else None,
             "coordinator_strength": float(settings.coordinator_strength) if custom else None,
             "keep_root_path": bool(settings.keep_root_path), "clean_feet": bool(settings.clean_feet),
+            "affect": str(settings.affect),
             "key_tolerance_deg": float(settings.key_tolerance_deg), "key_tolerance_cm": float(settings.key_tolerance_cm)}
 
 

@@ -2,10 +2,10 @@
 
 Panel, top to bottom: armature + action; the instruction (a placeholder when empty) with a menu of example
 instructions by kind and the recent ones (:class:`MOTIONREFIT_MT_instructions`); frame range; seed, quality,
-keep root path, foot clean-up; guidance: with Custom Guidance off the loaded model's values, greyed -- what
+Affect, keep root path, foot clean-up; guidance: with Custom Guidance off the loaded model's values, greyed -- what
 the edit will use (:func:`draw_sampler`) --, with it on the editable fields; the Edit button (or, while an
 edit runs, a progress bar and Cancel); the last result as a short label whose tooltip and click give the
-whole message; for an edited action its instruction, "Back to Source Action" and "Edit from Source"; Export
+whole message; for an edited action its instruction, what its Affect resolved to, "Back to Source Action" and "Edit from Source"; Export
 USD. While an edit runs the status bar shows its progress too (:mod:`.status`). The "Variations" sub-panel
 (:class:`MOTIONREFIT_PT_variations`, shown while the armature plays a variation) lists the run's actions with
 Preview and Keep, and "Remove Unkept".
@@ -15,7 +15,7 @@ from __future__ import annotations
 import bpy
 
 from . import compat
-from .edited_action import edit_metadata, is_kept, variation_actions
+from .edited_action import affect_summary, edit_metadata, is_kept, variation_actions
 from .examples import example_groups, recent_instructions
 from .operators import active_armature, model_defaults, short_label
 
@@ -93,6 +93,7 @@ class MOTIONREFIT_PT_edit(bpy.types.Panel):
         col.prop(settings, "seed")
         col.prop(settings, "variations")
         col.prop(settings, "quality")
+        col.prop(settings, "affect")
         col.prop(settings, "keep_root_path")
         col.prop(settings, "clean_feet")
         row = col.row(align=True)
@@ -121,6 +122,9 @@ class MOTIONREFIT_PT_edit(bpy.types.Panel):
                 box.label(text=short_label(f"\u201c{meta.get('instruction', '')}\u201d"), icon="TEXT")
                 seed = (meta.get("settings") or {}).get("seed", "?")
                 box.label(text=f"seed {seed}, model {meta.get('model_version', '?')}")
+                affect = affect_summary(meta)
+                if affect:
+                    box.label(text=short_label(affect), icon="BONE_DATA")
                 col = box.column(align=True)
                 col.operator("motionrefit.restore_source", icon="LOOP_BACK")
                 op = col.operator("motionrefit.edit", text="Edit from Source", icon="FILE_REFRESH")
