@@ -167,7 +167,9 @@ def write_results(path: Path, data: dict) -> None:
                   f"The test split's captured normal walks ({', '.join(f'`{c}`' for c in walks['clips'])}), whole clips at"
                   f" 30 fps, each edited with {', '.join(repr(t) for t in walks['instructions'])} exactly as the add-on's"
                   " `Editor.edit` does with its defaults (weights' sampler settings, Keep Root Path off, foot cleanup on,"
-                  " detail restoration and rotation fit), measured on the edited clip's keypoints at 30 fps. Per run:"
+                  " detail restoration and rotation fit) except Affect: the first row holds nothing (the model alone),"
+                  " the Affect = Auto row holds what Auto locks, as the add-on does by default; measured on the edited"
+                  " clip's keypoints at 30 fps. Per run:"
                   " medians over the edits; mean ± 95% CI over runs.", "",
                   "* **Legs cm**: mean world-space distance of the leg keypoints (hips, knees, ankles, feet) from the"
                   " source's; **End ÷ source**: the pelvis's end distance from its start, edit ÷ source (share of edits"
