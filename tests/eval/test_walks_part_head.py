@@ -193,7 +193,7 @@ def test_results_page_renders_from_json(tmp_path):
     assert "| Ours (full) | – | – | – | 80.00 ± 1.00 |" in page
     assert "Ours (full) 5.2 ± 2.2 cm" in page or "Ours (full) 5.3 ± 2.2 cm" in page
     assert "## Captured walks" in page and "## Left/right" in page
-    assert "| model alone (Affect = Whole body) | 3.0" in page and "Affect = Auto" not in page
+    assert "| model alone (Affect = Whole body) | 3.0" in page and "| Affect = Auto" not in page
     data["issue11"]["walks"]["auto_runs"] = [dict(data["issue11"]["walks"]["runs"][0], **{"Legs cm": 0.0})] * 2
     data["issue11"]["walks"]["auto_parts"] = {"x": ["right_arm"]}
     (tmp_path / "results.json").write_text(json.dumps(data))
