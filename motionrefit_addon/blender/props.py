@@ -91,8 +91,7 @@ class MOTIONREFIT_PG_settings(bpy.types.PropertyGroup):
         items=[(key, label, "Decided from the instruction (the model's part head, else a word rule); a style "
                             "frees the whole body" if parts is None else
                  "Nothing is locked" if key == "whole_body" else
-                 f"Only the {label.lower()} change{'s' if key in ('left_arm', 'right_arm') else ''}; the rest "
-                 f"follows the source exactly")
+                 f"Only the {label.lower()} may change; the rest follows the source exactly")
                for key, (label, parts) in AFFECT_CHOICES.items()])
 
 

@@ -512,7 +512,7 @@ class Editor:
                 target = np.array(target)
                 target[:, kp_mask] = full[:, kp_mask]
         stats.stages["detail_s"] = time.perf_counter() - t0
-        if clean_feet:
+        if clean_feet and "legs" not in hold:   # held legs are the source's own feet
             t1 = time.perf_counter()
             frame_mask = None if indices is None else weight > 0.0
             target, info = clean_foot_contacts(target, clip.fps, clip.skeleton, ContactSettings(), frame_mask)
