@@ -104,3 +104,18 @@ def test_cli_affect_and_the_batch_key(tmp_path, tiny_weights, capsys):
     nod = read_npz(tmp_path / "nod.npz")
     legs = held_joints(["legs", "root", "left_arm", "right_arm"])
     assert _same_rotation(nod.rotations[:, legs], source.rotations[:, legs]) < 1e-6
+
+
+def test_variations_hold_every_candidate_as_the_single_edit_does(editor, walk25):
+    """Several seeds in one batched run: the hold wraps the batched network call, so every candidate keeps the
+    held parts, and candidate i is the single edit with its seed."""
+    settings = editor.settings(seed=4, affect="right_arm")
+    outs = editor.edit_variations(walk25, "wave", settings, 3)
+    held = held_joints(p for p in PARTS if p != "right_arm")
+    for i, out in enumerate(outs):
+        assert out.meta["affect_parts"] == "right_arm"
+        assert _same_rotation(out.rotations[:, held], walk25.rotations[:, held]) < 1e-6
+        np.testing.assert_allclose(out.root_positions, walk25.root_positions, atol=1e-9)
+        single = editor.edit(walk25, "wave", settings.variation(i))
+        np.testing.assert_allclose(joint_positions(out), joint_positions(single), atol=1e-5)
+    assert np.abs(joint_positions(outs[0]) - joint_positions(outs[1])).max() > 1e-3   # the seeds differ
