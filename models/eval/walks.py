@@ -133,7 +133,7 @@ def edit_walks(net, clips, embed, *, run: int, instructions=tuple(ARM_INSTRUCTIO
     ``{"clip", "instruction", "source" (F,28,3), "edited" (F,28,3), "affect"}`` per edit, world keypoints at
     30 fps. ``affect``: ``instruction -> core.affect.Affect`` (e.g. :func:`auto_affect`): the held parts are held
     while sampling and at full rate, as ``Editor.edit`` does; ``None``: nothing is held (the model alone)."""
-    from motionrefit_addon.core.affect import held_keypoints, hold_denoise_fn
+    from motionrefit_addon.core.affect import held_keypoints, hold_coordinator_grad_fn, hold_denoise_fn
     from motionrefit_addon.core.engine import Editor
     from motionrefit_addon.core.fk import keypoints as clip_keypoints
     from motionrefit_addon.core.sampler import edit_keypoints
@@ -155,10 +155,11 @@ def edit_walks(net, clips, embed, *, run: int, instructions=tuple(ARM_INSTRUCTIO
             keep = held_keypoints(affects[text].held) if affects[text] is not None else None
 
             def job(get, model_kp=model_kp, e=emb[ti], seed=1000 * run + i, keep=keep):
-                dfn = get("denoise")
+                dfn, cfn = get("denoise"), get("coord") if strength else None
                 if keep is not None and keep.any():
                     dfn = hold_denoise_fn(dfn, keep, net.schedule, net.prediction)
-                return edit_keypoints(model_kp, e, dfn, get("coord") if strength else None,
+                    cfn = hold_coordinator_grad_fn(cfn, keep) if cfn is not None else None
+                return edit_keypoints(model_kp, e, dfn, cfn,
                                       net.normalizer, settings.replace(seed=seed), scheduler=net.scheduler,
                                       prediction=net.prediction, coordinator_gradient=net.coordinator_gradient)
             jobs.append(job)
