@@ -96,21 +96,22 @@ def source_action_of(action):
 
 
 def affect_summary(meta: dict | None) -> str:
-    """One line for the panel: what an edited action's Affect was and what it resolved to, e.g.
-    ``"Affect: Auto → right arm (part head)"``; ``""`` for an edit stored without it."""
+    """One short line for the panel: an edited action's Affect and, for Auto, what it resolved to (e.g.
+    ``"Affect: Auto → right arm"``, ``"Affect: Legs"``); ``""`` for an edit stored without it. How Auto
+    decided (part head or word rule) is the action's ``affect_source``."""
     from ..core.affect import CHOICES, choice_id, describe_parts
 
     if not meta or "affect_parts" not in meta:
         return ""
     choice = choice_id((meta.get("settings") or {}).get("affect", "")) or "auto"
+    if choice != "auto":
+        return f"Affect: {CHOICES[choice][0]}"
     parts = [p for p in str(meta["affect_parts"]).split(",") if p]
     try:
         what = describe_parts(parts)
     except ValueError:
         what = str(meta["affect_parts"])
-    source = {"part_head": " (part head)", "word_rule": " (word rule)"}.get(str(meta.get("affect_source", "")), "")
-    return f"Affect: {CHOICES[choice][0]} → {what}{source}" if choice == "auto" else \
-        f"Affect: {CHOICES[choice][0]} ({what})"
+    return f"Affect: Auto → {what}"
 
 
 def _snapshot(obj) -> dict:

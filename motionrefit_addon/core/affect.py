@@ -264,11 +264,13 @@ PART_LABELS = {"left_arm": "left arm", "right_arm": "right arm", "legs": "legs",
 
 
 def describe_parts(parts: Iterable[str]) -> str:
-    """The free parts in words: ``"right arm"``, ``"left arm, right arm"``, ``"legs and root"``, ``"whole
-    body"`` (every part: nothing locked)."""
+    """The free parts in words, short enough for the panel: the name of the choice with exactly these parts
+    (``"right arm"``, ``"both arms"``, ``"upper body"``, ``"legs"``, ``"whole body"``: nothing locked), else
+    the parts listed (``"right arm, head and torso"``, ``"left arm, legs and root"``)."""
     parts = closed_parts(parts)
-    if parts == PARTS:
-        return "whole body"
+    for label, fixed in CHOICES.values():
+        if fixed is not None and closed_parts(fixed) == parts:
+            return label.lower()
     names = [PART_LABELS[p] for p in parts if p not in ("legs", "root")]
     if "legs" in parts:
         names.append("legs and root")

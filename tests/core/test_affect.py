@@ -85,6 +85,8 @@ def test_the_word_rule_is_data(tmp_path):
         A.WordRule(path)
     assert A.describe_parts(["right_arm"]) == "right arm" and A.describe_parts(A.PARTS) == "whole body"
     assert A.describe_parts(["root", "left_arm"]) == "left arm, legs and root"
+    assert A.describe_parts(["left_arm", "right_arm", "head_torso"]) == "upper body"
+    assert A.describe_parts(["right_arm", "head_torso"]) == "right arm, head and torso"
 
 
 class _Head:

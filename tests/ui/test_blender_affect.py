@@ -54,8 +54,7 @@ def test_the_panels_affect_reaches_the_stored_action(rig_with_action, tiny_weigh
     assert dot.min() > 1.0 - 1e-6                                   # keyed from the source's own rotations
     props, labels = _panel_labels()
     assert "affect" in props
-    label = CHOICES[choice][0]
-    assert any(t.startswith(f"Affect: {label} (") for t in labels), labels
+    assert f"Affect: {CHOICES[choice][0]}" in labels, labels
 
 
 def test_the_panel_shows_what_auto_resolved_to(rig_with_action, tiny_weights):
@@ -66,5 +65,5 @@ def test_the_panel_shows_what_auto_resolved_to(rig_with_action, tiny_weights):
     assert meta["settings"]["affect"] == "auto" and meta["affect_parts"] == "right_arm"
     assert meta["affect_source"] == "word_rule"                     # the tiny weights have no part head
     _, labels = _panel_labels()
-    assert "Affect: Auto \u2192 right arm (word rule)" in labels
+    assert "Affect: Auto \u2192 right arm" in labels                 # whole: short enough for the sidebar
     assert affect_summary({"settings": {}}) == ""                   # an edit stored before Affect existed
