@@ -116,8 +116,9 @@ def affect_agreement(free: list[tuple[str, ...]], labels: np.ndarray, kinds: lis
 def evaluate_affect(folder: Path, embed, cases: int = 512, *, split: str = "test", corpus=None) -> dict:
     """Affect = Auto on the test split's triplets (:func:`part_test_cases`), for the weights' part head (when they
     ship one) and for the word rule (:class:`motionrefit_addon.core.affect.WordRule`, what weights without a part
-    head get): ``{"part_head": agreement or None, "word_rule": agreement}`` (:func:`affect_agreement`)."""
-    from motionrefit_addon.core.affect import parts_from_probabilities, resolve_affect
+    head get) and, with a part head, for what Auto does with both (a part free when either frees it):
+    ``{"part_head": agreement or None, "word_rule": agreement, "auto": agreement}`` (:func:`affect_agreement`)."""
+    from motionrefit_addon.core.affect import closed_parts, parts_from_probabilities, resolve_affect
 
     data = part_test_cases(embed, cases, split=split, corpus=corpus)
     out = {"cases": cases, "split": split, "part_head": None}
@@ -128,7 +129,11 @@ def evaluate_affect(folder: Path, embed, cases: int = 512, *, split: str = "test
         order = (json.loads((Path(folder) / "manifest.json").read_text()).get("constants") or {}).get("edit_parts")
         if order is not None:
             probs = probs[:, [order.index(name) for name in EDIT_PARTS]]
-        out["part_head"] = affect_agreement([parts_from_probabilities(p) for p in probs], data["parts"], data["kind"])
+        heads = [parts_from_probabilities(p) for p in probs]
+        out["part_head"] = affect_agreement(heads, data["parts"], data["kind"])
     words = [resolve_affect("auto", t).parts for t in data["instruction"]]
     out["word_rule"] = affect_agreement(words, data["parts"], data["kind"])
+    if path is not None:  # what Auto does with these weights: a part is free when the head or the rule frees it
+        both = [closed_parts(set(h) | set(w)) for h, w in zip(heads, words)]
+        out["auto"] = affect_agreement(both, data["parts"], data["kind"])
     return out

@@ -59,7 +59,7 @@ DEFAULT_AFFECT = "auto"
 #: a part head's probability from which Auto frees a part
 PART_THRESHOLD = 0.5
 #: where a part's choice came from
-SOURCES = ("choice", "part_head", "word_rule")
+SOURCES = ("choice", "part_head+word_rule", "word_rule")
 WORD_RULE_FILE = Path(__file__).with_name("affect_words.json")
 
 
@@ -218,7 +218,8 @@ def parts_from_probabilities(probabilities: np.ndarray, threshold: float = PART_
 @dataclass(frozen=True)
 class Affect:
     """What an edit may change: ``choice`` (a :data:`CHOICES` key), ``parts`` (the free parts, closed),
-    ``source`` (``"choice"``, ``"part_head"`` or ``"word_rule"``), the part head's ``probabilities``
+    ``source`` (``"choice"``, ``"part_head+word_rule"`` (a part is free when either frees it) or ``"word_rule"``
+    (weights without a part head)), the part head's ``probabilities``
     (``{part: p}``) or the word rule's ``reason`` when Auto decided."""
 
     choice: str
@@ -287,20 +288,25 @@ def check_choice(choice) -> str:
 
 def resolve_affect(choice: str, instruction: str, *, embedding: np.ndarray | None = None,
                    part_head: PartHead | None = None, word_rule: WordRule | None = None) -> Affect:
-    """The parts an edit may change. An explicit ``choice`` is its parts; ``"auto"`` asks ``part_head`` (with the
-    instruction's ``embedding (384,)``) when given, else ``word_rule`` (default: the shipped rule)."""
+    """The parts an edit may change. An explicit ``choice`` is its parts; ``"auto"`` frees what ``word_rule``
+    (default: the shipped rule) frees and, when ``part_head`` is given (with the instruction's ``embedding
+    (384,)``), what the part head frees as well."""
     choice = check_choice(choice)
     fixed = CHOICES[choice][1]
     if fixed is not None:
         return Affect(choice, closed_parts(fixed), "choice")
+    rule = word_rule if word_rule is not None else default_word_rule()
+    parts, reason = rule(instruction)
     if part_head is not None:
         if embedding is None:
             raise ValueError("Affect = Auto with a part head needs the instruction's text embedding")
         probs = part_head(np.asarray(embedding, np.float32)[None])[0]
-        return Affect(choice, parts_from_probabilities(probs), "part_head",
-                      probabilities=dict(zip(PARTS, map(float, probs))))
-    rule = word_rule if word_rule is not None else default_word_rule()
-    parts, reason = rule(instruction)
+        # A part is free when the part head *or* the word rule frees it: a wrong lock (a part the instruction
+        # needs, held) is the costly mistake, and model v2's head alone makes it on 43 % of body-part and 53 %
+        # of style test instructions; together with the rule, 10 % and 0 % (models.eval, "Affect = Auto").
+        head = parts_from_probabilities(probs)
+        return Affect(choice, closed_parts(set(head) | set(parts)), "part_head+word_rule",
+                      probabilities=dict(zip(PARTS, map(float, probs))), reason=reason)
     return Affect(choice, parts, "word_rule", reason=reason)
 
 

@@ -110,11 +110,23 @@ class _Head:
 
 def test_part_head_columns_follow_the_manifest_order():
     head = A.PartHead(_Head(), _Head.order)
-    a = A.resolve_affect("auto", "x", embedding=np.zeros(384, np.float32), part_head=head)
-    assert a.source == "part_head" and a.parts == ("left_arm", "head_torso")
+    a = A.resolve_affect("auto", "raise the left arm", embedding=np.zeros(384, np.float32), part_head=head)
+    assert A.resolve_affect("auto", "raise the left arm").parts == ("left_arm",)     # the rule alone
+    assert a.source == "part_head+word_rule" and a.parts == ("left_arm", "head_torso")  # + what the head frees
     assert a.probabilities["right_arm"] == pytest.approx(0.4)
     with pytest.raises(ValueError, match="not a permutation"):
         A.PartHead(_Head(), ["root", "legs"])
+
+
+def test_auto_frees_what_either_the_part_head_or_the_word_rule_frees():
+    """The head (here: left arm and head/torso only) cannot lock what the word rule frees: a style
+    instruction with no body-part word stays whole-body, a leg word frees the legs and the root."""
+    head = A.PartHead(_Head(), _Head.order)
+    emb = np.zeros(384, np.float32)
+    assert A.resolve_affect("auto", "walk like an old man", embedding=emb, part_head=head).parts == A.PARTS
+    kick = A.resolve_affect("auto", "kick with the right leg", embedding=emb, part_head=head)
+    assert {"legs", "root", "left_arm", "head_torso"} <= set(kick.parts)
+    assert not kick.locks_anything or kick.held == ("right_arm",)
 
 
 def _sampler_parts():

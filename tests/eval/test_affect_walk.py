@@ -35,7 +35,7 @@ def test_wave_on_a_captured_walk_with_affect_auto_keeps_legs_and_root(bandai_dir
     assert editor.part_head is not None
     out = editor.edit(clip, "wave with the right hand", editor.settings())
     assert out.meta["settings"]["affect"] == "auto"
-    assert out.meta["affect"]["source"] == "part_head" and out.meta["affect_parts"] == "right_arm"
+    assert out.meta["affect"]["source"] == "part_head+word_rule" and out.meta["affect_parts"] == "right_arm"
     src, edited = keypoints(clip), keypoints(out)
     dist = lambda idx: 100.0 * np.linalg.norm(edited[:, idx] - src[:, idx], axis=-1)   # noqa: E731  cm, world
     legs = float(np.median(dist(list(X.LEG_KEYPOINTS))))
@@ -72,7 +72,7 @@ def test_evaluate_affect_on_the_test_split_runs_both_rules(small_corpus):
         return TextEncoder.from_manifest(load_manifest(DEFAULT_FOLDER)).embed(list(texts))
 
     out = evaluate_affect(DEFAULT_FOLDER, embed, 48, split="test", corpus=small_corpus)
-    assert out["part_head"] is not None and out["word_rule"] is not None
-    for rule in ("part_head", "word_rule"):
+    assert out["part_head"] is not None and out["word_rule"] is not None and out["auto"] is not None
+    for rule in ("part_head", "word_rule", "auto"):
         assert sum(v["cases"] for v in out[rule].values()) == 48
         assert all(0.0 <= v["exact"] <= v["no wrong lock"] <= 100.0 for v in out[rule].values())
