@@ -5,7 +5,9 @@ A process killed mid-save (SIGKILL, a power cut) leaves its temporary file behin
 files that *dead* processes left in the same folder (:func:`remove_stale_temps`): the PID in the
 name says whose file it is, and a file whose process still runs (another save in progress) is
 never touched. Files of this pattern only: ``.NAME.tmpPID.EXT`` with EXT one of the output types,
-and Blender's own ``...EXT@`` (file being written) and ``...EXT1`` (backup) variants of it.
+Blender's own ``...EXT@`` (file being written) and ``...EXT1`` (backup) variants of it, and USD's own
+temporary file of a ``.usd*`` one, ``.NAME.tmpPID.XXXXXX`` (six letters or digits: the layer is written
+there and renamed).
 bpy-free, numpy-free.
 """
 from __future__ import annotations
@@ -18,7 +20,7 @@ from pathlib import Path
 __all__ = ["temp_path", "remove_stale_temps", "process_alive"]
 
 OUTPUT_EXTENSIONS = ("blend", "usd", "usda", "usdc", "bvh", "npz")
-_TEMP_NAME = re.compile(r"^\..+\.tmp(?P<pid>\d+)\.(?:%s)(?:@|1)?$" % "|".join(OUTPUT_EXTENSIONS))
+_TEMP_NAME = re.compile(r"^\..+\.tmp(?P<pid>\d+)\.(?:(?:%s)(?:@|1)?|[A-Za-z0-9]{6})$" % "|".join(OUTPUT_EXTENSIONS))
 
 
 def process_alive(pid: int) -> bool:

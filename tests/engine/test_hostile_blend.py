@@ -141,3 +141,22 @@ def test_damaged_action_values_are_clear_errors(tmp_path, tiny_weights, capsys, 
     assert rc == 1 and not out.exists()
     assert needle in err and "Action 'Walk'" in err, err
     assert "Traceback" not in err and "unexpected" not in err
+
+
+def test_stale_temps_of_dead_processes_only_are_removed(tmp_path):
+    """What a killed writer leaves (our ``.NAME.tmpPID.EXT``, Blender's ``@``/``1`` variants, USD's own
+    ``.NAME.tmpPID.XXXXXX`` temporary of a layer) goes when its process is dead; a live process's, an output
+    and other hidden files stay."""
+    from motionrefit_addon.core.atomic import remove_stale_temps
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = [f".walk_s7.tmp{dead.pid}.usda", f".walk_s7.tmp{dead.pid}.AK8FWK", f".edit.tmp{dead.pid}.blend@",
+             f".edit.tmp{dead.pid}.npz"]
+    keep = [f".walk_s7.tmp{os.getpid()}.AK8FWK", f".walk_s7.tmp{dead.pid}.toolong7", "walk_s7.usda",
+            f".notes.tmp{dead.pid}.txt", f".walk_s7.tmp{dead.pid}.ab-d_f"]
+    for name in stale + keep:
+        (tmp_path / name).write_bytes(b"x")
+    removed = remove_stale_temps(tmp_path)
+    assert sorted(p.name for p in removed) == sorted(stale)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(keep)

@@ -322,10 +322,10 @@ def _wait_for(proc, needle, timeout=120):
 
 def test_sigint_mid_edit_exits_130_and_leaves_nothing(tmp_path, tiny_weights):
     long_walk = tmp_path / "long.npz"
-    write_npz(walk_clip(60.0, 30.0), long_walk)
+    write_npz(walk_clip(300.0, 30.0), long_walk)     # long enough that the signal lands mid-edit on a fast machine
     out = tmp_path / "out" / "edited.npz"
     out.parent.mkdir()
-    proc = _pm("edit", long_walk, "-i", "raise the left arm", "-o", out, "--weights", tiny_weights, "--steps", "50")
+    proc = _pm("edit", long_walk, "-i", "raise the left arm", "-o", out, "--weights", tiny_weights, "--steps", "100")
     _wait_for(proc, "denoising")
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)

@@ -100,11 +100,15 @@ def test_coordinator_gradient_matches_autograd(exported):
 
 def test_probability_convention_export_and_the_shipped_weights_keep_theirs(tiny_checkpoint, weights_copy):
     """``--gradient probability`` exports the first rule's graph; a manifest without the key (every export
-    before it, the shipped weights among them) reads as that convention, and the key survives other exports."""
+    before it: step-7868 and step-10026 among them) reads as that convention, and the key survives other
+    exports. The shipped weights (step-23973 on) say ``logit``."""
     from tests.exporter.conftest import SHIPPED
 
-    assert "coordinator_gradient" not in json.loads((SHIPPED / "manifest.json").read_text())["constants"]
-    assert load_manifest(SHIPPED).coordinator_gradient == "probability"
+    assert load_manifest(SHIPPED).coordinator_gradient == "logit"
+    manifest = json.loads((weights_copy / "manifest.json").read_text())
+    del manifest["constants"]["coordinator_gradient"]                    # as every export before the key
+    (weights_copy / "manifest.json").write_text(json.dumps(manifest))
+    assert load_manifest(weights_copy).coordinator_gradient == "probability"
     assert main(["coordinator", "--checkpoints", str(tiny_checkpoint), "--out", str(weights_copy),
                  "--gradient", "probability"]) == 0
     ck, _ = networks.load_checkpoint(tiny_checkpoint)
