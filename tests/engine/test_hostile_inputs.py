@@ -7,6 +7,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -39,7 +40,8 @@ def walk_files(tmp_path_factory):
 def _edit(path, out, weights, capsys):
     rc = run(["edit", path, "-i", "raise the left arm", "-o", out, "--weights", weights, "-q"])
     err = capsys.readouterr().err
-    assert "Traceback" not in err and "unexpected" not in err, err
+    # the CLI's catch-all says "unexpected SomeError: ..." (a bug); a parser's own words ("unexpected EOF") may appear
+    assert "Traceback" not in err and not re.search(r"unexpected [A-Z]\w*(Error|Exception)\b", err), err
     return rc, err
 
 

@@ -121,16 +121,21 @@ def test_editor_refuses_anything_but_edit_settings(editor, walk6):
 def test_same_seed_gives_the_bytes_of_the_code_before_the_redesign(editor):
     """``golden_tiny_edits.npz`` was written by the engine before EditSettings existed (commit 58fa234:
     ``engine.edit(clip, text, frames, weights=tiny, **kw)``) on a 2 s, 30 fps walk; those edits locked no body
-    part (``affect="whole_body"``: the default since is Auto)."""
+    part (``affect="whole_body"``: the default since is Auto). They were written with numpy 1.26 (Blender 4.2-5.0):
+    there the bytes must match; numpy 2 (Blender 5.1+) sums and multiplies in a different order in places, so
+    there the same code agrees to rounding (about 2e-14) and is compared to 1e-12."""
     golden = np.load(GOLDEN)
+    same_numpy = np.lib.NumpyVersion(np.__version__) < "2.0.0"
+    check = np.testing.assert_array_equal if same_numpy else \
+        (lambda a, b, err_msg: np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, err_msg=err_msg))
     clip = walk_clip(2.0, 30.0)
     cases = {"default": {}, "range_coord": dict(frames=(10, 50), seed=3, steps=6, guidance=0.5,
                                                 coordinator_strength=2.0, keep_root_path=True),
              "no_feet": dict(seed=11, clean_feet=False, steps=5, guidance=3.0)}
     for name, kw in cases.items():
         out = editor.edit(clip, "raise the left arm higher", editor.settings(affect="whole_body", **kw))
-        np.testing.assert_array_equal(out.rotations, golden[f"{name}_rotations"], err_msg=name)
-        np.testing.assert_array_equal(out.root_positions, golden[f"{name}_root"], err_msg=name)
+        check(out.rotations, golden[f"{name}_rotations"], err_msg=name)
+        check(out.root_positions, golden[f"{name}_root"], err_msg=name)
 
 
 # ---------------------------------------------------------------------------- root guidance

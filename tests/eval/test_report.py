@@ -1,21 +1,46 @@
 """``docs/results.md`` rendering: the models and sampler settings are spelled out, not dumped as dicts."""
 from __future__ import annotations
 
-from models.eval.report import write_report
+import json
+
+from models.eval.results_doc import rerender, write_results
+
+SETTINGS = {"runs": 2, "cases": 32, "windows": 3, "frames": 44, "coordinator_strength_full": 1.5,
+            "command": "python -m models.eval --quick",
+            "models": {"full": {"weights": "motionrefit_addon/weights", "model_version": "step-7000", "step": 7000},
+                       "no_mcm": {"weights": "models/eval/weights/no_mcm", "model_version": "step-6990",
+                                  "step": 6990, "fixed_pairs_only": True}},
+            "sampler": {"full": {"steps": 25, "guidance": 2.0, "coordinator_steps": 5, "coordinator_t_max": 20},
+                        "no_mcm": {"steps": 25, "guidance": 2.0}}}
 
 
 def test_report_names_the_models_and_their_sampler_settings(tmp_path):
     out = tmp_path / "results.md"
-    settings = {"runs": 2, "cases": 32, "coordinator_strength_full": 1.5,
-                "models": {"full": {"weights": "motionrefit_addon/weights", "model_version": "step-7000", "step": 7000},
-                           "no_mcm": {"weights": "models/eval/weights/no_mcm", "model_version": "step-6990",
-                                      "step": 6990, "fixed_pairs_only": True}},
-                "sampler": {"full": {"steps": 25, "guidance": 2.0, "coordinator_steps": 5, "coordinator_t_max": 20},
-                            "no_mcm": {"steps": 25, "guidance": 2.0}}}
-    write_report(out, {"final_loss": 0.1}, {"body_part": "| table |"}, {}, settings, {})
+    write_results(out, {"settings": SETTINGS, "evaluator": {"final_loss": 0.1}})
     text = out.read_text()
+    assert "Full model evaluated: **step-7000** (`motionrefit_addon/weights`)" in text
     assert "* full: `motionrefit_addon/weights` (model_version step-7000, training step 7000); " \
-           "DDIM steps 25, guidance 2.0, coordinator_steps 5, coordinator_t_max 20" in text
+           "steps 25, guidance 2.0, coordinator_steps 5, coordinator_t_max 20" in text
     assert "* w/o MotionCutMix: `models/eval/weights/no_mcm` (model_version step-6990, training step 6990)" in text
     assert "* coordinator strength of the full row: 1.5" in text
+    assert "python -m models.eval --quick" in text
     assert "None" not in text and "{" not in text
+
+
+def test_rerender_rebuilds_the_page_from_its_json_and_adds_the_speed_section(tmp_path):
+    js, md = tmp_path / "results.json", tmp_path / "results.md"
+    js.write_text(json.dumps({"settings": SETTINGS, "evaluator": {"final_loss": 0.1}}))
+    write_results(md, json.loads(js.read_text()))
+    before = md.read_text()
+    speed = {"clip": "10 s demo walk", "instruction": "raise the left arm higher", "addon_model_version": "step-7000",
+             "checkpoint": "checkpoints/v2/last.pt", "torch": "2.5", "threads": 1, "addon_sampler_s": 0.5,
+             "addon_e2e_s": 0.6, "addon_steps": 25, "addon_denoiser_calls": 500, "addon_coordinator_calls": 0,
+             "reference_sampler_s": 20.0, "reference_denoiser_calls": 4000, "reference_coordinator_calls": 0,
+             "speedup_sampler": 40.0}
+    rerender(js, md, speed)
+    assert json.loads(js.read_text())["speed"] == speed
+    after = md.read_text()
+    head = before.split("## Paper reference")[0]
+    assert "## Speed" not in before and after.startswith(head)
+    assert after[len(head):].startswith("## Speed (issue 7)")
+    assert "Measured sampler speed-up: **40.0x**" in after
