@@ -559,12 +559,7 @@ def write_action(obj, clip: Clip, name: str, *, assign: bool = True, interpolati
         writer = compat.FCurveWriter(name)
         curves = compat.action_fcurves(source, obj) if source is not None else []
         report = write_edit_channels(writer, curves, frames, edit_channels, edit_range=edit_range, reduction=keys)
-        action = writer.action
-        action["motionrefit_keys"] = report.as_dict()
-        action.use_fake_user = True
-        if assign:
-            writer.assign(obj)
-        return action
+        return finish_action(writer, obj, report, assign)
 
     channels = []
     for i, bone in enumerate(chain.names):
@@ -579,6 +574,16 @@ def write_action(obj, clip: Clip, name: str, *, assign: bool = True, interpolati
     writer = compat.FCurveWriter(name)
     key_bone_channels(writer, clip.frame_numbers, channels, ipo)
     action = writer.action
+    action.use_fake_user = True
+    if assign:
+        writer.assign(obj)
+    return action
+
+
+def finish_action(writer, obj, report, assign: bool):
+    """The written action with its key report stored on it, kept (fake user), assigned to ``obj`` if asked."""
+    action = writer.action
+    action["motionrefit_keys"] = report.as_dict()
     action.use_fake_user = True
     if assign:
         writer.assign(obj)

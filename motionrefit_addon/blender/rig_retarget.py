@@ -35,7 +35,7 @@ from ..core.rigmap import RigMatch
 from ..io.humanoid_bvh import guess_unit, rig_leg_length
 from . import compat
 from .action_io import (_channels, _curve_map, _quaternions_to_mode, _read_rotation,
-                        _rotation_property, _sample_curves, key_bone_channels)
+                        _rotation_property, _sample_curves, finish_action, key_bone_channels)
 from .edit_keys import Channel, bone_of, channel_path, copy_fcurve, write_edit_channels
 from .rig import RigError, object_scale_rotation, scene_fps, scene_of
 from .rig_support import (RIGIFY_FK_CONTROLS, RIGIFY_FK_LEVELS, RIGIFY_IK_FK,  # noqa: F401
@@ -223,8 +223,8 @@ def write_rig_action(obj, state: Retarget, clip: Clip, name: str, *, source_acti
         source_action.use_fake_user = True
     writer = compat.FCurveWriter(name)
     if keys is not None:
-        return _finish(writer, obj, _write_edit(writer, obj, source_action, frames, new_channels, motion, edit_range,
-                                                keys), assign)
+        report = _write_edit(writer, obj, source_action, frames, new_channels, motion, edit_range, keys)
+        return finish_action(writer, obj, report, assign)
     written = set()
     for fc in (compat.action_fcurves(source_action, obj) if source_action is not None else ()):
         bone, prop = _bone_of(fc.data_path)
@@ -291,15 +291,6 @@ def _write_edit(writer, obj, source_action, frames, new_channels: dict, motion, 
 def _read_rotation_values(values, mode):
     from ..core.keys import mode_quaternions
     return mode_quaternions(np.asarray(values, dtype=np.float64), mode)
-
-
-def _finish(writer, obj, report, assign):
-    action = writer.action
-    action["motionrefit_keys"] = report.as_dict()
-    action.use_fake_user = True
-    if assign:
-        writer.assign(obj)
-    return action
 
 
 # --------------------------------------------------------------------------------------
@@ -405,8 +396,8 @@ def write_rigify_fk_action(obj, state: Retarget, clip: Clip, name: str, *, sourc
                 full = np.zeros((len(frames), inside.shape[1]))
             full[solve] = inside
             new[(ctrl, prop)] = full
-        return _finish(writer, obj, _write_edit(writer, obj, source_action, frames, new, motion, edit_range, keys),
-                       assign)
+        report = _write_edit(writer, obj, source_action, frames, new, motion, edit_range, keys)
+        return finish_action(writer, obj, report, assign)
     switch_paths = {f'pose.bones["{b}"]["IK_FK"]' for b in saved_switch}
     for fc in (compat.action_fcurves(source_action, obj) if source_action is not None else ()):
         bone, prop = _bone_of(fc.data_path)
