@@ -91,6 +91,11 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "ema_decay": 0.999,              # 0 disables the EMA copy of the denoiser
         "coordinator_clean_fraction": 0.5,
         "max_steps": 20000,
+        # cooldown: from step cooldown_start the rate falls linearly from the schedule's value there to 0
+        # over cooldown_steps, and the run ends at cooldown_start + cooldown_steps (a branch of a long run
+        # to export, as in warmup-stable-decay schedules; the main run goes on at its own rate)
+        "cooldown_start": None,
+        "cooldown_steps": 0,
         "max_minutes": 0,                # wall-clock limit over all (resumed) runs; 0 = none
         "val_every": 500,
         "val_size": 256,
@@ -161,11 +166,13 @@ def coordinator_config(cfg: dict) -> CoordinatorConfig:
 
 def architecture(cfg: dict) -> dict:
     """The sections a checkpoint's weights depend on (model, coordinator network, diffusion, data),
-    without the coordinator's training settings (``enabled``, ``t_max``), which may change on resume
-    or when fine-tuning from a checkpoint."""
+    without the settings that may change on resume or when fine-tuning from a checkpoint: the coordinator's
+    training settings (``enabled``, ``t_max``) and the triplet augmentations (``data.triplets``: which
+    training samples are drawn, not what the weights mean; the checkpoint records the latest)."""
     cfg = merge_config(cfg)
+    data = {k: v for k, v in cfg["data"].items() if k != "triplets"}
     return {"model": cfg["model"], "coordinator": coordinator_config(cfg).to_dict(),
-            "diffusion": cfg["diffusion"], "data": cfg["data"]}
+            "diffusion": cfg["diffusion"], "data": data}
 
 
 def coordinator_t_limit(cfg: dict) -> int:
@@ -430,14 +437,36 @@ class Trainer:
         if self.warm_restart_at is not None and step - self.warm_restart_at < tc["warmup_steps"]:
             restart = (step - self.warm_restart_at + 1) / tc["warmup_steps"]
         span = max(tc["max_steps"] - tc["warmup_steps"], 1)
-        frac = (step - tc["warmup_steps"]) / span
+        held = step               # the cosine holds its value at the cooldown's start
+        if tc["cooldown_start"] is not None and int(tc["cooldown_steps"]) > 0:
+            held = min(step, int(tc["cooldown_start"]))
+        frac = (held - tc["warmup_steps"]) / span
         if tc["lr_clock"] == "wall" and tc["max_minutes"]:
             frac = max(frac, self.minutes() / tc["max_minutes"])
         elif tc["lr_clock"] not in ("steps", "wall"):
             raise ValueError(f"train.lr_clock must be 'steps' or 'wall', got {tc['lr_clock']!r}")
         frac = min(frac, 1.0)
         lo = tc["min_lr_fraction"]
-        return restart * (lo + (1 - lo) * 0.5 * (1 + math.cos(math.pi * frac)))
+        return restart * (lo + (1 - lo) * 0.5 * (1 + math.cos(math.pi * frac))) * self.cooldown_factor(step)
+
+    def cooldown_factor(self, step: int) -> float:
+        """1 before ``train.cooldown_start``; then falls linearly, 1 - k / cooldown_steps at the k-th step of the
+        cooldown (its last step at 1 / cooldown_steps); ``lr_factor`` multiplies it with the cosine schedule
+        held at its value at the cooldown's start."""
+        tc = self.cfg["train"]
+        start, n = tc["cooldown_start"], int(tc["cooldown_steps"])
+        if start is None or n <= 0 or step < start:
+            return 1.0
+        return max(0.0, 1.0 - (step - start) / n)
+
+    @property
+    def last_step(self) -> int:
+        """The step training ends at: ``train.max_steps``, or the cooldown's end when that comes first."""
+        tc = self.cfg["train"]
+        end = int(tc["max_steps"])
+        if tc["cooldown_start"] is not None and int(tc["cooldown_steps"]) > 0:
+            end = min(end, int(tc["cooldown_start"]) + int(tc["cooldown_steps"]))
+        return end
 
     # -- batches -------------------------------------------------------------------------------
     def denoiser_batch(self, rng: np.random.Generator, gen: torch.Generator, n: int, dropout: float,
@@ -910,7 +939,7 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
     bar = None
     if rank == 0 and tc["progress_bar"]:
         from tqdm import tqdm
-        bar = tqdm(total=tc["max_steps"], initial=trainer.step_count, desc="train", dynamic_ncols=True, file=sys.stderr)
+        bar = tqdm(total=trainer.last_step, initial=trainer.step_count, desc="train", dynamic_ncols=True, file=sys.stderr)
     def save_all() -> None:
         """The checkpoint (and compact state), loss plot and text-embedding table; rank 0 only."""
         if rank != 0:
@@ -936,9 +965,9 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
     if rank == 0:
         out_dir.mkdir(parents=True, exist_ok=True)
         log_file = open(out_dir / "log.jsonl", "a")
-    reason = "max_steps"
+    reason = "max_steps" if trainer.last_step == tc["max_steps"] else "end of the cooldown"
     try:
-        while trainer.step_count < tc["max_steps"]:
+        while trainer.step_count < trainer.last_step:
             t0 = time.monotonic()
             metrics = trainer.step()
             steps_this_run += 1
@@ -947,7 +976,7 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
             record = None
             if s % tc["log_every"] == 0 or s == 1:
                 record = dict(metrics)
-            if s % tc["val_every"] == 0 or s == tc["max_steps"]:
+            if s % tc["val_every"] == 0 or s == trainer.last_step:
                 record = {**(record or metrics), **trainer.validate()}
                 if rank == 0:
                     log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in record.items()))
@@ -1022,6 +1051,8 @@ def main(argv: list[str] | None = None, *, data: TrainingData | None = None,
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (overrides train.threads)")
     ap.add_argument("--max-minutes", type=float, default=None,
                     help="override train.max_minutes (the minutes of all resumed runs together)")
+    ap.add_argument("--run-steps", type=int, default=None,
+                    help="stop this run after that many steps (checkpoint saved), e.g. a branch of a long run")
     ap.add_argument("--run-minutes", type=float, default=None,
                     help="stop this run after that many wall-clock minutes, start-up included (e.g. a GPU lease)")
     ap.add_argument("--pack", default=None, metavar="FILE",
@@ -1066,7 +1097,7 @@ def main(argv: list[str] | None = None, *, data: TrainingData | None = None,
         ap.error("--out must differ from the --init-from checkpoint's folder")
     state = train(cfg, out, device=args.device, resume=args.resume, data=data, embed=embed,
                   init_from=args.init_from, state_file=args.state, init_weights=args.init_weights,
-                  pack=args.pack, run_minutes=args.run_minutes)
+                  pack=args.pack, run_minutes=args.run_minutes, stop_after_steps=args.run_steps)
     if int(os.environ.get("WORLD_SIZE", 1)) > 1:
         import torch.distributed as dist
         dist.destroy_process_group()

@@ -104,6 +104,8 @@ class TripletConfig:
     speed_prob: float = 0.0                           # v2: time-scale the source of body-part/adjust edits
     speed_range: tuple[float, float] = (0.6, 1.4)     # v2: its speed factors (log-uniform)
     mirror_prob: float = 0.0                          # v2: mirror the triplet, swapping left/right words
+    donor_style_match_prob: float = 0.0               # v2: body-part donor of the source's own style (a normal
+                                                      # walk gets a normal wave, an elderly walk an elderly one)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "TripletConfig":
@@ -385,6 +387,11 @@ class TripletSampler:
             if len(clips):
                 self.by_content[c] = clips
         self.annotated = [c for c in self.by_content if self.masks.for_content(c) is not None]
+        self.by_content_style: dict[tuple[str, str], np.ndarray] = {}
+        for c in self.annotated:
+            for i in self.by_content[c]:
+                self.by_content_style.setdefault((c, labels[int(i)].style), []).append(int(i))
+        self.by_content_style = {k: np.array(v) for k, v in self.by_content_style.items()}
         self.adjust_pools = {name: self.corpus.select(lambda lab, a=adj: a.applies(lab.content))
                              for name, adj in A.ADJUSTMENTS.items()}
         self.adjust_pools = {name: pool[long_enough[pool]] for name, pool in self.adjust_pools.items()}
@@ -528,7 +535,7 @@ class TripletSampler:
         W = self.windows
         src_clip, src_start, s_rot, s_root, s_kp = self._source_windows(self.all_clips, m, rng)
         contents = [self.annotated[int(i)] for i in rng.integers(len(self.annotated), size=m)]
-        tgt_clip = np.array([self.by_content[c][int(rng.integers(len(self.by_content[c])))] for c in contents])
+        tgt_clip = self._donors(contents, src_clip, rng)
         tgt_start = np.floor(rng.random(m) * (self.corpus.lengths[tgt_clip] - self.length + 1)).astype(np.int64)
         t_rot, t_root, _ = W.gather(tgt_clip, tgt_start)
         t_rot, t_root = align_to_first_frame(t_rot, t_root, s_rot, s_root)
@@ -549,6 +556,20 @@ class TripletSampler:
         return _Batch.of("body_part", (s_rot, s_root, s_kp), (e_rot, e_root), instruction=instr,
                          progress=W.progress(src_clip, src_start), detail=detail,
                          source_id=[labels[i].id for i in src_clip], target_id=[labels[i].id for i in tgt_clip])
+
+    def _donors(self, contents: list[str], src_clip: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """A donor clip per body-part sample: any clip of its content, or, with ``donor_style_match_prob``, one of
+        the source's own style where the content has one (no rng is drawn for that when the probability is 0,
+        so the batches of configs without it are unchanged)."""
+        labels = self.corpus.labels
+        p = self.config.donor_style_match_prob
+        match = rng.random(len(contents)) < p if p > 0 else np.zeros(len(contents), bool)
+        out = []
+        for c, src, same in zip(contents, src_clip, match):
+            pool = self.by_content_style.get((c, labels[int(src)].style)) if same else None
+            pool = self.by_content[c] if pool is None else pool
+            out.append(pool[int(rng.integers(len(pool)))])
+        return np.array(out)
 
     def _arm_pairs(self, m: int, rng: np.random.Generator) -> _Batch:
         """Real pairs: take A of one arm content, take B of another of the same group and style."""

@@ -81,3 +81,33 @@ def test_speed_augmentation_plays_sources_at_other_speeds(small_corpus):
                           config=TripletConfig(ratios={"adjust": 1.0}, speed_prob=1.0, speed_range=(0.6, 0.6)))
     path = lambda b: np.linalg.norm(np.diff(b["original"][:, :, 0, [0, 2]], axis=1), axis=-1).sum(1).mean()  # noqa: E731
     assert path(fast.sample(128, np.random.default_rng(1))) > 1.8 * path(slow.sample(128, np.random.default_rng(1)))
+
+
+def test_style_matched_donors_give_the_source_its_own_style_of_the_edit(small_clips):
+    """``donor_style_match_prob = 1``: a body-part edit takes its donor from the source's style wherever that
+    content has one (an elderly walk waves like the elderly); 0 draws donors of any style, as before."""
+    import dataclasses
+
+    from models.data.corpus import Corpus
+    extra = []
+    for lab, clip in small_clips:                     # a second style of every wave: the same takes, relabelled
+        if lab.content.startswith("wave"):
+            extra.append((dataclasses.replace(lab, id=lab.id.replace("_normal_", "_elderly_"), style="elderly"), clip))
+    corpus = Corpus.from_clips(list(small_clips) + extra)
+    style = {lab.id: lab.style for lab in corpus.labels}
+    only_bp = {"body_part": 1.0}
+
+    def donors(p):
+        s = TripletSampler(corpus, split="train", config=TripletConfig(ratios=only_bp, donor_style_match_prob=p))
+        b = s.sample(300, np.random.default_rng(3))
+        waves = np.array([d.startswith("body_part:wave") for d in b["detail"]])
+        src = np.array([style[i] for i in b["source_id"]])
+        tgt = np.array([style[i] for i in b["target_id"]])
+        return waves, src, tgt
+
+    waves, src, tgt = donors(1.0)
+    assert waves.sum() > 50 and {"normal", "elderly"} <= set(src[waves])
+    np.testing.assert_array_equal(tgt[waves], src[waves])
+    waves, src, tgt = donors(0.0)
+    mixed = (tgt[waves] != src[waves]).mean()
+    assert 0.3 < mixed < 0.7                           # two styles per wave content: about half mismatch

@@ -250,3 +250,46 @@ def test_training_starts_from_exported_weights(data, tmp_path):
     for name, tensor in trained["denoiser"].items():
         torch.testing.assert_close(trainer.denoiser.state_dict()[name], tensor, atol=1e-6, rtol=1e-6)
     assert trainer.init_from["model_version"] == "step-3"
+
+
+def test_cooldown_branch_decays_to_zero_and_ends_on_time(data, tmp_path):
+    """``train.cooldown_start/steps``: the cosine holds its value at the start, the rate then falls linearly
+    (1 - k/n at the cooldown's k-th step) and the run ends at start + n, before ``max_steps``."""
+    cfg = tiny(max_steps=1000, warmup_steps=0, cooldown_start=4, cooldown_steps=4, val_every=100, log_every=1,
+               checkpoint_every=100)
+    trainer = T.Trainer(cfg, data, synthetic_embed, torch.device("cpu"))
+    plain = T.Trainer(tiny(max_steps=1000, warmup_steps=0), data, synthetic_embed, torch.device("cpu"))
+    assert [trainer.lr_factor(s) for s in range(4)] == [plain.lr_factor(s) for s in range(4)]
+    at_start = plain.lr_factor(4)
+    assert [trainer.lr_factor(s) for s in range(4, 9)] == pytest.approx(
+        [at_start, 0.75 * at_start, 0.5 * at_start, 0.25 * at_start, 0.0])
+    assert trainer.last_step == 8 and plain.last_step == 1000
+    messages = []
+    state = T.train(cfg, tmp_path, data=data, embed=synthetic_embed, log=messages.append)
+    assert state["step"] == 8
+    assert any("end of the cooldown" in m for m in messages)
+    lrs = [h["lr"] for h in state["history"] if "lr" in h]
+    assert lrs[-1] == pytest.approx(cfg["train"]["lr"] * 0.25 * at_start)
+    assert "val_x0_mse" in state["history"][-1]              # validated at the last step
+
+
+def test_architecture_lets_the_triplet_augmentations_change_on_resume():
+    """A run may resume with other triplet settings (what is sampled), not with another normaliser or model."""
+    base = tiny()
+    other = tiny()
+    other["data"]["triplets"] = {"donor_style_match_prob": 0.5, "mirror_prob": 0.5}
+    assert T.architecture(other) == T.architecture(base)
+    other["data"]["normalizer"] = "models/data/another_normalizer.json"
+    assert T.architecture(other) != T.architecture(base)
+    wider = tiny()
+    wider["model"]["d_model"] = 2 * base["model"]["d_model"]
+    assert T.architecture(wider) != T.architecture(base)
+
+
+def test_run_steps_ends_a_run_after_that_many_steps(data, tmp_path, capsys):
+    """``--run-steps N``: this run stops after N steps with its checkpoint saved; ``--resume`` goes on from there."""
+    args = ["--config", str(TINY), "--out", str(tmp_path), "--resume", "--run-steps", "3", "--set", "train.log_every=1"]
+    assert T.main(args, data=data, embed=synthetic_embed)["step"] == 3
+    assert T.main(args, data=data, embed=synthetic_embed)["step"] == 6
+    assert T.load_checkpoint(tmp_path / "last.pt")["step"] == 6
+    assert "stop_after_steps" in capsys.readouterr().out
