@@ -213,7 +213,8 @@ def main(argv=None) -> int:
     if "full" in nets and not args.skip_walks:
         from .walks import auto_affect
         auto = auto_affect(args.weights, embed) if args.checkpoints is None else None
-        issue["walks"] = evaluate_walks(nets["full"], embed, runs=args.runs, affect=auto)
+        issue["walks"] = evaluate_walks(nets["full"], embed, runs=args.runs, affect=auto,
+                                        steps=args.steps, guidance=args.guidance)
         save()
     if args.checkpoints is None:
         issue["part_head"] = evaluate_part_head(args.weights, embed, args.part_cases, threads=args.threads)

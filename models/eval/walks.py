@@ -128,11 +128,13 @@ def auto_affect(folder, embed):
     return resolve
 
 
-def edit_walks(net, clips, embed, *, run: int, instructions=tuple(ARM_INSTRUCTIONS), affect=None) -> list[dict]:
+def edit_walks(net, clips, embed, *, run: int, instructions=tuple(ARM_INSTRUCTIONS), affect=None,
+               steps: int | None = None, guidance: float | None = None) -> list[dict]:
     """Edit every clip with every instruction once (default settings, see the module docstring). Returns one
     ``{"clip", "instruction", "source" (F,28,3), "edited" (F,28,3), "affect"}`` per edit, world keypoints at
     30 fps. ``affect``: ``instruction -> core.affect.Affect`` (e.g. :func:`auto_affect`): the held parts are held
-    while sampling and at full rate, as ``Editor.edit`` does; ``None``: nothing is held (the model alone)."""
+    while sampling and at full rate, as ``Editor.edit`` does; ``None``: nothing is held (the model alone).
+    ``steps``/``guidance``: the sampler's, when not the weights' defaults (``models.eval --steps/--guidance``)."""
     from motionrefit_addon.core.affect import held_keypoints, hold_coordinator_grad_fn, hold_denoise_fn
     from motionrefit_addon.core.engine import Editor
     from motionrefit_addon.core.fk import keypoints as clip_keypoints
@@ -140,7 +142,7 @@ def edit_walks(net, clips, embed, *, run: int, instructions=tuple(ARM_INSTRUCTIO
 
     from .multiwindow import sampler_settings
 
-    settings = sampler_settings(net)
+    settings = sampler_settings(net, steps=steps, guidance=guidance)
     strength = settings.coordinator_strength
     if net.coordinator_grad_fn is None:
         strength = 0.0
@@ -206,7 +208,8 @@ def measure_walk_edits(edits: list[dict], reference: dict, fps: float = SOURCE_F
             "edits": per}
 
 
-def evaluate_walks(net, embed, *, runs: int, split: str = "test", log=print, affect=None) -> dict:
+def evaluate_walks(net, embed, *, runs: int, split: str = "test", log=print, affect=None,
+                   steps: int | None = None, guidance: float | None = None) -> dict:
     """All runs of the walk edits: ``{"runs": [per-run measures], "reference": captured waves, "clips": ids,
     "instructions": [...], "sources": the source walks' own swing, "seconds"}``: the model alone (nothing
     held). With ``affect`` (``instruction -> Affect``, :func:`auto_affect`: the product default, Affect = Auto)
@@ -220,7 +223,7 @@ def evaluate_walks(net, embed, *, runs: int, split: str = "test", log=print, aff
     for key, resolve in rows:
         out[key] = []
         for r in range(runs):
-            out[key].append(measure_walk_edits(edit_walks(net, clips, embed, run=r, affect=resolve), reference))
+            out[key].append(measure_walk_edits(edit_walks(net, clips, embed, run=r, affect=resolve, steps=steps, guidance=guidance), reference))
             m = out[key][-1]
             log(f"  walks {'auto ' if resolve else ''}run {r}: legs {m['Legs cm']:.1f} cm, "
                 f"end x{m['End ÷ source']:.2f}, wave {m['Wave Hz']:.2f} Hz / {m['Wave cm']:.1f} cm")

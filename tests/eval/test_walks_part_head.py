@@ -200,3 +200,18 @@ def test_results_page_renders_from_json(tmp_path):
     rerender(tmp_path / "results.json", tmp_path / "results.md")
     page = (tmp_path / "results.md").read_text()
     assert "| Affect = Auto (the product default) | 0.0" in page and "'x' → right_arm" in page
+
+
+def test_walk_edits_take_the_commands_steps_and_guidance(small_clips, shipped_constants, monkeypatch):
+    """``models.eval --guidance/--steps`` reach the captured-walk edits too (not only the test cases)."""
+    import motionrefit_addon.core.sampler as S
+
+    seen = []
+    real = S.edit_keypoints
+    monkeypatch.setattr(S, "edit_keypoints", lambda *a, **k: seen.append(a[5]) or real(*a, **k))
+    clips = [(lab.id, clip) for lab, clip in small_clips if lab.id == "dataset-2_walk_normal_001"]
+    net = copy_source_networks(shipped_constants)
+    W.edit_walks(net, clips, _fake_embed, run=0, instructions=("raise your left hand",), guidance=3.5, steps=7)
+    W.edit_walks(net, clips, _fake_embed, run=0, instructions=("raise your left hand",))
+    assert (seen[0].guidance, seen[0].steps) == (3.5, 7)
+    assert (seen[1].guidance, seen[1].steps) == (net.settings.guidance, net.settings.steps)
