@@ -10,6 +10,9 @@
   weights read back from the shipped graph) into ``DIR`` (a copy of the shipped folder).
 * ``check [--weights motionrefit_addon/weights]``: re-runs every parity check against the shipped
   files, prints a table, exits 1 if one fails.
+* ``defaults --set guidance=1.5 --why "..." [--weights DIR]``: change the sampler defaults of exported weights
+  (the values an edit runs with unless the user sets them; the panel greys them in) without re-exporting a
+  network; each change and its reason are recorded in the manifest's ``export.sampler_defaults_changes``.
 
 Every export verifies its parity before writing the manifest and exits 1 on a failed check.
 """
@@ -59,6 +62,34 @@ def _check(weights: Path, checkpoints: Path | None) -> bool:
     return run_checks(weights, checkpoints)
 
 
+def set_sampler_defaults(weights: Path, changes: dict, why: str) -> dict:
+    """Set ``changes`` (manifest ``sampler_defaults`` keys, :data:`core.settings.MANIFEST_KEYS`) in
+    ``weights/manifest.json``, checked as the add-on will read them (:meth:`EditSettings.from_defaults`), and append
+    ``{"set", "was", "why"}`` to ``export.sampler_defaults_changes``. Returns the new ``sampler_defaults``."""
+    from motionrefit_addon.core.errors import SettingsError
+    from motionrefit_addon.core.settings import MANIFEST_KEYS, EditSettings
+    from motionrefit_addon.core.weights import load_manifest
+
+    from .manifest import update_manifest
+
+    unknown = set(changes) - set(MANIFEST_KEYS)
+    if unknown:
+        raise SystemExit(f"unknown sampler default(s) {', '.join(sorted(unknown))}; known: {', '.join(MANIFEST_KEYS)}")
+    if not why.strip():
+        raise SystemExit("--why must say why the defaults change (it is recorded in the manifest)")
+    manifest = load_manifest(weights, required=("denoiser",))
+    old = dict(manifest.sampler_defaults)
+    new = {**old, **changes}
+    try:
+        EditSettings.from_defaults(new)
+    except SettingsError as exc:
+        raise SystemExit(f"not changed: {exc}") from None
+    history = list((manifest.export or {}).get("sampler_defaults_changes") or [])
+    history.append({"set": dict(changes), "was": {k: old.get(k) for k in changes}, "why": why.strip()})
+    update_manifest(weights, {}, sampler_defaults=new, export_info={"sampler_defaults_changes": history})
+    return new
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m exporter", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -86,7 +117,28 @@ def main(argv: list[str] | None = None) -> int:
     p_check.add_argument("--weights", type=Path, default=DEFAULT_OUT)
     p_check.add_argument("--checkpoints", type=Path, default=None,
                          help="checkpoint folder (default: the path recorded in the manifest)")
+    p_def = sub.add_parser("defaults", help="change the sampler defaults of exported weights (no network re-export)")
+    p_def.add_argument("--weights", type=Path, default=DEFAULT_OUT)
+    p_def.add_argument("--set", action="append", required=True, metavar="KEY=VALUE",
+                       help="a sampler_defaults key and its JSON value, e.g. guidance=1.5 (repeatable)")
+    p_def.add_argument("--why", required=True, help="the reason, recorded in the manifest (e.g. the measurement)")
     args = parser.parse_args(argv)
+
+    if args.command == "defaults":
+        import json
+
+        changes = {}
+        for item in args.set:
+            key, sep, value = item.partition("=")
+            if not sep:
+                parser.error(f"--set expects KEY=VALUE, got {item!r}")
+            try:
+                changes[key] = json.loads(value)
+            except json.JSONDecodeError:
+                parser.error(f"--set {key}: {value!r} is not a JSON value (a number, null, true/false)")
+        new = set_sampler_defaults(args.weights, changes, args.why)
+        print(f"sampler defaults of {args.weights}: {json.dumps(new, sort_keys=True)}")
+        return 0
 
     if args.command == "text":
         if args.compare:

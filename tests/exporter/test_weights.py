@@ -114,3 +114,27 @@ def test_a_network_that_is_not_a_text_encoder_is_refused():
         TextEncoder(other, DEFAULT_FOLDER / "tokenizer.json")
     with pytest.raises(WeightsError, match="denoiser.onnx does not load: tokenizers"):
         TextEncoder(DEFAULT_FOLDER / "text_encoder.onnx", other)
+
+
+def test_exporter_defaults_changes_a_default_and_records_why(weights_copy, capsys):
+    """``python -m exporter defaults``: the new default is what the add-on reads, the files' hashes stay, the
+    change and its reason are in the manifest; unknown keys, bad values and no reason change nothing."""
+    from exporter.__main__ import main
+    from motionrefit_addon.core.engine import Editor
+
+    before = load_manifest(weights_copy)
+    raw = (weights_copy / "manifest.json").read_text()
+    for bad in (["--set", "guidance=-1", "--why", "x"], ["--set", "guideance=1.5", "--why", "x"],
+                ["--set", "guidance=1.5", "--why", " "]):
+        with pytest.raises(SystemExit):
+            main(["defaults", "--weights", str(weights_copy), *bad])
+        assert (weights_copy / "manifest.json").read_text() == raw
+    was = before.sampler_defaults["guidance"]
+    assert main(["defaults", "--weights", str(weights_copy), "--set", "guidance=1.25", "--why", "measured"]) == 0
+    after = load_manifest(weights_copy)                           # verifies every file's sha256 again
+    assert after.sampler_defaults == {**before.sampler_defaults, "guidance": 1.25}
+    assert {r: e.sha256 for r, e in after.files.items()} == {r: e.sha256 for r, e in before.files.items()}
+    assert after.export["sampler_defaults_changes"][-1] == {"set": {"guidance": 1.25}, "was": {"guidance": was},
+                                                            "why": "measured"}
+    assert Editor(after, threads=1, text=False).default_settings.guidance == 1.25
+    assert "1.25" in capsys.readouterr().out
