@@ -120,3 +120,4 @@ def test_gpu_config_shares_v2_architecture():
     assert T.architecture(gpu) == T.architecture(v2)
     assert gpu["train"]["workers"] >= 8 and gpu["train"]["batch_size"] >= 256
     assert gpu["train"]["max_steps"] == v2["train"]["max_steps"] and gpu["train"]["lr_clock"] == v2["train"]["lr_clock"]
+    assert gpu["sampler"] == v2["sampler"]              # an export from either ships the same sampler defaults
