@@ -79,6 +79,8 @@ def update_manifest(
     defaults = {} if replace_sampler_defaults else dict(old.get("sampler_defaults") or {})
     defaults.update(sampler_defaults or {})
     info = dict(old.get("export") or {})
+    if replace_sampler_defaults:          # the record of changes to the old defaults goes with them
+        info.pop("sampler_defaults_changes", None)
     info.update(export_info or {})
     manifest = {
         "format_version": FORMAT_VERSION,

@@ -138,3 +138,7 @@ def test_exporter_defaults_changes_a_default_and_records_why(weights_copy, capsy
                                                             "why": "measured"}
     assert Editor(after, threads=1, text=False).default_settings.guidance == 1.25
     assert "1.25" in capsys.readouterr().out
+    from exporter.manifest import update_manifest             # a new denoiser's export brings its own defaults
+    update_manifest(weights_copy, {}, sampler_defaults={"steps": 25, "guidance": 2.0}, replace_sampler_defaults=True)
+    fresh = load_manifest(weights_copy)
+    assert fresh.sampler_defaults == {"steps": 25, "guidance": 2.0} and "sampler_defaults_changes" not in fresh.export
