@@ -437,9 +437,8 @@ class Trainer:
         if self.warm_restart_at is not None and step - self.warm_restart_at < tc["warmup_steps"]:
             restart = (step - self.warm_restart_at + 1) / tc["warmup_steps"]
         span = max(tc["max_steps"] - tc["warmup_steps"], 1)
-        held = step               # the cosine holds its value at the cooldown's start
-        if tc["cooldown_start"] is not None and int(tc["cooldown_steps"]) > 0:
-            held = min(step, int(tc["cooldown_start"]))
+        cooldown = self.cooldown
+        held = step if cooldown is None else min(step, cooldown[0])   # the cosine holds at the cooldown's start
         frac = (held - tc["warmup_steps"]) / span
         if tc["lr_clock"] == "wall" and tc["max_minutes"]:
             frac = max(frac, self.minutes() / tc["max_minutes"])
@@ -449,24 +448,28 @@ class Trainer:
         lo = tc["min_lr_fraction"]
         return restart * (lo + (1 - lo) * 0.5 * (1 + math.cos(math.pi * frac))) * self.cooldown_factor(step)
 
+    @property
+    def cooldown(self) -> tuple[int, int] | None:
+        """``(train.cooldown_start, train.cooldown_steps)``, or ``None`` when the run has no cooldown."""
+        tc = self.cfg["train"]
+        if tc["cooldown_start"] is None or int(tc["cooldown_steps"]) <= 0:
+            return None
+        return int(tc["cooldown_start"]), int(tc["cooldown_steps"])
+
     def cooldown_factor(self, step: int) -> float:
         """1 before ``train.cooldown_start``; then falls linearly, 1 - k / cooldown_steps at the k-th step of the
         cooldown (its last step at 1 / cooldown_steps); ``lr_factor`` multiplies it with the cosine schedule
         held at its value at the cooldown's start."""
-        tc = self.cfg["train"]
-        start, n = tc["cooldown_start"], int(tc["cooldown_steps"])
-        if start is None or n <= 0 or step < start:
+        if self.cooldown is None or step < self.cooldown[0]:
             return 1.0
+        start, n = self.cooldown
         return max(0.0, 1.0 - (step - start) / n)
 
     @property
     def last_step(self) -> int:
         """The step training ends at: ``train.max_steps``, or the cooldown's end when that comes first."""
-        tc = self.cfg["train"]
-        end = int(tc["max_steps"])
-        if tc["cooldown_start"] is not None and int(tc["cooldown_steps"]) > 0:
-            end = min(end, int(tc["cooldown_start"]) + int(tc["cooldown_steps"]))
-        return end
+        end = int(self.cfg["train"]["max_steps"])
+        return end if self.cooldown is None else min(end, sum(self.cooldown))
 
     # -- batches -------------------------------------------------------------------------------
     def denoiser_batch(self, rng: np.random.Generator, gen: torch.Generator, n: int, dropout: float,

@@ -223,7 +223,8 @@ def evaluate_walks(net, embed, *, runs: int, split: str = "test", log=print, aff
     for key, resolve in rows:
         out[key] = []
         for r in range(runs):
-            out[key].append(measure_walk_edits(edit_walks(net, clips, embed, run=r, affect=resolve, steps=steps, guidance=guidance), reference))
+            edits = edit_walks(net, clips, embed, run=r, affect=resolve, steps=steps, guidance=guidance)
+            out[key].append(measure_walk_edits(edits, reference))
             m = out[key][-1]
             log(f"  walks {'auto ' if resolve else ''}run {r}: legs {m['Legs cm']:.1f} cm, "
                 f"end x{m['End ÷ source']:.2f}, wave {m['Wave Hz']:.2f} Hz / {m['Wave cm']:.1f} cm")
