@@ -87,6 +87,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "cfg_dropout": 0.1,
         "pelvis_loss_weight": 1.0,       # weight of the 3 pelvis channels in the denoiser MSE (the other 81: 1)
         "part_loss_weight": 0.0,         # weight of the part head's BCE (model.part_head; 0 = no part loss)
+        "velocity_loss_weight": 0.0,     # weight of an MSE on frame-to-frame differences of x0 (from the last
+                                         # context frame on; 0 = none): a plain MSE weighs a motion's parts
+                                         # by their energy, so a fast, small swing counts little against a
+                                         # slow drift; differences weigh frequency f by about f^2
         "coordinator_every": 1,          # train the coordinator on every k-th step only (it ships off: spend less)
         "ema_decay": 0.999,              # 0 disables the EMA copy of the denoiser
         "coordinator_clean_fraction": 0.5,
@@ -500,17 +504,22 @@ class Trainer:
 
     def denoiser_loss(self, net, batch: dict) -> torch.Tensor:
         """MSE over the non-context frames; ``train.pelvis_loss_weight`` scales the pelvis channels (0-2),
-        normalised so that the mean weight is 1 (weight 1 is the plain MSE); plus ``train.part_loss_weight``
-        times the part head's BCE (:meth:`part_loss`)."""
-        pred, target, _, _ = self.denoiser_outputs(net, batch)
-        err = (pred[:, CONTEXT:] - target[:, CONTEXT:]) ** 2
+        normalised so that the mean weight is 1 (weight 1 is the plain MSE); plus ``train.velocity_loss_weight``
+        times the same weighted MSE on the x0 estimate's frame-to-frame differences (the first difference is
+        from the last clean context frame, so a window must also join its context smoothly); plus
+        ``train.part_loss_weight`` times the part head's BCE (:meth:`part_loss`)."""
+        pred, target, x0_hat, x0 = self.denoiser_outputs(net, batch)
         w = float(self.cfg["train"]["pelvis_loss_weight"])
-        if w == 1.0:
-            loss = err.mean()
-        else:
-            weight = torch.ones(err.shape[-1], device=err.device)
-            weight[:3] = w
-            loss = (err * (weight / weight.mean())).mean()
+        weight = torch.ones(pred.shape[-1], device=pred.device)
+        weight[:3] = w
+        weight = weight / weight.mean()
+        loss = (((pred[:, CONTEXT:] - target[:, CONTEXT:]) ** 2) * weight).mean()
+        vw = float(self.cfg["train"]["velocity_loss_weight"])
+        if vw > 0:
+            x0_hat = torch.cat([x0[:, :CONTEXT], x0_hat[:, CONTEXT:]], dim=1)
+            vel_hat = x0_hat[:, CONTEXT:] - x0_hat[:, CONTEXT - 1:-1]
+            vel = x0[:, CONTEXT:] - x0[:, CONTEXT - 1:-1]
+            loss = loss + vw * (((vel_hat - vel) ** 2) * weight).mean()
         pw = float(self.cfg["train"]["part_loss_weight"])
         if pw > 0:
             loss = loss + pw * self.part_loss(self.denoiser, batch)[0]

@@ -194,6 +194,24 @@ def test_pelvis_loss_weight_reweights_only_the_pelvis_channels(data):
     assert expect != pytest.approx(plain, rel=1e-3)
 
 
+def test_velocity_loss_adds_the_frame_difference_error_from_the_last_context_frame(data):
+    """``train.velocity_loss_weight`` adds the MSE of the x0 estimate's frame-to-frame differences; the first
+    difference starts at the clean context, and a prediction equal to the target scores 0 on both terms."""
+    trainer = T.Trainer(tiny(velocity_loss_weight=2.0), data, synthetic_embed, torch.device("cpu"))
+    batch = trainer.denoiser_batch(np.random.default_rng(0), torch.Generator().manual_seed(0), 8, dropout=0.0)
+    pred, target, x0_hat, x0 = trainer.denoiser_outputs(trainer.denoiser, batch)
+    plain = float(((pred[:, 2:] - target[:, 2:]) ** 2).mean())
+    full = torch.cat([x0[:, :2], x0_hat[:, 2:]], dim=1)
+    vel = float((((full[:, 2:] - full[:, 1:-1]) - (x0[:, 2:] - x0[:, 1:-1])) ** 2).mean())
+    assert vel > 0
+    assert float(trainer.denoiser_loss(trainer.denoiser, batch)) == pytest.approx(plain + 2.0 * vel, rel=1e-5)
+    # a constant offset on the generated frames costs in the MSE and, through the join to the context, in
+    # the first difference only
+    trainer.denoiser_outputs = lambda net, b: (x0 + 0.1, x0, x0 + 0.1, x0)
+    expect = 0.01 + 2.0 * 0.01 / (x0.shape[1] - 2)
+    assert float(trainer.denoiser_loss(trainer.denoiser, batch)) == pytest.approx(expect, rel=1e-5)
+
+
 def test_part_head_learns_which_parts_an_instruction_edits(data, tmp_path):
     cfg = tiny(max_steps=150, val_every=150, checkpoint_every=150, part_loss_weight=1.0)
     cfg["model"]["part_head"] = True
