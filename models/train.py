@@ -464,9 +464,10 @@ class Trainer:
         """1 before ``train.cooldown_start``; then falls linearly, 1 - k / cooldown_steps at the k-th step of the
         cooldown (its last step at 1 / cooldown_steps); ``lr_factor`` multiplies it with the cosine schedule
         held at its value at the cooldown's start."""
-        if self.cooldown is None or step < self.cooldown[0]:
+        cooldown = self.cooldown
+        if cooldown is None or step < cooldown[0]:
             return 1.0
-        start, n = self.cooldown
+        start, n = cooldown
         return max(0.0, 1.0 - (step - start) / n)
 
     @property
@@ -513,13 +514,16 @@ class Trainer:
         weight = torch.ones(pred.shape[-1], device=pred.device)
         weight[:3] = w
         weight = weight / weight.mean()
-        loss = (((pred[:, CONTEXT:] - target[:, CONTEXT:]) ** 2) * weight).mean()
+
+        def weighted_mse(a, b):
+            return (((a - b) ** 2) * weight).mean()
+
+        loss = weighted_mse(pred[:, CONTEXT:], target[:, CONTEXT:])
         vw = float(self.cfg["train"]["velocity_loss_weight"])
         if vw > 0:
-            x0_hat = torch.cat([x0[:, :CONTEXT], x0_hat[:, CONTEXT:]], dim=1)
-            vel_hat = x0_hat[:, CONTEXT:] - x0_hat[:, CONTEXT - 1:-1]
-            vel = x0[:, CONTEXT:] - x0[:, CONTEXT - 1:-1]
-            loss = loss + vw * (((vel_hat - vel) ** 2) * weight).mean()
+            last_context = x0[:, CONTEXT - 1:CONTEXT]
+            loss = loss + vw * weighted_mse(torch.diff(torch.cat([last_context, x0_hat[:, CONTEXT:]], dim=1), dim=1),
+                                            torch.diff(x0[:, CONTEXT - 1:], dim=1))
         pw = float(self.cfg["train"]["part_loss_weight"])
         if pw > 0:
             loss = loss + pw * self.part_loss(self.denoiser, batch)[0]
