@@ -118,24 +118,27 @@ def test_editor_refuses_anything_but_edit_settings(editor, walk6):
 
 
 # ---------------------------------------------------------------------------- byte identity
-def test_same_seed_gives_the_bytes_of_the_code_before_the_redesign(editor):
+def test_same_seed_gives_the_edits_of_the_code_before_the_redesign(editor):
     """``golden_tiny_edits.npz`` was written by the engine before EditSettings existed (commit 58fa234:
     ``engine.edit(clip, text, frames, weights=tiny, **kw)``) on a 2 s, 30 fps walk; those edits locked no body
-    part (``affect="whole_body"``: the default since is Auto). They were written with numpy 1.26 (Blender 4.2-5.0):
-    there the bytes must match; numpy 2 (Blender 5.1+) sums and multiplies in a different order in places, so
-    there the same code agrees to rounding (about 2e-14) and is compared to 1e-12."""
+    part (``affect="whole_body"``: the default since is Auto). The same code gives them to rounding (1e-12), not
+    always to the byte: numpy picks its SIMD kernels by CPU, and numpy 2 (Blender 5.1+) sums and multiplies in
+    another order in places. With numpy 1.26 the edits matched the golden to the byte on the project's earlier
+    machines and differ by about 2e-14 on an AVX2 machine without AVX-512. On one machine the same seed gives
+    the same bytes, every time."""
     golden = np.load(GOLDEN)
-    same_numpy = np.lib.NumpyVersion(np.__version__) < "2.0.0"
-    check = np.testing.assert_array_equal if same_numpy else \
-        (lambda a, b, err_msg: np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, err_msg=err_msg))
     clip = walk_clip(2.0, 30.0)
     cases = {"default": {}, "range_coord": dict(frames=(10, 50), seed=3, steps=6, guidance=0.5,
                                                 coordinator_strength=2.0, keep_root_path=True),
              "no_feet": dict(seed=11, clean_feet=False, steps=5, guidance=3.0)}
     for name, kw in cases.items():
-        out = editor.edit(clip, "raise the left arm higher", editor.settings(affect="whole_body", **kw))
-        check(out.rotations, golden[f"{name}_rotations"], err_msg=name)
-        check(out.root_positions, golden[f"{name}_root"], err_msg=name)
+        settings = editor.settings(affect="whole_body", **kw)
+        out = editor.edit(clip, "raise the left arm higher", settings)
+        np.testing.assert_allclose(out.rotations, golden[f"{name}_rotations"], rtol=0, atol=1e-12, err_msg=name)
+        np.testing.assert_allclose(out.root_positions, golden[f"{name}_root"], rtol=0, atol=1e-12, err_msg=name)
+        again = editor.edit(clip, "raise the left arm higher", settings)
+        np.testing.assert_array_equal(again.rotations, out.rotations, err_msg=name)
+        np.testing.assert_array_equal(again.root_positions, out.root_positions, err_msg=name)
 
 
 # ---------------------------------------------------------------------------- root guidance
