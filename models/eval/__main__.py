@@ -2,7 +2,7 @@
 ``docs/results.md`` and ``docs/results.json``.
 
     python -m models.eval [--weights motionrefit_addon/weights] [--checkpoints DIR] [--runs 10] [--cases 64]
-                          [--windows 3] [--side-cases 32] [--quick] [--all-rows] [--label TEXT] [--threads 2]
+                          [--windows 3] [--side-cases 128] [--quick] [--all-rows] [--label TEXT] [--threads 2]
                           [--ablations] [--retrain-evaluator] [--evaluator-only]
 
 What it measures (every section in ``docs/results.md``, a "done when" summary table first):
@@ -86,7 +86,11 @@ def main(argv=None) -> int:
                          "the best of a small grid on validation body-part cases)")
     ap.add_argument("--tasks", nargs="*", default=list(TASKS), choices=TASKS)
     ap.add_argument("--windows", type=int, default=WINDOWS, help="windows per test case (3 = 44 frames)")
-    ap.add_argument("--side-cases", type=int, default=32, help="one-sided body-part cases for left/right")
+    ap.add_argument("--side-cases", type=int, default=128, help="one-sided body-part cases for left/right "
+                    "(--quick: at most 32)")
+    ap.add_argument("--sides-only", action="store_true",
+                    help="only rerun the left/right cases of the exported --weights and replace that section of an "
+                         "existing --out results.json/results.md (which must be of the same weights)")
     ap.add_argument("--part-cases", type=int, default=512, help="test triplets for the part head's accuracy")
     ap.add_argument("--quick", action="store_true", help="2 runs x 32 cases, 256 part-head triplets, no "
                     "coordinator-strength search: a check in a few minutes")
@@ -105,6 +109,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.quick:
         args.runs, args.cases, args.part_cases = min(args.runs, 2), 32, min(args.part_cases, 256)
+        args.side_cases = min(args.side_cases, 32)
     if args.cases % 32:
         ap.error("--cases must be a multiple of 32 (retrieval galleries hold 32)")
 
@@ -150,6 +155,8 @@ def main(argv=None) -> int:
             found.pop("no_mcm", None)
         print(f"exported weights: {found or 'none'}")
         nets = {k: load_weights_networks(p, k, args.threads) for k, p in found.items()}
+    if args.sides_only:
+        return _sides_only(args, argv, embed, nets)
     strength = args.coordinator_strength
     strength_choice = None
     base = nets.get("full")
@@ -237,6 +244,55 @@ def main(argv=None) -> int:
     print(D.markdown(D.done_when(_clean(issue))))
     print(f"wrote {args.out} and {args.out.with_suffix('.json')}")
     return 0
+
+
+def _sides_only(args, argv, embed, nets: dict) -> int:
+    """``--sides-only``: the left/right section of ``args.out``'s results, rerun on the same exported weights."""
+    if args.checkpoints is not None or "full" not in nets:
+        raise SystemExit("--sides-only reruns exported weights (--weights), not --checkpoints")
+    net = nets["full"]
+    strength = net.settings.coordinator_strength if args.coordinator_strength is None else args.coordinator_strength
+    t0 = time.time()
+    check_same_weights(args.out.with_suffix(".json"), net)        # before the cases are drawn and run
+    sides = load_side_set(embed, args.side_cases, windows=args.windows)
+    result = replace_sides(args.out, net, sides, runs=args.runs, coordinator_strength=strength, steps=args.steps,
+                           guidance=args.guidance,
+                           command=shlex.join(["python", "-m", "models.eval", *(sys.argv[1:] if argv is None else argv)]))
+    print(f"left/right: {np.mean(result['edits']):.1f} % of {len(sides)} cases (± {result['case_ci95']:.1f} over "
+          f"the cases; targets {result['real']:.1f} %), {time.time() - t0:.0f}s; replaced in {args.out} and "
+          f"{args.out.with_suffix('.json')}")
+    return 0
+
+
+def check_same_weights(json_path: Path, net) -> dict:
+    """The results in ``json_path``, refused unless they are of ``net``'s exported weights (its provenance)."""
+    if not json_path.is_file():
+        raise SystemExit(f"--sides-only replaces a section of {json_path}, which does not exist: run the full "
+                         "evaluation first")
+    data = json.loads(json_path.read_text())
+    had = ((data.get("settings") or {}).get("models") or {}).get("full") or {}
+    now = _clean({key: v for key, v in net.provenance.items() if v is not None})
+    if had != now:
+        raise SystemExit(f"{json_path} holds the results of other weights ({had.get('model_version')!r}, not "
+                         f"{now.get('model_version')!r}): --sides-only only replaces a section of the same weights' "
+                         "results")
+    return data
+
+
+def replace_sides(out: Path, net, sides, *, runs: int, coordinator_strength: float, steps=None, guidance=None,
+                  command: str) -> dict:
+    """Run the left/right cases ``sides`` (:func:`load_side_set`) on ``net`` and replace the ``issue11.sides``
+    section of ``out``'s ``.json`` (of the same weights, :func:`check_same_weights`), then rebuild ``out``
+    (``results.md``). The section records ``command``. Returns it."""
+    json_path = out.with_suffix(".json")
+    data = check_same_weights(json_path, net)
+    result = evaluate_sides(sides, net, runs=runs, coordinator_strength=coordinator_strength, steps=steps,
+                            guidance=guidance)
+    result["command"] = command
+    data.setdefault("issue11", {})["sides"] = _clean(result)
+    json_path.write_text(json.dumps(data, indent=1))
+    rerender(json_path, out)
+    return result
 
 
 if __name__ == "__main__":

@@ -79,7 +79,7 @@ def done_when(results: dict) -> list[dict]:
     sides = results.get("sides") or {}
     rows.append(_row("left/right: the named side's arm changes, ≥ 90 % of one-sided body-part cases",
                      sides.get("edits"), lambda m: m >= 90, ".1f",
-                     f"{sides['cases']} cases; targets {sides['real']:.0f} %" if sides else "", threshold=90))
+                     _sides_note(sides), threshold=90))
     ph = results.get("part_head") or {}
     if ph.get("status") == "ok":
         acc = ph["accuracy"]
@@ -93,6 +93,13 @@ def done_when(results: dict) -> list[dict]:
                  "time, samples and hardware", "value": "–", "mean": None, "ci95": None, "pass": None,
                  "note": "model card (training ablations), not measured by models.eval"})
     return rows
+
+
+def _sides_note(sides: dict) -> str:
+    if not sides:
+        return ""
+    over_cases = f"; ± {sides['case_ci95']:.1f} over the cases" if sides.get("case_ci95") is not None else ""
+    return f"{sides['cases']} cases{over_cases}; targets {sides['real']:.0f} %"
 
 
 def _wave_note(walks: dict, key: str, unit: str) -> str:

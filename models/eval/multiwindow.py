@@ -265,14 +265,22 @@ def evaluate_sides(test: SequenceSet, net: Networks, *, runs: int, coordinator_s
                    steps: int | None = None, guidance: float | None = None) -> dict:
     """Left/right accuracy on one-sided cases: the share (%) of edits whose named side's arm changes more
     than the other arm (:func:`models.eval.measures.side_correct`), per run, and the same share for the
-    targets (the data's own reference). Returns ``{"edits": [per-run %], "real": %, "cases": n, ...}``."""
+    targets (the data's own reference). Returns ``{"edits": [per-run %], "real": %, "cases": n,
+    "per_case": [each case's % right over the runs], "case_ci95": half-width over the cases, ...}``.
+
+    ``edits``' CI is over runs (seeds) on the same cases; ``case_ci95`` is the 95 % half-width of the mean of
+    ``per_case`` over the cases (:func:`~.metrics.mean_ci95`), the uncertainty from which cases were drawn."""
     if not test.sides:
         raise ValueError("the left/right cases need the side each instruction names (load_side_set)")
     real = 100.0 * float(X.side_correct(test.target, test.original, test.sides).mean())
     row = sampler_settings(net, steps, guidance, coordinator_strength=coordinator_strength)
-    shares, t0 = [], time.time()
+    right, t0 = [], time.time()
     for r in range(runs):
         edited, _ = generate(net, test, run=r, settings=row)
-        shares.append(100.0 * float(X.side_correct(edited, test.original, test.sides).mean()))
-    return {"edits": shares, "real": real, "cases": len(test), "left": test.sides.count("left"),
-            "right": test.sides.count("right"), "seconds": round(time.time() - t0, 1), "windows": test.windows}
+        right.append(X.side_correct(edited, test.original, test.sides))
+    right = np.asarray(right, np.float64)                       # (runs, cases)
+    per_case = 100.0 * right.mean(axis=0)
+    return {"edits": (100.0 * right.mean(axis=1)).tolist(), "real": real, "cases": len(test),
+            "left": test.sides.count("left"), "right": test.sides.count("right"),
+            "per_case": per_case.tolist(), "case_ci95": M.mean_ci95(per_case)[1],
+            "seconds": round(time.time() - t0, 1), "windows": test.windows}

@@ -197,8 +197,10 @@ def write_results(path: Path, data: dict) -> None:
                   f" {sides.get('windows')} windows) whose target content moves one arm (wave/raise one hand, bye,"
                   " guide, respond) and whose instruction names that side and no other. A case is right when the named"
                   " side's arm (elbow, wrist and knuckles relative to its shoulder, in the body's heading) changes more"
-                  f" than the other arm: **edits {m:.1f} ± {ci:.1f} %**, targets {sides['real']:.1f} %"
-                  f" ({sides.get('seconds', 0):.0f} s).", ""]
+                  f" than the other arm: **edits {m:.1f} ± {ci:.1f} %** over runs"
+                  + (f" (± {sides['case_ci95']:.1f} over the cases)" if sides.get("case_ci95") is not None else "")
+                  + f", targets {sides['real']:.1f} % ({sides.get('seconds', 0):.0f} s)."
+                  + (f" Rerun on its own: `{sides['command']}`." if sides.get("command") else ""), ""]
     ph = issue.get("part_head") or {}
     if ph:
         lines += ["## Part head", ""]

@@ -97,6 +97,38 @@ def test_side_set_and_accuracy(small_corpus, embed, shipped_constants):
     assert len(side) == 8 and side.sides and set(side.sides) <= {"left", "right"}
     from models.eval.measures import named_side
     assert [named_side(t) for t in side.instruction] == side.sides
-    out = MW.evaluate_sides(side, copy_source_networks(shipped_constants), runs=1, coordinator_strength=0.0)
+    out = MW.evaluate_sides(side, copy_source_networks(shipped_constants), runs=2, coordinator_strength=0.0)
     assert out["real"] >= 75.0          # the targets move the named arm
-    assert out["cases"] == 8 and len(out["edits"]) == 1
+    assert out["cases"] == 8 and len(out["edits"]) == 2
+    # each case's share over the runs, and their mean is the runs' mean
+    assert len(out["per_case"]) == 8 and all(v in (0.0, 50.0, 100.0) for v in out["per_case"])
+    assert np.mean(out["per_case"]) == pytest.approx(np.mean(out["edits"]))
+    assert out["case_ci95"] == pytest.approx(1.96 * np.std(out["per_case"]) / np.sqrt(8))
+
+
+def test_sides_only_replaces_the_section_of_the_same_weights_and_refuses_others(tmp_path, small_corpus, embed,
+                                                                                 shipped_constants):
+    import json
+
+    from models.eval.__main__ import replace_sides
+    from models.eval.results_doc import write_results
+
+    net = copy_source_networks(shipped_constants)
+    net.provenance = {"weights": "w", "model_version": "step-1", "step": 1}
+    side = MW.load_side_set(embed, 8, windows=3, split="test", corpus=small_corpus)
+    out = tmp_path / "results.md"
+    old = {"settings": {"runs": 1, "cases": 32, "models": {"full": dict(net.provenance)}},
+           "issue11": {"sides": {"edits": [50.0], "real": 100.0, "cases": 32, "left": 16, "right": 16}}}
+    out.with_suffix(".json").write_text(json.dumps(old))
+    write_results(out, old)
+    res = replace_sides(out, net, side, runs=1, coordinator_strength=0.0, command="python -m models.eval --sides-only")
+    data = json.loads(out.with_suffix(".json").read_text())
+    assert data["issue11"]["sides"]["cases"] == 8 and data["issue11"]["sides"]["edits"] == res["edits"]
+    assert data["settings"] == old["settings"]                      # the rest of the results is kept
+    text = out.read_text()
+    assert "8 held-out body-part cases" in text and "over the cases" in text and "--sides-only" in text
+    net.provenance = {"weights": "w", "model_version": "step-2", "step": 2}
+    with pytest.raises(SystemExit, match="other weights"):
+        replace_sides(out, net, side, runs=1, coordinator_strength=0.0, command="x")
+    with pytest.raises(SystemExit, match="does not exist"):
+        replace_sides(tmp_path / "none.md", net, side, runs=1, coordinator_strength=0.0, command="x")
