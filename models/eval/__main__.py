@@ -90,7 +90,8 @@ def main(argv=None) -> int:
                     "(--quick: at most 32)")
     ap.add_argument("--sides-only", action="store_true",
                     help="only rerun the left/right cases of the exported --weights and replace that section of an "
-                         "existing --out results.json/results.md (which must be of the same weights)")
+                         "existing --out results.json/results.md (which must be of the same weights; the sampler "
+                         "settings not given are the ones those results used)")
     ap.add_argument("--part-cases", type=int, default=512, help="test triplets for the part head's accuracy")
     ap.add_argument("--quick", action="store_true", help="2 runs x 32 cases, 256 part-head triplets, no "
                     "coordinator-strength search: a check in a few minutes")
@@ -251,12 +252,16 @@ def _sides_only(args, argv, embed, nets: dict) -> int:
     if args.checkpoints is not None or "full" not in nets:
         raise SystemExit("--sides-only reruns exported weights (--weights), not --checkpoints")
     net = nets["full"]
-    strength = net.settings.coordinator_strength if args.coordinator_strength is None else args.coordinator_strength
     t0 = time.time()
-    check_same_weights(args.out.with_suffix(".json"), net)        # before the cases are drawn and run
+    data = check_same_weights(args.out.with_suffix(".json"), net)        # before the cases are drawn and run
+    # the sampler settings not given here are those the rest of the results used
+    had = data.get("settings") or {}
+    pick = lambda given, key: given if given is not None else had.get(key)       # noqa: E731
+    strength = pick(args.coordinator_strength, "coordinator_strength_full")
+    strength = net.settings.coordinator_strength if strength is None else strength
     sides = load_side_set(embed, args.side_cases, windows=args.windows)
-    result = replace_sides(args.out, net, sides, runs=args.runs, coordinator_strength=strength, steps=args.steps,
-                           guidance=args.guidance,
+    result = replace_sides(args.out, net, sides, runs=args.runs, coordinator_strength=strength,
+                           steps=pick(args.steps, "steps"), guidance=pick(args.guidance, "guidance"),
                            command=shlex.join(["python", "-m", "models.eval", *(sys.argv[1:] if argv is None else argv)]))
     print(f"left/right: {np.mean(result['edits']):.1f} % of {len(sides)} cases (± {result['case_ci95']:.1f} over "
           f"the cases; targets {result['real']:.1f} %), {time.time() - t0:.0f}s; replaced in {args.out} and "
