@@ -174,7 +174,7 @@ def main(argv=None) -> int:
                 "coordinator_strength_full": strength,
                 "coordinator_strength_validation": strength_choice,
                 "checkpoints_found": {k: str(v) for k, v in ckpts.items()},
-                "models": {k: {key: v for key, v in n.provenance.items() if v is not None} for k, n in nets.items()},
+                "models": {k: _provenance(n) for k, n in nets.items()},
                 "sampler": {k: n.settings.as_dict() for k, n in nets.items()},
                 "command": shlex.join(["python", "-m", "models.eval", *(sys.argv[1:] if argv is None else argv)])}
     issue: dict = {"sequence": {}, "window0": {}}
@@ -260,7 +260,7 @@ def _sides_only(args, argv, embed, nets: dict) -> int:
     strength = pick(args.coordinator_strength, "coordinator_strength_full")
     strength = net.settings.coordinator_strength if strength is None else strength
     sides = load_side_set(embed, args.side_cases, windows=args.windows)
-    result = replace_sides(args.out, net, sides, runs=args.runs, coordinator_strength=strength,
+    result = replace_sides(args.out, data, net, sides, runs=args.runs, coordinator_strength=strength,
                            steps=pick(args.steps, "steps"), guidance=pick(args.guidance, "guidance"),
                            command=shlex.join(["python", "-m", "models.eval", *(sys.argv[1:] if argv is None else argv)]))
     print(f"left/right: {np.mean(result['edits']):.1f} % of {len(sides)} cases (± {result['case_ci95']:.1f} over "
@@ -276,7 +276,7 @@ def check_same_weights(json_path: Path, net) -> dict:
                          "evaluation first")
     data = json.loads(json_path.read_text())
     had = ((data.get("settings") or {}).get("models") or {}).get("full") or {}
-    now = _clean({key: v for key, v in net.provenance.items() if v is not None})
+    now = _clean(_provenance(net))
     if had != now:
         raise SystemExit(f"{json_path} holds the results of other weights ({had.get('model_version')!r}, not "
                          f"{now.get('model_version')!r}): --sides-only only replaces a section of the same weights' "
@@ -284,13 +284,17 @@ def check_same_weights(json_path: Path, net) -> dict:
     return data
 
 
-def replace_sides(out: Path, net, sides, *, runs: int, coordinator_strength: float, steps=None, guidance=None,
-                  command: str) -> dict:
-    """Run the left/right cases ``sides`` (:func:`load_side_set`) on ``net`` and replace the ``issue11.sides``
-    section of ``out``'s ``.json`` (of the same weights, :func:`check_same_weights`), then rebuild ``out``
-    (``results.md``). The section records ``command``. Returns it."""
+def _provenance(net) -> dict:
+    """What ``results.json`` records of a model (``settings.models``): its provenance without the unknowns."""
+    return {key: v for key, v in net.provenance.items() if v is not None}
+
+
+def replace_sides(out: Path, data: dict, net, sides, *, runs: int, coordinator_strength: float, steps=None,
+                  guidance=None, command: str) -> dict:
+    """Run the left/right cases ``sides`` (:func:`load_side_set`) on ``net``, replace the ``issue11.sides``
+    section of ``data`` (``out``'s ``.json`` as :func:`check_same_weights` returned it for ``net``) and write
+    both ``out``'s ``.json`` and ``out`` (``results.md``). The section records ``command``. Returns it."""
     json_path = out.with_suffix(".json")
-    data = check_same_weights(json_path, net)
     result = evaluate_sides(sides, net, runs=runs, coordinator_strength=coordinator_strength, steps=steps,
                             guidance=guidance)
     result["command"] = command

@@ -110,7 +110,7 @@ def test_sides_only_replaces_the_section_of_the_same_weights_and_refuses_others(
                                                                                  shipped_constants):
     import json
 
-    from models.eval.__main__ import replace_sides
+    from models.eval.__main__ import check_same_weights, replace_sides
     from models.eval.results_doc import write_results
 
     net = copy_source_networks(shipped_constants)
@@ -121,7 +121,8 @@ def test_sides_only_replaces_the_section_of_the_same_weights_and_refuses_others(
            "issue11": {"sides": {"edits": [50.0], "real": 100.0, "cases": 32, "left": 16, "right": 16}}}
     out.with_suffix(".json").write_text(json.dumps(old))
     write_results(out, old)
-    res = replace_sides(out, net, side, runs=1, coordinator_strength=0.0, command="python -m models.eval --sides-only")
+    res = replace_sides(out, check_same_weights(out.with_suffix(".json"), net), net, side, runs=1,
+                        coordinator_strength=0.0, command="python -m models.eval --sides-only")
     data = json.loads(out.with_suffix(".json").read_text())
     assert data["issue11"]["sides"]["cases"] == 8 and data["issue11"]["sides"]["edits"] == res["edits"]
     assert data["settings"] == old["settings"]                      # the rest of the results is kept
@@ -129,6 +130,6 @@ def test_sides_only_replaces_the_section_of_the_same_weights_and_refuses_others(
     assert "8 held-out body-part cases" in text and "over the cases" in text and "--sides-only" in text
     net.provenance = {"weights": "w", "model_version": "step-2", "step": 2}
     with pytest.raises(SystemExit, match="other weights"):
-        replace_sides(out, net, side, runs=1, coordinator_strength=0.0, command="x")
+        check_same_weights(out.with_suffix(".json"), net)
     with pytest.raises(SystemExit, match="does not exist"):
-        replace_sides(tmp_path / "none.md", net, side, runs=1, coordinator_strength=0.0, command="x")
+        check_same_weights(tmp_path / "none.json", net)
