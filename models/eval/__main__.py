@@ -52,6 +52,20 @@ from .results_doc import rerender, write_results
 from .walks import evaluate_walks
 
 TASKS = ("body_part", "style", "adjust")
+GENERATED_ROWS = ("mdm_bp", "no_mcm", "no_coord", "full", "auto")
+
+
+def task_rows(task: str, rows=None, all_rows: bool = False) -> list[str]:
+    """The rows of ``task``'s tables: ``real`` then ``rows`` (in table order) or, by default, the inpainting
+    row (body part; every task with ``all_rows``), ``no_mcm`` (``all_rows``), ``no_coord``, ``full`` and
+    ``auto``."""
+    if rows is None:
+        rows = ["no_coord", "full", "auto"]
+        if task == "body_part" or all_rows:
+            rows.append("mdm_bp")
+        if all_rows:
+            rows.append("no_mcm")
+    return ["real"] + [m for m in GENERATED_ROWS if m in rows]
 
 
 def _clean(obj):
@@ -97,6 +111,13 @@ def main(argv=None) -> int:
                     "coordinator-strength search: a check in a few minutes")
     ap.add_argument("--all-rows", action="store_true", help="also the w/o MotionCutMix row and the style task's "
                     "inpainting row")
+    ap.add_argument("--rows", nargs="+", default=None, choices=GENERATED_ROWS,
+                    help="only these generated rows of the task tables (the real-data row always comes); default: "
+                         "the inpainting row (body part), no_coord, full and auto (Affect = Auto, exported weights)")
+    ap.add_argument("--add-rows", action="store_true",
+                    help="only run the --rows rows of --tasks for the exported --weights and add them to (or replace "
+                         "them in) an existing --out results.json/results.md of the same weights, on its cases "
+                         "(its --cases, --windows and sampler settings)")
     ap.add_argument("--skip-walks", action="store_true", help="leave out the captured walks")
     ap.add_argument("--skip-sides", action="store_true", help="leave out the left/right cases")
     ap.add_argument("--label", default="", help="a line shown at the top of results.md (e.g. which model this is)")
@@ -158,6 +179,8 @@ def main(argv=None) -> int:
         nets = {k: load_weights_networks(p, k, args.threads) for k, p in found.items()}
     if args.sides_only:
         return _sides_only(args, argv, embed, nets)
+    if args.add_rows:
+        return _add_rows(args, argv, embed, evaluator, nets)
     strength = args.coordinator_strength
     strength_choice = None
     base = nets.get("full")
@@ -194,16 +217,13 @@ def main(argv=None) -> int:
     t0 = time.time()
     tests = load_sequence_sets(embed, args.cases, windows=args.windows, tasks=args.tasks, corpus=corpus, masks=masks)
     print(f"test cases ready ({time.time() - t0:.0f}s): {args.windows} windows, {sequence_frames(args.windows)} frames")
+    from .walks import auto_affect
+    auto = auto_affect(args.weights, embed) if args.checkpoints is None else None
     for task in args.tasks:
-        methods = ["real"]
-        if task == "body_part" or args.all_rows:
-            methods.append("mdm_bp")
-        if args.all_rows:
-            methods.append("no_mcm")
-        methods += ["no_coord", "full"]
+        methods = task_rows(task, args.rows, args.all_rows)
         print(f"task {task}: {len(tests[task])} cases, rows {methods}")
         rows = evaluate_sequences(evaluator, tests[task], nets, runs=args.runs, coordinator_strength=strength,
-                                  steps=args.steps, guidance=args.guidance, methods=methods)
+                                  steps=args.steps, guidance=args.guidance, methods=methods, affect=auto)
         issue["sequence"][task] = {"rows": to_jsonable(rows.sequence),
                                    "per_run": {m: [seq for seq, _ in v] for m, v in rows.per_run.items()},
                                    "keeps_root_cases": int(keeps_root(tests[task].original, tests[task].target,
@@ -219,8 +239,6 @@ def main(argv=None) -> int:
               f"(targets {issue['sides']['real']:.1f} %), {time.time() - t0:.0f}s")
         save()
     if "full" in nets and not args.skip_walks:
-        from .walks import auto_affect
-        auto = auto_affect(args.weights, embed) if args.checkpoints is None else None
         issue["walks"] = evaluate_walks(nets["full"], embed, runs=args.runs, affect=auto,
                                         steps=args.steps, guidance=args.guidance)
         save()
@@ -253,35 +271,106 @@ def _sides_only(args, argv, embed, nets: dict) -> int:
         raise SystemExit("--sides-only reruns exported weights (--weights), not --checkpoints")
     net = nets["full"]
     t0 = time.time()
-    data = check_same_weights(args.out.with_suffix(".json"), net)        # before the cases are drawn and run
-    # the sampler settings not given here are those the rest of the results used
-    had = data.get("settings") or {}
-    pick = lambda given, key: given if given is not None else had.get(key)       # noqa: E731
-    strength = pick(args.coordinator_strength, "coordinator_strength_full")
-    strength = net.settings.coordinator_strength if strength is None else strength
+    data = check_same_weights(args.out.with_suffix(".json"), net, "--sides-only")   # before the cases are drawn
+    strength, steps, guidance = _sampler_of(args, data, net)
     sides = load_side_set(embed, args.side_cases, windows=args.windows)
     result = replace_sides(args.out, data, net, sides, runs=args.runs, coordinator_strength=strength,
-                           steps=pick(args.steps, "steps"), guidance=pick(args.guidance, "guidance"),
-                           command=shlex.join(["python", "-m", "models.eval", *(sys.argv[1:] if argv is None else argv)]))
+                           steps=steps, guidance=guidance, command=_command(argv))
     print(f"left/right: {np.mean(result['edits']):.1f} % of {len(sides)} cases (± {result['case_ci95']:.1f} over "
           f"the cases; targets {result['real']:.1f} %), {time.time() - t0:.0f}s; replaced in {args.out} and "
           f"{args.out.with_suffix('.json')}")
     return 0
 
 
-def check_same_weights(json_path: Path, net) -> dict:
+def _command(argv) -> str:
+    return shlex.join(["python", "-m", "models.eval", *(sys.argv[1:] if argv is None else argv)])
+
+
+def _sampler_of(args, data: dict, net) -> tuple[float, int | None, float | None]:
+    """``(coordinator strength, steps, guidance)`` for a rerun into ``data``'s results: those given on the command
+    line, else the ones those results used (so the new section is comparable with the rest)."""
+    had = data.get("settings") or {}
+    pick = lambda given, key: given if given is not None else had.get(key)       # noqa: E731
+    strength = pick(args.coordinator_strength, "coordinator_strength_full")
+    strength = net.settings.coordinator_strength if strength is None else strength
+    return strength, pick(args.steps, "steps"), pick(args.guidance, "guidance")
+
+
+def check_same_weights(json_path: Path, net, mode: str = "--sides-only") -> dict:
     """The results in ``json_path``, refused unless they are of ``net``'s exported weights (its provenance)."""
     if not json_path.is_file():
-        raise SystemExit(f"--sides-only replaces a section of {json_path}, which does not exist: run the full "
+        raise SystemExit(f"{mode} replaces a section of {json_path}, which does not exist: run the full "
                          "evaluation first")
     data = json.loads(json_path.read_text())
     had = ((data.get("settings") or {}).get("models") or {}).get("full") or {}
     now = _clean(_provenance(net))
     if had != now:
         raise SystemExit(f"{json_path} holds the results of other weights ({had.get('model_version')!r}, not "
-                         f"{now.get('model_version')!r}): --sides-only only replaces a section of the same weights' "
+                         f"{now.get('model_version')!r}): {mode} only replaces a section of the same weights' "
                          "results")
     return data
+
+
+def _add_rows(args, argv, embed, evaluator, nets: dict) -> int:
+    """``--add-rows``: the ``--rows`` rows of ``--tasks``, run on the cases of ``args.out``'s results (same exported
+    weights, same cases, windows and sampler settings) and put into them (:func:`merge_rows`)."""
+    if args.checkpoints is not None or "full" not in nets:
+        raise SystemExit("--add-rows runs exported weights (--weights), not --checkpoints")
+    if not args.rows:
+        raise SystemExit("--add-rows needs --rows (the rows to run, e.g. --rows auto)")
+    net = nets["full"]
+    json_path = args.out.with_suffix(".json")
+    data = check_same_weights(json_path, net, "--add-rows")
+    had = data["settings"]
+    tasks = [t for t in args.tasks if t in (data.get("issue11") or {}).get("sequence", {})]
+    if not tasks:
+        raise SystemExit(f"{json_path} has none of the tasks {', '.join(args.tasks)}")
+    strength, steps, guidance = _sampler_of(args, data, net)
+    cases, windows, runs = had["cases"], had.get("windows", WINDOWS), had["runs"]
+    print(f"adding rows {args.rows} to {', '.join(tasks)} of {json_path}: {runs} runs x {cases} cases, "
+          f"{windows} windows (as those results)")
+    from .walks import auto_affect
+    tests = load_sequence_sets(embed, cases, windows=windows, tasks=tasks)
+    for task in tasks:
+        check_same_cases(data["issue11"], task, tests[task])
+    for task in tasks:
+        rows = evaluate_sequences(evaluator, tests[task], nets, runs=runs, coordinator_strength=strength, steps=steps,
+                                  guidance=guidance, methods=list(args.rows), affect=auto_affect(args.weights, embed))
+        merge_rows(data["issue11"], task, rows)
+    data["settings"].setdefault("added_rows", []).append({"rows": list(args.rows), "tasks": tasks,
+                                                          "command": _command(argv)})
+    json_path.write_text(json.dumps(_clean(data), indent=1))
+    rerender(json_path, args.out)
+    print(D.markdown(D.done_when(data["issue11"])))
+    print(f"added to {args.out} and {json_path}")
+    return 0
+
+
+def check_same_cases(issue: dict, task: str, test) -> None:
+    """Refuse to add rows drawn on other cases than ``issue``'s ``task`` tables: the real-data row's Moved (the
+    targets' mean distance from their sources) must be the one these cases give."""
+    from .measures import keypoint_cm
+
+    real = next((r for r in issue["sequence"][task].get("rows", []) if r["method"] == "real"), None)
+    if real is None or "Moved cm" not in real.get("metrics", {}):
+        raise SystemExit(f"the {task} results have no real-data row to check the cases against: rerun them in full")
+    had, now = real["metrics"]["Moved cm"]["mean"], float(keypoint_cm(test.target, test.original).mean())
+    if not math.isclose(had, now, rel_tol=1e-6, abs_tol=1e-6):
+        raise SystemExit(f"the {task} cases drawn now are not those of the results (real Moved {now:.4f} cm, the "
+                         f"results' {had:.4f}): the corpus or the case sampler changed; rerun the evaluation in full")
+
+
+def merge_rows(issue: dict, task: str, rows) -> None:
+    """Put ``rows`` (:class:`~.multiwindow.SequenceRows`) into ``issue``'s ``sequence`` and ``window0`` tables of
+    ``task`` (a row of the same method is replaced; the rows stay in table order) and its runs into ``per_run``."""
+    from .harness import METHODS
+
+    for section, new in (("sequence", to_jsonable(rows.sequence)), ("window0", to_jsonable(rows.window0))):
+        table = issue.setdefault(section, {}).setdefault(task, {})
+        kept = [r for r in table.get("rows", []) if r["method"] not in {n["method"] for n in new}]
+        table["rows"] = sorted(kept + new, key=lambda r: METHODS.index(r["method"]))
+    per_run = issue["sequence"][task].setdefault("per_run", {})
+    per_run.update({m: [seq for seq, _ in v] for m, v in rows.per_run.items()})
 
 
 def _provenance(net) -> dict:

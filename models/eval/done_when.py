@@ -1,5 +1,7 @@
 """Issue 11's "Done when" list as a table: each target, the measured value (mean ± 95 % CI over runs) and
 pass/fail, from the results ``python -m models.eval`` collects (``results.json``'s ``issue11`` section).
+Targets are judged on the model alone (the ``full`` row: nothing held); where the Affect = Auto row (what the
+add-on does by default) was measured too, its value is in the note.
 
 A target passes when the **mean** meets it; ``CI crosses`` marks a result whose 95 % interval contains the
 threshold (more runs or cases would be needed to call it either way)."""
@@ -60,16 +62,20 @@ def done_when(results: dict) -> list[dict]:
     kr = ((results.get("sequence") or {}).get("adjust") or {}).get("keeps_root_cases")
     rows.append(_row("adjustments keeping the root: root drift ≤ 5 cm",
                      _per_run(results, "adjust", "full", "Root drift cm"), lambda m: m <= 5, ".1f",
-                     f"{kr} cases whose target root moves < 1 cm" if kr is not None else "", threshold=5))
+                     _join(f"{kr} cases whose target root moves < 1 cm" if kr is not None else "",
+                           _auto_note(results, "adjust", "Root drift cm", ".1f")), threshold=5))
     for task in ("body_part", "style", "adjust"):
         rows.append(_row(f"{TASK_TITLES[task]} Moved ÷ real Moved ≤ 1.3", _per_run(results, task, "full", "Moved ÷ real"),
-                         lambda m: m <= 1.3, ".2f", threshold=1.3))
+                         lambda m: m <= 1.3, ".2f", _auto_note(results, task, "Moved ÷ real", ".2f"), threshold=1.3))
     walks = results.get("walks") or {}
     wr = walks.get("runs")
     get = (lambda k: [r[k] for r in wr]) if wr else (lambda k: None)
     n_walk = f"{len(walks.get('clips', []))} test-split normal walks × {len(walks.get('instructions', []))} arm instructions"
+    auto_walks = walks.get("auto_runs")
+    auto_legs = (f"Affect = Auto (the default): {_value([r['Legs cm'] for r in auto_walks], '.1f')}"
+                 if auto_walks else "")
     rows.append(_row("captured walks, arm instruction: legs move ≤ 5 cm (median, world)", get("Legs cm"),
-                     lambda m: m <= 5, ".1f", n_walk if wr else "", threshold=5))
+                     lambda m: m <= 5, ".1f", _join(n_walk if wr else "", auto_legs), threshold=5))
     rows.append(_row("captured walks: end distance within 15 % of the source's (median ratio)", get("End ÷ source"),
                      lambda m: abs(m - 1) <= 0.15, ".2f", "", threshold=(0.85, 1.15)))
     rows.append(_row("wave frequency within 30 % of captured waves (median ratio)", get("Wave Hz ÷ captured"),
@@ -93,6 +99,22 @@ def done_when(results: dict) -> list[dict]:
                  "time, samples and hardware", "value": "–", "mean": None, "ci95": None, "pass": None,
                  "note": "model card (training ablations), not measured by models.eval"})
     return rows
+
+
+def _value(values, fmt: str) -> str:
+    mean, ci = mean_ci95(values)
+    return f"{mean:{fmt}} ± {ci:{fmt}}"
+
+
+def _join(*notes: str) -> str:
+    return "; ".join(n for n in notes if n)
+
+
+def _auto_note(results: dict, task: str, metric: str, fmt: str) -> str:
+    """The Affect = Auto row's value of ``metric`` (the add-on's default), for a target measured on the model
+    alone; ``""`` when that row was not run."""
+    values = _per_run(results, task, "auto", metric)
+    return f"Affect = Auto (the default): {_value(values, fmt)}" if values else ""
 
 
 def _sides_note(sides: dict) -> str:

@@ -10,7 +10,11 @@ Methods (rows)
               cases carry a body-part mask get this row;
 ``no_mcm``    ours trained on fixed (un-mixed) pairs only: needs the ``no_mcm`` checkpoint;
 ``no_coord``  ours with ``coordinator_strength = 0``;
-``full``      ours with the coordinator at its shipped strength.
+``full``      ours with the coordinator at its shipped strength;
+``auto``      the full row with the add-on's default **Affect = Auto**: the parts Auto holds for the case's
+              instruction (the weights' part head, else the word rule) are the source at every step, as
+              ``Editor.edit`` holds them (:func:`motionrefit_addon.core.affect.hold_denoise_fn`). ``full`` is the
+              model alone; this row is what an animator gets by default.
 
 Every generated row runs :func:`motionrefit_addon.core.sampler.edit_keypoints` (the add-on's loop) on the
 test case's original window, many cases in lock-step (:mod:`.lockstep`) so a denoising step is one
@@ -24,7 +28,7 @@ from typing import Callable
 
 import numpy as np
 
-from motionrefit_addon.core.affect import hold_denoise_fn
+from motionrefit_addon.core.affect import hold_coordinator_grad_fn, hold_denoise_fn
 from motionrefit_addon.core.axes import MODEL_FPS
 from motionrefit_addon.core.canonical import canonicalize
 from motionrefit_addon.core.diffusion import NoiseSchedule
@@ -38,13 +42,14 @@ from motionrefit_addon.core.weights import LEGACY_COORDINATOR_GRADIENT
 from . import metrics as M
 from .lockstep import run_lockstep
 
-METHODS = ("real", "mdm_bp", "no_mcm", "no_coord", "full")
+METHODS = ("real", "mdm_bp", "no_mcm", "no_coord", "full", "auto")
 METHOD_TITLES = {
     "real": "Real data (targets)",
     "mdm_bp": "MDM-BP-style inpainting (shipped denoiser, GT mask)",
     "no_mcm": "Ours w/o MotionCutMix",
     "no_coord": "Ours w/o coordinator",
     "full": "Ours (full)",
+    "auto": "Ours, Affect = Auto (the add-on's default)",
 }
 
 
@@ -140,11 +145,21 @@ def keypoints_moved_by(joints_mask: np.ndarray, soft_mask: np.ndarray | None = N
 
 
 def generate(nets: Networks, test: TestSet, *, run: int, settings: EditSettings,
-             inpaint: bool = False) -> tuple[np.ndarray, int]:
+             inpaint: bool = False, hold: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """Edit every test case once with ``settings`` (case ``i`` with seed ``1000 * run + i``); returns
-    ``(edited (n, 16, 28, 3) canonical windows, batched calls)``."""
+    ``(edited (n, 16, 28, 3) canonical windows, batched calls)``. ``inpaint``: hold every keypoint outside the
+    case's ground-truth body-part mask (the MDM-BP row); ``hold (n, 28)`` bool: hold these keypoints of each
+    case instead (the Affect = Auto row). A held keypoint is the source in every step's x0 prediction."""
     if inpaint and test.regen_keypoints is None:
         raise ValueError(f"task {test.task!r} has no body-part masks: the inpainting baseline needs them")
+    if inpaint and hold is not None:
+        raise ValueError("inpaint holds the ground-truth mask's complement: give inpaint or hold, not both")
+    if inpaint:
+        hold = ~np.asarray(test.regen_keypoints, dtype=bool)
+    if hold is not None:
+        hold = np.asarray(hold, dtype=bool)
+        if hold.shape != (len(test), NUM_KEYPOINTS):
+            raise ValueError(f"hold must be ({len(test)}, {NUM_KEYPOINTS}) bool, got {hold.shape}")
     guided = bool(settings.coordinator_strength) and nets.coordinator_grad_fn is not None
     if not guided:
         settings = settings.replace(coordinator_strength=0.0)
@@ -152,9 +167,10 @@ def generate(nets: Networks, test: TestSet, *, run: int, settings: EditSettings,
     def job(i):
         def go(get):
             dfn = get("denoise")
-            if inpaint:
-                dfn = hold_denoise_fn(dfn, ~test.regen_keypoints[i], nets.schedule, nets.prediction)
             cfn = get("coord") if guided else None
+            if hold is not None and hold[i].any():
+                dfn = hold_denoise_fn(dfn, hold[i], nets.schedule, nets.prediction)
+                cfn = hold_coordinator_grad_fn(cfn, hold[i]) if cfn is not None else None
             out = edit_keypoints(test.original[i], test.text_emb[i], dfn, cfn, nets.normalizer,
                                  settings.replace(seed=1000 * run + i), scheduler=nets.scheduler,
                                  prediction=nets.prediction, coordinator_gradient=nets.coordinator_gradient)

@@ -87,10 +87,15 @@ def _set_from_batch(task: str, b: dict, embed, masks) -> SequenceSet:
                        detail=list(b["detail"]), parts=np.asarray(b["parts"]))
 
 
+#: the tasks of the multi-window cases (a task's place here seeds its cases)
+SEQUENCE_TASKS = ("body_part", "style", "adjust")
+
+
 def load_sequence_sets(embed, cases: int, *, windows: int = WINDOWS, seed: int = SEQUENCE_SEED, tasks=None,
                        split: str = "test", corpus=None, masks=None) -> dict[str, SequenceSet]:
     """``cases`` sequence triplets of ``windows`` windows per task (body_part / style / adjust), drawn on
-    ``split`` with its held-out phrasings; deterministic for ``seed``."""
+    ``split`` with its held-out phrasings; deterministic for ``seed`` and the task (whichever ``tasks`` are drawn
+    together)."""
     from models.data.corpus import Corpus
     from models.data.masks import MaskTable
     from models.data.splits import split_ids
@@ -99,8 +104,10 @@ def load_sequence_sets(embed, cases: int, *, windows: int = WINDOWS, seed: int =
     masks = masks or MaskTable.load()
     frames = sequence_frames(windows)
     out = {}
-    for k, task in enumerate(tasks or ("body_part", "style", "adjust")):
-        b = _sampler(corpus, masks, split, task, frames).sample(cases, np.random.default_rng([seed, k]))
+    for task in tasks or SEQUENCE_TASKS:
+        # a task's cases depend on the task, never on which other tasks are drawn with it
+        rng = np.random.default_rng([seed, SEQUENCE_TASKS.index(task)])
+        b = _sampler(corpus, masks, split, task, frames).sample(cases, rng)
         out[task] = _set_from_batch(task, b, embed, masks)
     return out
 
@@ -213,12 +220,32 @@ class SequenceRows:
     per_run: dict
 
 
+#: what each generated row holds to the source, as its settings record it (``affect``)
+ROW_AFFECT = {"mdm_bp": "ground-truth mask", "no_mcm": "whole_body", "no_coord": "whole_body",
+              "full": "whole_body", "auto": "auto"}
+
+
+def auto_holds(test: SequenceSet, affect) -> tuple[np.ndarray, dict[str, int]]:
+    """What Affect = Auto holds on each case: ``(hold (n, 28) bool, {freed parts: cases})``. ``affect``:
+    ``instruction -> core.affect.Affect`` (:func:`models.eval.walks.auto_affect`)."""
+    from motionrefit_addon.core.affect import describe_parts, held_keypoints
+
+    resolved = {text: affect(text) for text in dict.fromkeys(test.instruction)}
+    hold = np.stack([held_keypoints(resolved[text].held) for text in test.instruction])
+    freed: dict[str, int] = {}
+    for text in test.instruction:
+        key = describe_parts(resolved[text].parts)
+        freed[key] = freed.get(key, 0) + 1
+    return hold, dict(sorted(freed.items(), key=lambda kv: -kv[1]))
+
+
 def evaluate_sequences(evaluator, test: SequenceSet, nets: dict[str, Networks], *, runs: int,
                        coordinator_strength: float, steps: int | None = None, guidance: float | None = None,
-                       methods=("real", "mdm_bp", "full"), log=print) -> SequenceRows:
-    """The rows ``methods`` (of ``real``, ``mdm_bp``, ``no_mcm``, ``no_coord``, ``full``) of one task on
-    multi-window cases. ``no_coord`` is the full model at strength 0: when the full row's strength is 0
-    it is the same edits, reported once as ``full``."""
+                       methods=("real", "mdm_bp", "full"), affect=None, log=print) -> SequenceRows:
+    """The rows ``methods`` (of ``real``, ``mdm_bp``, ``no_mcm``, ``no_coord``, ``full``, ``auto``) of one task
+    on multi-window cases. ``no_coord`` is the full model at strength 0: when the full row's strength is 0
+    it is the same edits, reported once as ``full``. ``auto`` is the full row with what Affect = Auto holds
+    (``affect``: ``instruction -> core.affect.Affect``; without it the row is n/a)."""
     from .pipeline import RowResult
 
     cache: dict = {}
@@ -238,20 +265,25 @@ def evaluate_sequences(evaluator, test: SequenceSet, nets: dict[str, Networks], 
                 status = "n/a: no body-part mask for this task"
             elif method == "no_coord" and coordinator_strength == 0.0:
                 status = "= full (coordinator strength 0)"
+            elif method == "auto" and affect is None:
+                status = "n/a: Affect = Auto needs exported weights (their part head)"
             if status is not None:
                 seq_rows.append(RowResult(method, status))
                 w0_rows.append(RowResult(method, status))
                 continue
-            row = sampler_settings(net, steps, guidance,
-                                   coordinator_strength=coordinator_strength if method == "full" else 0.0)
+            row = sampler_settings(net, steps, guidance, coordinator_strength=coordinator_strength
+                                   if method in ("full", "auto") else 0.0)
             inpaint = method == "mdm_bp"
+            hold, freed = auto_holds(test, affect) if method == "auto" else (None, None)
             runs_out = []
             for r in range(runs):
-                edited, _ = generate(net, test, run=r, settings=row, inpaint=inpaint)
+                edited, _ = generate(net, test, run=r, settings=row, inpaint=inpaint, hold=hold)
                 runs_out.append(score_sequences(evaluator, test, edited, np.random.default_rng(r), cache))
             seconds = time.time() - t0
-            settings = {**row.as_dict(), "inpaint": inpaint, "windows": test.windows,
-                        "step": net.provenance.get("step")}
+            settings = {**row.as_dict(), "affect": ROW_AFFECT[method], "inpaint": inpaint,
+                        "windows": test.windows, "step": net.provenance.get("step")}
+            if freed is not None:
+                settings["auto_freed"] = freed
         per_run[method] = runs_out
         seq_rows.append(RowResult(method, "ok", summarise([s for s, _ in runs_out]), seconds, settings))
         w0_rows.append(RowResult(method, "ok", summarise([w for _, w in runs_out]), seconds, settings))

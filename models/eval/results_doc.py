@@ -130,11 +130,20 @@ def write_results(path: Path, data: dict) -> None:
                   " the real data's Moved (how far the targets are from their sources; > 1: the edit overshoots).", "",
                   "Rows: *Real data* = the targets; *MDM-BP-style inpainting* = the same denoiser and sampler with every"
                   " step's x0 overwritten by the source outside the ground-truth body-part mask (per window, in each"
-                  " window's own frame; no coordinator); *full* = the model as shipped (its coordinator strength).", ""]
+                  " window's own frame; no coordinator); *full* = the model as shipped (its coordinator strength),"
+                  " alone: nothing held; *Affect = Auto* = the full row with the parts the add-on's default Affect ="
+                  " Auto holds for the case's instruction (the weights' part head, else the word rule) held to the"
+                  " source at every step, as `Editor.edit` does.", ""]
         for task, t in seq.items():
             if not t.get("rows"):
                 continue
             lines += [f"### {TASK_TITLES.get(task, task)}", "", rows_table(t["rows"]), ""]
+            freed = next((r["settings"].get("auto_freed") for r in t["rows"]
+                          if r["method"] == "auto" and r["status"] == "ok" and r.get("settings")), None)
+            if freed:
+                n = sum(freed.values())
+                lines += ["Affect = Auto freed (cases of " f"{n}): " + "; ".join(f"{k} {v}" for k, v in freed.items())
+                          + ".", ""]
             if task == "adjust":
                 kr = t.get("keeps_root_cases")
                 drift = [r for r in t["rows"] if r["status"] == "ok" and "Root drift cm" in r["metrics"]]

@@ -55,6 +55,12 @@ def test_sequence_sets_start_from_the_source(sets):
     assert sets["body_part"].regen_keypoints is not None and sets["adjust"].regen_keypoints is None
 
 
+def test_a_task_s_cases_do_not_depend_on_the_other_tasks_drawn(sets, small_corpus, embed):
+    alone = MW.load_sequence_sets(embed, 32, windows=3, tasks=("adjust",), split="test", corpus=small_corpus)
+    np.testing.assert_array_equal(alone["adjust"].original, sets["adjust"].original)
+    assert alone["adjust"].instruction == sets["adjust"].instruction
+
+
 def test_scores_of_the_targets_and_of_a_copy(sets, evaluator):
     s = sets["adjust"]
     seq, w0 = MW.score_sequences(evaluator, s, s.target, np.random.default_rng(0))
@@ -90,6 +96,61 @@ def test_rows_through_the_sampler(sets, evaluator, shipped_constants):
         assert d["Root drift cm"][0] > 10
     w0 = rows.window0[0].summary
     assert w0["Moved root cm"][0] < d["Moved root cm"][0]     # the drift accumulates over the windows
+
+
+def test_the_affect_auto_row_holds_what_auto_holds(sets, evaluator, shipped_constants):
+    """The Affect = Auto row runs the same model with the parts Auto holds for each case's instruction held to the
+    source: a model that only drifts the root drifts in the full row, not in the Auto row when Auto holds the
+    root (and legs), and does in the Auto row when Auto frees the whole body. Without a resolver the row is n/a."""
+    from motionrefit_addon.core.affect import resolve_affect
+
+    drift = copy_source_networks(shipped_constants, pelvis_drift=0.01)
+    s = sets["adjust"]
+    arms = lambda text: resolve_affect("both_arms", text)            # noqa: E731  holds legs, root, head/torso
+    rows = MW.evaluate_sequences(evaluator, s, {"full": drift}, runs=1, coordinator_strength=0.0,
+                                 methods=("full", "auto"), affect=arms, log=lambda *_: None)
+    by = {r.method: r for r in rows.sequence}
+    assert by["full"].summary["Moved root cm"][0] > 10
+    assert by["auto"].summary["Moved root cm"][0] < 1e-3 and by["auto"].summary["Moved cm"][0] < 1e-3
+    assert by["auto"].settings["affect"] == "auto" and by["full"].settings["affect"] == "whole_body"
+    assert by["auto"].settings["auto_freed"] == {"both arms": len(s)}
+    free = lambda text: resolve_affect("whole_body", text)           # noqa: E731  holds nothing
+    rows = MW.evaluate_sequences(evaluator, s, {"full": drift}, runs=1, coordinator_strength=0.0,
+                                 methods=("full", "auto"), affect=free, log=lambda *_: None)
+    full, auto = (r.summary for r in rows.sequence)
+    assert auto["Moved root cm"][0] == pytest.approx(full["Moved root cm"][0])
+    rows = MW.evaluate_sequences(evaluator, s, {"full": drift}, runs=1, coordinator_strength=0.0,
+                                 methods=("auto",), log=lambda *_: None)
+    assert rows.sequence[0].status.startswith("n/a")
+
+
+def test_added_rows_go_into_the_results_in_table_order(sets, evaluator, shipped_constants):
+    """``models.eval --add-rows``: new rows join a task's tables (a row of the same method is replaced) and runs."""
+    from models.eval.__main__ import merge_rows
+    from models.eval.pipeline import to_jsonable
+    from motionrefit_addon.core.affect import resolve_affect
+
+    s = sets["adjust"]
+    drift = copy_source_networks(shipped_constants, pelvis_drift=0.01)
+    first = MW.evaluate_sequences(evaluator, s, {"full": drift}, runs=1, coordinator_strength=0.0,
+                                  methods=("real", "full"), log=lambda *_: None)
+    issue = {"sequence": {"adjust": {"rows": to_jsonable(first.sequence), "per_run": {
+                 m: [q for q, _ in v] for m, v in first.per_run.items()}, "keeps_root_cases": 3}},
+             "window0": {"adjust": {"rows": to_jsonable(first.window0)}}}
+    arms = lambda text: resolve_affect("both_arms", text)            # noqa: E731
+    for _ in range(2):                                                # the second time replaces the first
+        added = MW.evaluate_sequences(evaluator, s, {"full": drift}, runs=1, coordinator_strength=0.0,
+                                      methods=("auto",), affect=arms, log=lambda *_: None)
+        merge_rows(issue, "adjust", added)
+    for section in ("sequence", "window0"):
+        assert [r["method"] for r in issue[section]["adjust"]["rows"]] == ["real", "full", "auto"]
+    assert set(issue["sequence"]["adjust"]["per_run"]) == {"real", "full", "auto"}
+    assert issue["sequence"]["adjust"]["keeps_root_cases"] == 3
+    assert issue["sequence"]["adjust"]["per_run"]["auto"][0]["Moved root cm"] < 1e-3
+    from models.eval.__main__ import check_same_cases
+    check_same_cases(issue, "adjust", s)                              # the cases the rows were measured on
+    with pytest.raises(SystemExit, match="not those of the results"):
+        check_same_cases(issue, "adjust", sets["body_part"])
 
 
 def test_side_set_and_accuracy(small_corpus, embed, shipped_constants):

@@ -172,6 +172,34 @@ def test_done_when_pass_fail_and_ci():
     assert "| body part E2T R@1 ≥ 45 | 40.5 ± 0.7 | FAIL |" in table
     none = {r["target"]: r for r in done_when({})}
     assert none["body part E2T R@1 ≥ 45"]["value"] == "not measured" and none["body part E2T R@1 ≥ 45"]["pass"] is None
+    assert "Affect = Auto" not in drift["note"]
+
+
+def test_done_when_judges_the_model_alone_and_notes_affect_auto():
+    """The Affect = Auto row (the add-on's default) is shown beside a target, never judged in its place."""
+    from models.eval.done_when import done_when
+
+    results = _results(drift=(7.0, 7.2))
+    auto = [dict(r, **{"Root drift cm": 0.0, "Moved ÷ real": 0.6}) for r in results["sequence"]["adjust"]["per_run"]["full"]]
+    results["sequence"]["adjust"]["per_run"]["auto"] = auto
+    results["walks"]["auto_runs"] = [dict(r, **{"Legs cm": 0.0}) for r in results["walks"]["runs"]]
+    rows = {r["target"]: r for r in done_when(results)}
+    drift = rows["adjustments keeping the root: root drift ≤ 5 cm"]
+    assert drift["pass"] is False and drift["mean"] == pytest.approx(7.1)
+    assert "9 cases" in drift["note"] and "Affect = Auto (the default): 0.0 ± 0.0" in drift["note"]
+    assert "Affect = Auto (the default): 0.60 ± 0.00" in rows["adjustment Moved ÷ real Moved ≤ 1.3"]["note"]
+    assert "Affect = Auto" not in rows["style Moved ÷ real Moved ≤ 1.3"]["note"]
+    legs = rows["captured walks, arm instruction: legs move ≤ 5 cm (median, world)"]
+    assert legs["mean"] == pytest.approx(3.0) and "Affect = Auto (the default): 0.0 ± 0.0" in legs["note"]
+
+
+def test_task_rows():
+    from models.eval.__main__ import task_rows
+
+    assert task_rows("body_part") == ["real", "mdm_bp", "no_coord", "full", "auto"]
+    assert task_rows("style") == ["real", "no_coord", "full", "auto"]
+    assert task_rows("style", all_rows=True) == ["real", "mdm_bp", "no_mcm", "no_coord", "full", "auto"]
+    assert task_rows("adjust", ["auto", "full"]) == ["real", "full", "auto"]
 
 
 def test_results_page_renders_from_json(tmp_path):
