@@ -102,6 +102,9 @@ def write_results(path: Path, data: dict) -> None:
               f" {frames / 10 if frames else '?'} s at 10 fps) per case. Every number below comes from the run recorded"
               " here (`docs/results.json` holds the raw values, per run).", "",
               "```", s.get("command", "python -m models.eval"), "```", ""]
+    for added in s.get("added_rows") or []:
+        lines += [f"Rows {', '.join(added['rows'])} of {', '.join(added['tasks'])} added later, on the same weights"
+                  f" and cases: `{added['command']}`.", ""]
     if s.get("partial"):
         lines += ["**Partial run** (cut short or still running): sections without numbers were not reached.", ""]
     if issue:
@@ -110,6 +113,8 @@ def write_results(path: Path, data: dict) -> None:
               "python -m models.eval                       # the full evaluation (10 runs x 64 cases, 3 windows)",
               "python -m models.eval --quick               # a check in a few minutes (2 runs x 32 cases)",
               "python -m models.eval --weights DIR         # other exported weights (e.g. model v2)",
+              "python -m models.eval --add-rows --rows auto   # run rows into these results (same weights and cases)",
+              "python -m models.eval --sides-only          # rerun the left/right cases into these results",
               "python -m models.eval --retrain-evaluator --evaluator-only   # retrain the frozen evaluator (deterministic)",
               "```", ""]
     lines += _evaluator_section(ev)

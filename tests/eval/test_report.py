@@ -44,3 +44,15 @@ def test_rerender_rebuilds_the_page_from_its_json_and_adds_the_speed_section(tmp
     assert "## Speed" not in before and after.startswith(head)
     assert after[len(head):].startswith("## Speed (issue 7)")
     assert "Measured sampler speed-up: **40.0x**" in after
+
+
+def test_report_lists_rows_added_later_with_their_command(tmp_path):
+    out = tmp_path / "results.md"
+    settings = dict(SETTINGS, added_rows=[{"rows": ["auto"], "tasks": ["adjust", "style"],
+                                           "command": "python -m models.eval --add-rows --rows auto"}])
+    write_results(out, {"settings": settings, "evaluator": {"final_loss": 0.1}})
+    text = out.read_text()
+    assert ("Rows auto of adjust, style added later, on the same weights and cases: "
+            "`python -m models.eval --add-rows --rows auto`.") in text
+    write_results(out, {"settings": SETTINGS, "evaluator": {"final_loss": 0.1}})
+    assert "added later" not in out.read_text()
