@@ -116,9 +116,12 @@ def affect_agreement(free: list[tuple[str, ...]], labels: np.ndarray, kinds: lis
 def evaluate_affect(folder: Path, embed, cases: int = 512, *, split: str = "test", corpus=None) -> dict:
     """Affect = Auto on the test split's triplets (:func:`part_test_cases`), for the weights' part head (when they
     ship one) and for the word rule (:class:`motionrefit_addon.core.affect.WordRule`, what weights without a part
-    head get) and, with a part head, for what Auto does with both (a part free when either frees it):
+    head get) and, with a part head, for what Auto does with both (``core.affect.resolve_affect`` as the add-on
+    runs it: a part free when either frees it, a named half of the body exactly that half):
     ``{"part_head": agreement or None, "word_rule": agreement, "auto": agreement}`` (:func:`affect_agreement`)."""
-    from motionrefit_addon.core.affect import closed_parts, parts_from_probabilities, resolve_affect
+    from motionrefit_addon.core.affect import PartHead as AddonPartHead
+    from motionrefit_addon.core.affect import parts_from_probabilities, resolve_affect
+    from motionrefit_addon.core.weights import open_session
 
     data = part_test_cases(embed, cases, split=split, corpus=corpus)
     out = {"cases": cases, "split": split, "part_head": None}
@@ -133,7 +136,9 @@ def evaluate_affect(folder: Path, embed, cases: int = 512, *, split: str = "test
         out["part_head"] = affect_agreement(heads, data["parts"], data["kind"])
     words = [resolve_affect("auto", t).parts for t in data["instruction"]]
     out["word_rule"] = affect_agreement(words, data["parts"], data["kind"])
-    if path is not None:  # what Auto does with these weights: a part is free when the head or the rule frees it
-        both = [closed_parts(set(h) | set(w)) for h, w in zip(heads, words)]
-        out["auto"] = affect_agreement(both, data["parts"], data["kind"])
+    if path is not None:  # what Auto does with these weights, through the add-on's own part head session
+        addon_head = AddonPartHead(open_session(path, threads=1), order, where=str(path))
+        auto = [resolve_affect("auto", t, embedding=e, part_head=addon_head).parts
+                for t, e in zip(data["instruction"], np.asarray(data["text_emb"], np.float32))]
+        out["auto"] = affect_agreement(auto, data["parts"], data["kind"])
     return out

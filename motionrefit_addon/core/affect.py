@@ -25,11 +25,13 @@ under them, and an edit of the root moves the legs. A part outside the chosen se
   joints get the source's own local rotations (and, with the root held, its root positions), and the free
   joints are fitted below them, so the held bones equal the source exactly at every frame.
 
-**Auto.** Weights with a part head (model v2, manifest role ``part_head``: ``text (B, 384) -> (B, 5)``
-probabilities in the order of ``constants.edit_parts``, else :data:`EDIT_PARTS`'s) free each part whose
-probability is at least :data:`PART_THRESHOLD`. Older or third-party weights use :class:`WordRule`, a transparent
-rule read from ``affect_words.json`` next to this module (words -> parts; its ``about`` says how it is read). When
-Auto frees every part (a style, "walk like an old man") nothing is locked.
+**Auto.** :class:`WordRule`, a transparent rule read from ``affect_words.json`` next to this module (words ->
+parts; its ``about`` says how it is read), decides for every weights. Weights with a part head (model v2, manifest
+role ``part_head``: ``text (B, 384) -> (B, 5)`` probabilities in the order of ``constants.edit_parts``, else
+:data:`EDIT_PARTS`'s) also free each part whose probability is at least :data:`PART_THRESHOLD` (a part is free
+when either frees it), except when the instruction names a half of the body ("below the waist", "upper body"):
+then the edit is exactly that half. When Auto frees every part (a style, "walk like an old man") nothing is
+locked.
 """
 from __future__ import annotations
 
@@ -165,12 +167,21 @@ class WordRule:
         return _Rule(_phrase_pattern(entry["words"]), closed_parts(entry["parts"]),
                      tuple(closed_parts(entry.get("unless", ()))))
 
-    def __call__(self, instruction: str) -> tuple[tuple[str, ...], str]:
+    def scope(self, instruction: str) -> tuple[tuple[str, ...], str] | None:
+        """``(parts, reason)`` when ``instruction`` names a half of the body (the file's ``scopes``: "below the
+        waist", "upper body"): the edit is exactly that half (every half it names). ``None`` otherwise."""
         text = " ".join(str(instruction).lower().split())
         scoped = [r for r in self.scopes if r.pattern.search(text)]
-        if scoped:
-            parts = closed_parts(p for r in scoped for p in r.parts)
-            return parts, "names a half of the body: " + ", ".join(r.pattern.search(text).group(0) for r in scoped)
+        if not scoped:
+            return None
+        parts = closed_parts(p for r in scoped for p in r.parts)
+        return parts, "names a half of the body: " + ", ".join(r.pattern.search(text).group(0) for r in scoped)
+
+    def __call__(self, instruction: str) -> tuple[tuple[str, ...], str]:
+        scoped = self.scope(instruction)
+        if scoped is not None:
+            return scoped
+        text = " ".join(str(instruction).lower().split())
         cue = self.whole_body.search(text)
         if cue:
             return PARTS, f"'{cue.group(0)}' changes the whole motion"
@@ -218,7 +229,8 @@ def parts_from_probabilities(probabilities: np.ndarray, threshold: float = PART_
 @dataclass(frozen=True)
 class Affect:
     """What an edit may change: ``choice`` (a :data:`CHOICES` key), ``parts`` (the free parts, closed),
-    ``source`` (``"choice"``, ``"part_head+word_rule"`` (a part is free when either frees it) or ``"word_rule"``
+    ``source`` (``"choice"``, ``"part_head+word_rule"`` (a part is free when either frees it, or exactly the half
+    of the body the instruction names) or ``"word_rule"``
     (weights without a part head)), the part head's ``probabilities``
     (``{part: p}``) or the word rule's ``reason`` when Auto decided."""
 
@@ -301,12 +313,20 @@ def resolve_affect(choice: str, instruction: str, *, embedding: np.ndarray | Non
         if embedding is None:
             raise ValueError("Affect = Auto with a part head needs the instruction's text embedding")
         probs = part_head(np.asarray(embedding, np.float32)[None])[0]
-        # A part is free when the part head *or* the word rule frees it: a wrong lock (a part the instruction
-        # needs, held) is the costly mistake, and model v2's head alone makes it on 43 % of body-part and 53 %
-        # of style test instructions; together with the rule, 10 % and 0 % (models.eval, "Affect = Auto").
+        probabilities = dict(zip(PARTS, map(float, probs)))
+        if rule.scope(instruction) is not None:
+            # The instruction names a half of the body ("restyle just the body above the waist"): the edit is
+            # exactly that half, and the head does not widen it. Step-74250's head frees the legs at p >= 0.9 for
+            # most "above the waist" test instructions: widened by it, Auto freed a part the target keeps on 52 %
+            # of the 64 style test cases (exact 48 %); as named, 17 % (exact 83 %), with no more wrong locks (0 %).
+            return Affect(choice, parts, "part_head+word_rule", probabilities=probabilities,
+                          reason=reason + " (exactly that half: the part head does not widen it)")
+        # Otherwise a part is free when the part head *or* the word rule frees it: a wrong lock (a part the
+        # instruction needs, held) is the costly mistake, and step-74250's head alone makes it on 27 % of the 64
+        # body-part and 20 % of the 64 style test cases; together with the rule, 8 % and 0 % (models.eval cases).
         head = parts_from_probabilities(probs)
         return Affect(choice, closed_parts(set(head) | set(parts)), "part_head+word_rule",
-                      probabilities=dict(zip(PARTS, map(float, probs))), reason=reason)
+                      probabilities=probabilities, reason=reason)
     return Affect(choice, parts, "word_rule", reason=reason)
 
 

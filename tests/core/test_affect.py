@@ -129,6 +129,21 @@ def test_auto_frees_what_either_the_part_head_or_the_word_rule_frees():
     assert not kick.locks_anything or kick.held == ("right_arm",)
 
 
+
+def test_a_named_half_of_the_body_is_exactly_that_half():
+    """"Below the waist" / "upper body" edits exactly that half: the part head (here: left arm and head/torso)
+    does not widen it, though it still widens an instruction that names no half."""
+    head = A.PartHead(_Head(), _Head.order)
+    emb = np.zeros(384, np.float32)
+    below = A.resolve_affect("auto", "restyle just the body below the waist so it seems tired", embedding=emb,
+                             part_head=head)
+    assert below.parts == ("legs", "root") and below.source == "part_head+word_rule"
+    assert "exactly that half" in below.reason and below.probabilities["left_arm"] == pytest.approx(0.9)
+    upper = A.resolve_affect("auto", "make the upper body sad", embedding=emb, part_head=head)
+    assert set(upper.parts) == {"left_arm", "right_arm", "head_torso"}
+    assert A.default_word_rule().scope("wave with the right hand") is None
+    assert A.resolve_affect("auto", "kick with the right leg", embedding=emb, part_head=head).parts != ("legs", "root")
+
 def _sampler_parts():
     from motionrefit_addon.core.diffusion import NoiseSchedule
     from motionrefit_addon.core.normalize import Normalizer
