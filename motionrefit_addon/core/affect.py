@@ -28,7 +28,7 @@ under them, and an edit of the root moves the legs. A part outside the chosen se
 **Auto.** :class:`WordRule`, a transparent rule read from ``affect_words.json`` next to this module (words ->
 parts; its ``about`` says how it is read), decides for every weights. Weights with a part head (model v2, manifest
 role ``part_head``: ``text (B, 384) -> (B, 5)`` probabilities in the order of ``constants.edit_parts``, else
-:data:`EDIT_PARTS`'s) also free each part whose probability is at least :data:`PART_THRESHOLD` (a part is free
+:data:`EDIT_PARTS`'s) also free each part whose probability is at least :data:`WIDEN_THRESHOLD` (a part is free
 when either frees it), except when the instruction names a half of the body ("below the waist", "upper body"):
 then the edit is exactly that half. When Auto frees every part (a style, "walk like an old man") nothing is
 locked.
@@ -58,8 +58,12 @@ CHOICES: dict[str, tuple[str, tuple[str, ...] | None]] = {
     "head_torso": ("Head and torso", ("head_torso",)),
 }
 DEFAULT_AFFECT = "auto"
-#: a part head's probability from which Auto frees a part
+#: a part head's probability from which it predicts a part changes (its accuracy, ``parts_from_probabilities``)
 PART_THRESHOLD = 0.5
+#: the probability from which Auto lets the part head free a part that the word rule leaves held. Chosen on the
+#: validation split's 512 triplets (step-74250's head): at 0.7 Auto frees exactly the changed parts of 75.4 % of
+#: body-part instructions (0.5: 70.1 %) with no more wrong locks in any kind (adjustment 0 % at both; 0.9: 3.3 %)
+WIDEN_THRESHOLD = 0.7
 #: where a part's choice came from
 SOURCES = ("choice", "part_head+word_rule", "word_rule")
 WORD_RULE_FILE = Path(__file__).with_name("affect_words.json")
@@ -324,7 +328,7 @@ def resolve_affect(choice: str, instruction: str, *, embedding: np.ndarray | Non
         # Otherwise a part is free when the part head *or* the word rule frees it: a wrong lock (a part the
         # instruction needs, held) is the costly mistake, and step-74250's head alone makes it on 27 % of the 64
         # body-part and 20 % of the 64 style test cases; together with the rule, 8 % and 0 % (models.eval cases).
-        head = parts_from_probabilities(probs)
+        head = parts_from_probabilities(probs, WIDEN_THRESHOLD)
         return Affect(choice, closed_parts(set(head) | set(parts)), "part_head+word_rule",
                       probabilities=probabilities, reason=reason)
     return Affect(choice, parts, "word_rule", reason=reason)
