@@ -103,9 +103,11 @@ class _Head:
     def get_outputs(self):
         return [self._Io("parts")]
 
+    def __init__(self, **p):
+        self.p = {"root": 0.1, "legs": 0.2, "left_arm": 0.9, "right_arm": 0.4, "head_torso": 0.7, **p}
+
     def run(self, names, feeds):
-        p = {"root": 0.1, "legs": 0.2, "left_arm": 0.9, "right_arm": 0.4, "head_torso": 0.7}
-        return [np.tile([p[n] for n in self.order], (len(feeds["text"]), 1))]
+        return [np.tile([self.p[n] for n in self.order], (len(feeds["text"]), 1))]
 
 
 def test_part_head_columns_follow_the_manifest_order():
@@ -143,6 +145,19 @@ def test_a_named_half_of_the_body_is_exactly_that_half():
     assert set(upper.parts) == {"left_arm", "right_arm", "head_torso"}
     assert A.default_word_rule().scope("wave with the right hand") is None
     assert A.resolve_affect("auto", "kick with the right leg", embedding=emb, part_head=head).parts != ("legs", "root")
+
+
+def test_the_part_head_widens_the_word_rule_from_its_own_threshold():
+    """Beyond the parts the words free, the head frees a part from WIDEN_THRESHOLD (0.7), not from 0.5: legs at
+    0.6 under "wave with the right hand" stay held, at 0.8 they are freed (with the root)."""
+    emb = np.zeros(384, np.float32)
+    assert A.PART_THRESHOLD < 0.6 < A.WIDEN_THRESHOLD < 0.8
+    low = A.resolve_affect("auto", "wave with the right hand", embedding=emb,
+                           part_head=A.PartHead(_Head(legs=0.6, head_torso=0.1, left_arm=0.1), _Head.order))
+    assert low.parts == ("right_arm",) and low.probabilities["legs"] == pytest.approx(0.6)
+    high = A.resolve_affect("auto", "wave with the right hand", embedding=emb,
+                            part_head=A.PartHead(_Head(legs=0.8, head_torso=0.1, left_arm=0.1), _Head.order))
+    assert set(high.parts) == {"right_arm", "legs", "root"}
 
 def _sampler_parts():
     from motionrefit_addon.core.diffusion import NoiseSchedule
