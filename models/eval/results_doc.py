@@ -85,6 +85,22 @@ def _model_lines(settings: dict) -> list[str]:
     return lines
 
 
+def _standing_added_rows(added: list[dict]) -> list[tuple[list[str], list[str], str]]:
+    """``(rows, tasks, command)`` for each ``--add-rows`` run, in order, keeping only the (row, task) pairs that no
+    later run replaced, so the page names the command that made each row it shows (``results.json`` keeps every
+    run). Rows of one run that still stand on the same tasks share a line."""
+    out, later = [], set()
+    for entry in reversed(added):
+        by_tasks: dict[tuple, list[str]] = {}
+        for row in entry["rows"]:
+            tasks = tuple(t for t in entry["tasks"] if (row, t) not in later)
+            if tasks:
+                by_tasks.setdefault(tasks, []).append(row)
+        later.update((r, t) for r in entry["rows"] for t in entry["tasks"])
+        out += [(rows, list(tasks), entry["command"]) for tasks, rows in reversed(list(by_tasks.items()))]
+    return out[::-1]
+
+
 def write_results(path: Path, data: dict) -> None:
     """Write ``docs/results.md`` from the run's ``results.json`` dict."""
     s = data.get("settings", {})
@@ -102,9 +118,9 @@ def write_results(path: Path, data: dict) -> None:
               f" {frames / 10 if frames else '?'} s at 10 fps) per case. Every number below comes from the run recorded"
               " here (`docs/results.json` holds the raw values, per run).", "",
               "```", s.get("command", "python -m models.eval"), "```", ""]
-    for added in s.get("added_rows") or []:
-        lines += [f"Rows {', '.join(added['rows'])} of {', '.join(added['tasks'])} added later, on the same weights"
-                  f" and cases: `{added['command']}`.", ""]
+    for rows, tasks, command in _standing_added_rows(s.get("added_rows") or []):
+        lines += [f"Rows {', '.join(rows)} of {', '.join(tasks)} added later, on the same weights"
+                  f" and cases: `{command}`.", ""]
     if s.get("partial"):
         lines += ["**Partial run** (cut short or still running): sections without numbers were not reached.", ""]
     if issue:

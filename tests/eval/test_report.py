@@ -56,3 +56,15 @@ def test_report_lists_rows_added_later_with_their_command(tmp_path):
             "`python -m models.eval --add-rows --rows auto`.") in text
     write_results(out, {"settings": SETTINGS, "evaluator": {"final_loss": 0.1}})
     assert "added later" not in out.read_text()
+
+
+def test_report_names_only_the_command_that_made_each_added_row(tmp_path):
+    """A later --add-rows run that replaces rows takes their line: each row shown is named with its own command."""
+    out = tmp_path / "results.md"
+    runs = [{"rows": ["auto"], "tasks": ["body_part", "style", "adjust"], "command": "first"},
+            {"rows": ["auto"], "tasks": ["body_part", "style"], "command": "second"},
+            {"rows": ["auto", "no_mcm"], "tasks": ["body_part", "adjust"], "command": "third"}]
+    write_results(out, {"settings": dict(SETTINGS, added_rows=runs), "evaluator": {"final_loss": 0.1}})
+    lines = [line for line in out.read_text().splitlines() if "added later" in line]
+    assert lines == ["Rows auto of style added later, on the same weights and cases: `second`.",
+                     "Rows auto, no_mcm of body_part, adjust added later, on the same weights and cases: `third`."]
