@@ -106,6 +106,11 @@ class TripletConfig:
     mirror_prob: float = 0.0                          # v2: mirror the triplet, swapping left/right words
     donor_style_match_prob: float = 0.0               # v2: body-part donor of the source's own style (a normal
                                                       # walk gets a normal wave, an elderly walk an elderly one)
+    donor_normal_prob: float = 0.0                    # v2: body-part donor of the normal style: an instruction
+                                                      # that names no style ("wave with the right hand") means
+                                                      # the neutral take, not the mixture of every style's
+    donor_normal_min_takes: int = 5                   # ... for contents with this many normal takes (dataset-1's
+                                                      # single normal take per content would be one donor)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "TripletConfig":
@@ -558,15 +563,22 @@ class TripletSampler:
                          source_id=[labels[i].id for i in src_clip], target_id=[labels[i].id for i in tgt_clip])
 
     def _donors(self, contents: list[str], src_clip: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """A donor clip per body-part sample: any clip of its content, or, with ``donor_style_match_prob``, one of
-        the source's own style where the content has one (no rng is drawn for that when the probability is 0,
-        so the batches of configs without it are unchanged)."""
+        """A donor clip per body-part sample: any clip of its content; with ``donor_normal_prob``, one of the
+        normal style where the content has ``donor_normal_min_takes`` of them; otherwise, with ``donor_style_match_prob``, one of the source's
+        own style where the content has one (no rng is drawn for either when its probability is 0, so the
+        batches of configs without them are unchanged)."""
         labels = self.corpus.labels
-        p = self.config.donor_style_match_prob
-        match = rng.random(len(contents)) < p if p > 0 else np.zeros(len(contents), bool)
+        n = len(contents)
+        p, q = self.config.donor_style_match_prob, self.config.donor_normal_prob
+        match = rng.random(n) < p if p > 0 else np.zeros(n, bool)
+        normal = rng.random(n) < q if q > 0 else np.zeros(n, bool)
         out = []
-        for c, src, same in zip(contents, src_clip, match):
-            pool = self.by_content_style.get((c, labels[int(src)].style)) if same else None
+        for c, src, same, neutral in zip(contents, src_clip, match, normal):
+            pool = self.by_content_style.get((c, "normal")) if neutral else None
+            if pool is not None and len(pool) < self.config.donor_normal_min_takes:
+                pool = None
+            if pool is None and same:
+                pool = self.by_content_style.get((c, labels[int(src)].style))
             pool = self.by_content[c] if pool is None else pool
             out.append(pool[int(rng.integers(len(pool)))])
         return np.array(out)

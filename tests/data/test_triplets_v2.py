@@ -111,3 +111,33 @@ def test_style_matched_donors_give_the_source_its_own_style_of_the_edit(small_cl
     waves, src, tgt = donors(0.0)
     mixed = (tgt[waves] != src[waves]).mean()
     assert 0.3 < mixed < 0.7                           # two styles per wave content: about half mismatch
+
+
+def test_normal_donors_make_an_instruction_without_a_style_mean_the_neutral_take(small_clips):
+    """``donor_normal_prob = 1``: every body-part donor is a normal take of its content wherever the content has
+    ``donor_normal_min_takes`` of them, whatever the source's style (and ahead of ``donor_style_match_prob``); a
+    content with fewer keeps donors of every style."""
+    import dataclasses
+
+    from models.data.corpus import Corpus
+    extra = []
+    for lab, clip in small_clips:                     # an elderly copy of every clip; the waves also lose their normal takes
+        extra.append((dataclasses.replace(lab, id=lab.id.replace("_normal_", "_elderly_"), style="elderly"), clip))
+    kept = [(lab, clip) for lab, clip in small_clips if lab.content != "wave-left-hand"]
+    corpus = Corpus.from_clips(kept + extra)
+    style = {lab.id: lab.style for lab in corpus.labels}
+
+    def donors(**kw):
+        s = TripletSampler(corpus, split="train", config=TripletConfig(ratios={"body_part": 1.0}, **kw))
+        b = s.sample(300, np.random.default_rng(4))
+        content = np.array([d.split(":")[1] for d in b["detail"]])
+        return content, np.array([style[i] for i in b["source_id"]]), np.array([style[i] for i in b["target_id"]])
+
+    content, src, tgt = donors(donor_normal_prob=1.0, donor_style_match_prob=1.0, donor_normal_min_takes=1)
+    has_normal = content != "wave-left-hand"
+    assert has_normal.sum() > 50 and (~has_normal).sum() > 5 and {"normal", "elderly"} <= set(src[has_normal])
+    assert (tgt[has_normal] == "normal").all()
+    assert (tgt[~has_normal] == "elderly").all()
+    for off in ({"donor_normal_prob": 0.0}, {"donor_normal_prob": 1.0, "donor_normal_min_takes": 1000}):
+        content, src, tgt = donors(**off)
+        assert 0.3 < (tgt[content != "wave-left-hand"] == "elderly").mean() < 0.7
