@@ -303,10 +303,16 @@ def test_batch_output_path_rule(walk_files, tmp_path, tiny_weights, capsys):
 
 
 # ----------------------------------------------------------------------------- interrupts
+def _default_sigint():
+    # a test run started in the background of a shell without job control inherits SIGINT ignored, and Python
+    # keeps an ignored SIGINT ignored: give the child Ctrl+C's default, as a terminal would
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _pm(*args, **kw):
     env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
     return subprocess.Popen([sys.executable, "-m", "motionrefit_addon", *map(str, args)], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint, **kw)
 
 
 def _wait_for(proc, needle, timeout=120):
