@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-#: the configurations pinned: the first models' default, model v2's recipe (models/configs/v2.json), the
+#: the configurations pinned: the first models' default, model v2's recipe up to session 11 (models/configs/v2.json), the
 #: no-MotionCutMix ablation and each kind alone
 CONFIGS = {
     "default": {},

@@ -118,6 +118,7 @@ def test_gpu_config_path_three_steps_on_cpu_with_two_workers(small_pack, tmp_pat
 def test_gpu_config_shares_v2_architecture():
     gpu, v2 = T.load_config(REPO / "models/configs/v2_gpu.json"), T.load_config(REPO / "models/configs/v2.json")
     assert T.architecture(gpu) == T.architecture(v2)
+    assert gpu["data"]["triplets"] == v2["data"]["triplets"]   # the same recipe (architecture() leaves it out)
     assert gpu["train"]["workers"] >= 8 and gpu["train"]["batch_size"] >= 256
     assert gpu["train"]["max_steps"] == v2["train"]["max_steps"] and gpu["train"]["lr_clock"] == v2["train"]["lr_clock"]
     assert gpu["sampler"] == v2["sampler"]              # an export from either ships the same sampler defaults
