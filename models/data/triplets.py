@@ -397,6 +397,8 @@ class TripletSampler:
             for i in self.by_content[c]:
                 self.by_content_style.setdefault((c, labels[int(i)].style), []).append(int(i))
         self.by_content_style = {k: np.array(v) for k, v in self.by_content_style.items()}
+        self.normal_donors = {c: pool for (c, style), pool in self.by_content_style.items()
+                              if style == "normal" and len(pool) >= self.config.donor_normal_min_takes}
         self.adjust_pools = {name: self.corpus.select(lambda lab, a=adj: a.applies(lab.content))
                              for name, adj in A.ADJUSTMENTS.items()}
         self.adjust_pools = {name: pool[long_enough[pool]] for name, pool in self.adjust_pools.items()}
@@ -564,9 +566,9 @@ class TripletSampler:
 
     def _donors(self, contents: list[str], src_clip: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """A donor clip per body-part sample: any clip of its content; with ``donor_normal_prob``, one of the
-        normal style where the content has ``donor_normal_min_takes`` of them; otherwise, with ``donor_style_match_prob``, one of the source's
-        own style where the content has one (no rng is drawn for either when its probability is 0, so the
-        batches of configs without them are unchanged)."""
+        normal style where the content has ``donor_normal_min_takes`` of them (:attr:`normal_donors`); otherwise,
+        with ``donor_style_match_prob``, one of the source's own style where the content has one (no rng is drawn
+        for either when its probability is 0, so the batches of configs without them are unchanged)."""
         labels = self.corpus.labels
         n = len(contents)
         p, q = self.config.donor_style_match_prob, self.config.donor_normal_prob
@@ -574,9 +576,7 @@ class TripletSampler:
         normal = rng.random(n) < q if q > 0 else np.zeros(n, bool)
         out = []
         for c, src, same, neutral in zip(contents, src_clip, match, normal):
-            pool = self.by_content_style.get((c, "normal")) if neutral else None
-            if pool is not None and len(pool) < self.config.donor_normal_min_takes:
-                pool = None
+            pool = self.normal_donors.get(c) if neutral else None
             if pool is None and same:
                 pool = self.by_content_style.get((c, labels[int(src)].style))
             pool = self.by_content[c] if pool is None else pool

@@ -159,6 +159,7 @@ def test_the_part_head_widens_the_word_rule_from_its_own_threshold():
                             part_head=A.PartHead(_Head(legs=0.8, head_torso=0.1, left_arm=0.1), _Head.order))
     assert set(high.parts) == {"right_arm", "legs", "root"}
 
+
 def _sampler_parts():
     from motionrefit_addon.core.diffusion import NoiseSchedule
     from motionrefit_addon.core.normalize import Normalizer

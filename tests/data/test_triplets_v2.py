@@ -121,7 +121,7 @@ def test_normal_donors_make_an_instruction_without_a_style_mean_the_neutral_take
 
     from models.data.corpus import Corpus
     extra = []
-    for lab, clip in small_clips:                     # an elderly copy of every clip; the waves also lose their normal takes
+    for lab, clip in small_clips:                     # an elderly copy of every clip; one wave loses its normal takes
         extra.append((dataclasses.replace(lab, id=lab.id.replace("_normal_", "_elderly_"), style="elderly"), clip))
     kept = [(lab, clip) for lab, clip in small_clips if lab.content != "wave-left-hand"]
     corpus = Corpus.from_clips(kept + extra)

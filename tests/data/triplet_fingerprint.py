@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-#: the configurations pinned: the first models' default, model v2's recipe up to session 11 (models/configs/v2.json), the
-#: no-MotionCutMix ablation and each kind alone
+#: the configurations pinned: the first models' default, model v2's recipe up to session 11 (models/configs/v2.json,
+#: before donor_normal_prob), the no-MotionCutMix ablation and each kind alone
 CONFIGS = {
     "default": {},
     "v2": {"source_context_prob": 0.5, "speed_prob": 0.5, "mirror_prob": 0.5},
