@@ -1,5 +1,6 @@
 """``python -m models.eval``: issue 11's measurements and Table 1 on our test split, written to
-``docs/results.md`` and ``docs/results.json``.
+``docs/results.md`` and ``docs/results.json`` (``--split val``: the same on the validation split, to choose a
+setting without looking at the test split).
 
     python -m models.eval [--weights motionrefit_addon/weights] [--checkpoints DIR] [--runs 10] [--cases 64]
                           [--windows 3] [--side-cases 128] [--quick] [--all-rows] [--label TEXT] [--threads 2]
@@ -52,6 +53,7 @@ from .results_doc import rerender, write_results
 from .walks import evaluate_walks
 
 TASKS = ("body_part", "style", "adjust")
+SPLITS = ("test", "val")
 GENERATED_ROWS = ("mdm_bp", "no_mcm", "no_coord", "full", "auto")
 
 
@@ -99,6 +101,9 @@ def main(argv=None) -> int:
                     help="strength of the 'full' row (default: the checkpoint's sampler value, or, if that is 0, "
                          "the best of a small grid on validation body-part cases)")
     ap.add_argument("--tasks", nargs="*", default=list(TASKS), choices=TASKS)
+    ap.add_argument("--split", default="test", choices=SPLITS,
+                    help="the split the cases, walks and part-head triplets come from: test (the reported results) "
+                         "or val (for choosing a sampler setting or a threshold; never report it as the results)")
     ap.add_argument("--windows", type=int, default=WINDOWS, help="windows per test case (3 = 44 frames)")
     ap.add_argument("--side-cases", type=int, default=128, help="one-sided body-part cases for left/right "
                     "(--quick: at most 32)")
@@ -212,11 +217,14 @@ def main(argv=None) -> int:
 
     if "full" not in nets:
         print("no full model to evaluate")
-    corpus = Corpus.load(split_ids("test"))
+    corpus = Corpus.load(split_ids(args.split))
     masks = MaskTable.load()
     t0 = time.time()
-    tests = load_sequence_sets(embed, args.cases, windows=args.windows, tasks=args.tasks, corpus=corpus, masks=masks)
-    print(f"test cases ready ({time.time() - t0:.0f}s): {args.windows} windows, {sequence_frames(args.windows)} frames")
+    issue["split"] = args.split
+    tests = load_sequence_sets(embed, args.cases, windows=args.windows, tasks=args.tasks, split=args.split,
+                               corpus=corpus, masks=masks)
+    print(f"{args.split} cases ready ({time.time() - t0:.0f}s): {args.windows} windows, "
+          f"{sequence_frames(args.windows)} frames")
     from .walks import auto_affect
     auto = auto_affect(args.weights, embed) if args.checkpoints is None else None
     for task in args.tasks:
@@ -232,18 +240,20 @@ def main(argv=None) -> int:
         save()
     if "full" in nets and not args.skip_sides:
         t0 = time.time()
-        sides = load_side_set(embed, args.side_cases, windows=args.windows, corpus=corpus, masks=masks)
+        sides = load_side_set(embed, args.side_cases, windows=args.windows, split=args.split, corpus=corpus,
+                              masks=masks)
         issue["sides"] = evaluate_sides(sides, nets["full"], runs=args.runs, coordinator_strength=strength,
                                         steps=args.steps, guidance=args.guidance)
         print(f"left/right: {np.mean(issue['sides']['edits']):.1f} % of {len(sides)} cases "
               f"(targets {issue['sides']['real']:.1f} %), {time.time() - t0:.0f}s")
         save()
     if "full" in nets and not args.skip_walks:
-        issue["walks"] = evaluate_walks(nets["full"], embed, runs=args.runs, affect=auto,
+        issue["walks"] = evaluate_walks(nets["full"], embed, runs=args.runs, split=args.split, affect=auto,
                                         steps=args.steps, guidance=args.guidance)
         save()
     if args.checkpoints is None:
-        issue["part_head"] = evaluate_part_head(args.weights, embed, args.part_cases, threads=args.threads)
+        issue["part_head"] = evaluate_part_head(args.weights, embed, args.part_cases, threads=args.threads,
+                                                split=args.split)
     else:
         issue["part_head"] = {"status": "skipped: --checkpoints evaluates torch checkpoints; the part head is read "
                                         "from exported weights (manifest role 'part_head')"}
@@ -273,13 +283,18 @@ def _sides_only(args, argv, embed, nets: dict) -> int:
     t0 = time.time()
     data = check_same_weights(args.out.with_suffix(".json"), net, "--sides-only")   # before the cases are drawn
     strength, steps, guidance = _sampler_of(args, data, net)
-    sides = load_side_set(embed, args.side_cases, windows=args.windows)
+    sides = load_side_set(embed, args.side_cases, windows=args.windows, split=_split_of(data))
     result = replace_sides(args.out, data, net, sides, runs=args.runs, coordinator_strength=strength,
                            steps=steps, guidance=guidance, command=_command(argv))
     print(f"left/right: {np.mean(result['edits']):.1f} % of {len(sides)} cases (± {result['case_ci95']:.1f} over "
           f"the cases; targets {result['real']:.1f} %), {time.time() - t0:.0f}s; replaced in {args.out} and "
           f"{args.out.with_suffix('.json')}")
     return 0
+
+
+def _split_of(data: dict) -> str:
+    """The split a results file's cases were drawn on (``test`` for results written before ``--split``)."""
+    return (data.get("issue11") or {}).get("split") or "test"
 
 
 def _command(argv) -> str:
@@ -330,7 +345,7 @@ def _add_rows(args, argv, embed, evaluator, nets: dict) -> int:
     print(f"adding rows {args.rows} to {', '.join(tasks)} of {json_path}: {runs} runs x {cases} cases, "
           f"{windows} windows (as those results)")
     from .walks import auto_affect
-    tests = load_sequence_sets(embed, cases, windows=windows, tasks=tasks)
+    tests = load_sequence_sets(embed, cases, windows=windows, tasks=tasks, split=_split_of(data))
     for task in tasks:
         check_same_cases(data["issue11"], task, tests[task])
     for task in tasks:

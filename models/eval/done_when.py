@@ -70,7 +70,8 @@ def done_when(results: dict) -> list[dict]:
     walks = results.get("walks") or {}
     wr = walks.get("runs")
     get = (lambda k: [r[k] for r in wr]) if wr else (lambda k: None)
-    n_walk = f"{len(walks.get('clips', []))} test-split normal walks × {len(walks.get('instructions', []))} arm instructions"
+    split = "validation" if results.get("split") == "val" else "test"
+    n_walk = f"{len(walks.get('clips', []))} {split}-split normal walks × {len(walks.get('instructions', []))} arm instructions"
     auto_walks = walks.get("auto_runs")
     auto_legs = (f"Affect = Auto (the default): {_value([r['Legs cm'] for r in auto_walks], '.1f')}"
                  if auto_walks else "")

@@ -11,6 +11,7 @@ from pathlib import Path
 from . import done_when as D
 from .harness import METHOD_TITLES
 
+SPLIT_NAMES = {"test": "test", "val": "validation"}
 TASK_TITLES = {"body_part": "Body-part replacement", "style": "Style transfer", "adjust": "Fine-grained adjustment"}
 SEQUENCE_COLUMNS = ("FID", "Diversity", "FS", "E2T R@1", "E2T R@2", "E2T R@3", "E2T AvgR", "E2S R@1", "E2S AvgR",
                     "Err cm", "Err root cm", "Err pose cm", "Moved cm", "Moved root cm", "Moved pose cm",
@@ -110,11 +111,16 @@ def write_results(path: Path, data: dict) -> None:
     version = full.get("model_version") or (f"checkpoint step {full['step']}" if full.get("step") else "?")
     windows = s.get("windows")
     frames = s.get("frames")
-    lines = ["# Results: `python -m models.eval` on the Bandai Namco test split", ""]
+    split = issue.get("split") or "test"
+    split_name = SPLIT_NAMES[split]
+    lines = [f"# Results: `python -m models.eval` on the Bandai Namco {split_name} split", ""]
+    if split != "test":
+        lines += [f"> **{split_name.capitalize()} split**: for choosing a setting, not the reported results"
+                  " (those are the test split's).", ""]
     if s.get("label"):
         lines += [f"> **{s['label']}**", ""]
     lines += [f"Full model evaluated: **{version}** (`{full.get('weights') or full.get('checkpoint') or '?'}`). "
-              f"{s.get('runs')} runs, {s.get('cases')} test cases per task, {windows} windows ({frames} frames,"
+              f"{s.get('runs')} runs, {s.get('cases')} {split_name} cases per task, {windows} windows ({frames} frames,"
               f" {frames / 10 if frames else '?'} s at 10 fps) per case. Every number below comes from the run recorded"
               " here (`docs/results.json` holds the raw values, per run).", "",
               "```", s.get("command", "python -m models.eval"), "```", ""]
@@ -138,7 +144,7 @@ def write_results(path: Path, data: dict) -> None:
     if seq:
         lines += [f"## Multi-window cases (mean ± 95% CI over {s.get('runs')} runs, {s.get('cases')} cases per task,"
                   f" {windows} windows = {frames} frames each)", "",
-                  "Cases: sequence triplets (`TripletSampler(split=\"test\", length=" f"{frames})`, one task's generator,"
+                  f"Cases: sequence triplets (`TripletSampler(split=\"{split}\", length={frames})`, one task's generator,"
                   " held-out takes and phrasings); the target starts from the source's first two frames and ramps the"
                   " edit in over 2-6 frames (`source_context_prob = 1`), as the add-on's first window must. Each edit"
                   " runs the add-on's sampler over the whole sequence, so later windows continue from the model's own"
@@ -194,7 +200,7 @@ def write_results(path: Path, data: dict) -> None:
         if walks.get("auto_runs"):
             table.append(("Affect = Auto (the product default)", walks["auto_runs"]))
         lines += ["## Captured walks, default settings (Keep Root Path off)", "",
-                  f"The test split's captured normal walks ({', '.join(f'`{c}`' for c in walks['clips'])}), whole clips at"
+                  f"The {split_name} split's captured normal walks ({', '.join(f'`{c}`' for c in walks['clips'])}), whole clips at"
                   f" 30 fps, each edited with {', '.join(repr(t) for t in walks['instructions'])} exactly as the add-on's"
                   " `Editor.edit` does with its defaults (weights' sampler settings, Keep Root Path off, foot cleanup on,"
                   " detail restoration and rotation fit) except Affect: the first row holds nothing (the model alone),"
@@ -236,7 +242,7 @@ def write_results(path: Path, data: dict) -> None:
         lines += ["## Part head", ""]
         if ph.get("status") == "ok":
             acc = ph["accuracy"]
-            lines += [f"`{ph['file']}` on {ph['cases']} test-split triplets (the training mix of kinds, held-out"
+            lines += [f"`{ph['file']}` on {ph['cases']} {split_name}-split triplets (the training mix of kinds, held-out"
                       " phrasings), threshold 0.5: exact (all five parts right) "
                       f"**{acc['exact']:.1f} %**, per part {acc['mean']:.1f} % ("
                       + ", ".join(f"{k} {acc[k]:.1f} %" for k in ph["label_rate"]) + "); exact by kind: "

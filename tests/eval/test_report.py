@@ -68,3 +68,32 @@ def test_report_names_only_the_command_that_made_each_added_row(tmp_path):
     lines = [line for line in out.read_text().splitlines() if "added later" in line]
     assert lines == ["Rows auto of style added later, on the same weights and cases: `second`.",
                      "Rows auto, no_mcm of body_part, adjust added later, on the same weights and cases: `third`."]
+
+
+def test_a_validation_run_says_so_and_a_test_run_stays_as_it_was(tmp_path):
+    """``--split val`` results are for choosing a setting: their page names the validation split in the title, a
+    banner and the case counts; results without a split (every run before ``--split``) read as the test split's."""
+    out = tmp_path / "results.md"
+    write_results(out, {"settings": SETTINGS, "evaluator": {"final_loss": 0.1}, "issue11": {"split": "val"}})
+    text = out.read_text()
+    assert text.startswith("# Results: `python -m models.eval` on the Bandai Namco validation split")
+    assert "**Validation split**: for choosing a setting, not the reported results" in text
+    assert "2 runs, 32 validation cases per task" in text and "test cases" not in text
+    write_results(out, {"settings": SETTINGS, "evaluator": {"final_loss": 0.1}, "issue11": {}})
+    text = out.read_text()
+    assert text.startswith("# Results: `python -m models.eval` on the Bandai Namco test split")
+    assert "2 runs, 32 test cases per task" in text and "Validation split" not in text
+
+
+def test_reruns_into_a_results_file_draw_on_its_own_split():
+    """``--add-rows`` and ``--sides-only`` draw their cases on the split the results were made on."""
+    from models.eval.__main__ import _split_of, main
+
+    assert _split_of({"issue11": {"split": "val"}}) == "val"
+    assert _split_of({"issue11": {}}) == "test" and _split_of({}) == "test"
+    try:
+        main(["--split", "train"])
+    except SystemExit as e:
+        assert e.code == 2          # argparse: only test and val are evaluation splits
+    else:
+        raise AssertionError("--split train was accepted")
