@@ -63,8 +63,10 @@ PART_THRESHOLD = 0.5
 #: the probability from which Auto lets the part head free a part that the word rule leaves held. Chosen on the
 #: validation split's 512 triplets (step-74250's head): at 0.7 Auto frees exactly the changed parts of 75.4 % of
 #: body-part instructions (0.5: 70.1 %) with no more wrong locks in any kind (adjustment 0 % at both; 0.9: 3.3 %).
-#: Rechecked with step-93000's head: 74.9 % at 0.7 (0.5: 70.1 %; 0.8: 75.4 % but adjustment wrong locks 3.3 %)
-WIDEN_THRESHOLD = 0.7
+#: Rechecked with step-93000's head: 74.9 % at 0.7 (0.5: 70.1 %; 0.8: 75.4 % but adjustment wrong locks 3.3 %).
+#: Re-chosen for step-100000's head (shipped): 0.65, the highest with no wrong locks in any kind (72.5 % exact;
+#: 0.5: 70.1 %; 0.7: 74.9 % but adjustment wrong locks 0 -> 2.2 %)
+WIDEN_THRESHOLD = 0.65
 #: where a part's choice came from
 SOURCES = ("choice", "part_head+word_rule", "word_rule")
 WORD_RULE_FILE = Path(__file__).with_name("affect_words.json")

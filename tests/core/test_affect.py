@@ -148,7 +148,7 @@ def test_a_named_half_of_the_body_is_exactly_that_half():
 
 
 def test_the_part_head_widens_the_word_rule_from_its_own_threshold():
-    """Beyond the parts the words free, the head frees a part from WIDEN_THRESHOLD (0.7), not from 0.5: legs at
+    """Beyond the parts the words free, the head frees a part from WIDEN_THRESHOLD (0.65), not from 0.5: legs at
     0.6 under "wave with the right hand" stay held, at 0.8 they are freed (with the root)."""
     emb = np.zeros(384, np.float32)
     assert A.PART_THRESHOLD < 0.6 < A.WIDEN_THRESHOLD < 0.8
