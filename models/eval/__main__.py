@@ -70,6 +70,14 @@ def task_rows(task: str, rows=None, all_rows: bool = False) -> list[str]:
     return ["real"] + [m for m in GENERATED_ROWS if m in rows]
 
 
+def check_split_out(split: str, out: Path) -> None:
+    """Raise ``ValueError`` when a run on another split than test would write the reported results
+    (``docs/results.md``)."""
+    if split != "test" and Path(out).resolve() == (REPO / "docs" / "results.md").resolve():
+        raise ValueError(f"--split {split} would overwrite the reported (test-split) results in docs/results.md: "
+                         "pass another --out")
+
+
 def _clean(obj):
     """JSON-safe copy: NaN -> None, numpy scalars -> Python, tuples -> lists."""
     if isinstance(obj, dict):
@@ -139,6 +147,10 @@ def main(argv=None) -> int:
         args.side_cases = min(args.side_cases, 32)
     if args.cases % 32:
         ap.error("--cases must be a multiple of 32 (retrieval galleries hold 32)")
+    try:
+        check_split_out(args.split, args.out)
+    except ValueError as e:
+        ap.error(str(e))
 
     import torch
 

@@ -15,6 +15,9 @@ from .metrics import mean_ci95
 
 TASK_TITLES = {"body_part": "body part", "style": "style", "adjust": "adjustment"}
 
+#: how a results page names the split its cases came from (``models.eval --split``)
+SPLIT_NAMES = {"test": "test", "val": "validation"}
+
 
 def _per_run(results: dict, task: str, method: str, metric: str) -> list[float] | None:
     runs = ((results.get("sequence") or {}).get(task) or {}).get("per_run", {}).get(method)
@@ -70,7 +73,7 @@ def done_when(results: dict) -> list[dict]:
     walks = results.get("walks") or {}
     wr = walks.get("runs")
     get = (lambda k: [r[k] for r in wr]) if wr else (lambda k: None)
-    split = "validation" if results.get("split") == "val" else "test"
+    split = SPLIT_NAMES[results.get("split") or "test"]
     n_walk = f"{len(walks.get('clips', []))} {split}-split normal walks × {len(walks.get('instructions', []))} arm instructions"
     auto_walks = walks.get("auto_runs")
     auto_legs = (f"Affect = Auto (the default): {_value([r['Legs cm'] for r in auto_walks], '.1f')}"

@@ -11,7 +11,6 @@ from pathlib import Path
 from . import done_when as D
 from .harness import METHOD_TITLES
 
-SPLIT_NAMES = {"test": "test", "val": "validation"}
 TASK_TITLES = {"body_part": "Body-part replacement", "style": "Style transfer", "adjust": "Fine-grained adjustment"}
 SEQUENCE_COLUMNS = ("FID", "Diversity", "FS", "E2T R@1", "E2T R@2", "E2T R@3", "E2T AvgR", "E2S R@1", "E2S AvgR",
                     "Err cm", "Err root cm", "Err pose cm", "Moved cm", "Moved root cm", "Moved pose cm",
@@ -112,7 +111,7 @@ def write_results(path: Path, data: dict) -> None:
     windows = s.get("windows")
     frames = s.get("frames")
     split = issue.get("split") or "test"
-    split_name = SPLIT_NAMES[split]
+    split_name = D.SPLIT_NAMES[split]
     lines = [f"# Results: `python -m models.eval` on the Bandai Namco {split_name} split", ""]
     if split != "test":
         lines += [f"> **{split_name.capitalize()} split**: for choosing a setting, not the reported results"

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from models.eval.results_doc import rerender, write_results
 
 SETTINGS = {"runs": 2, "cases": 32, "windows": 3, "frames": 44, "coordinator_strength_full": 1.5,
@@ -85,9 +87,10 @@ def test_a_validation_run_says_so_and_a_test_run_stays_as_it_was(tmp_path):
     assert "2 runs, 32 test cases per task" in text and "Validation split" not in text
 
 
-def test_reruns_into_a_results_file_draw_on_its_own_split():
-    """``--add-rows`` and ``--sides-only`` draw their cases on the split the results were made on."""
-    from models.eval.__main__ import _split_of, main
+def test_reruns_into_a_results_file_draw_on_its_own_split(tmp_path):
+    """``--add-rows`` and ``--sides-only`` draw their cases on the split the results were made on; a validation run
+    needs its own ``--out``."""
+    from models.eval.__main__ import REPO, _split_of, check_split_out, main
 
     assert _split_of({"issue11": {"split": "val"}}) == "val"
     assert _split_of({"issue11": {}}) == "test" and _split_of({}) == "test"
@@ -97,3 +100,8 @@ def test_reruns_into_a_results_file_draw_on_its_own_split():
         assert e.code == 2          # argparse: only test and val are evaluation splits
     else:
         raise AssertionError("--split train was accepted")
+    results = REPO / "docs" / "results.md"
+    with pytest.raises(ValueError, match="pass another --out"):
+        check_split_out("val", results)       # validation results never go into docs/results.md
+    check_split_out("test", results)
+    check_split_out("val", tmp_path / "results.md")
