@@ -53,8 +53,9 @@ from .results_doc import rerender, write_results
 from .walks import evaluate_walks
 
 TASKS = ("body_part", "style", "adjust")
-SPLITS = ("test", "val")
 GENERATED_ROWS = ("mdm_bp", "no_mcm", "no_coord", "full", "auto")
+#: the reported results (test split); other splits are written elsewhere (:func:`check_split_out`)
+RESULTS_MD = REPO / "docs" / "results.md"
 
 
 def task_rows(task: str, rows=None, all_rows: bool = False) -> list[str]:
@@ -73,7 +74,7 @@ def task_rows(task: str, rows=None, all_rows: bool = False) -> list[str]:
 def check_split_out(split: str, out: Path) -> None:
     """Raise ``ValueError`` when a run on another split than test would write the reported results
     (``docs/results.md``)."""
-    if split != "test" and Path(out).resolve() == (REPO / "docs" / "results.md").resolve():
+    if split != "test" and Path(out).resolve() == RESULTS_MD.resolve():
         raise ValueError(f"--split {split} would overwrite the reported (test-split) results in docs/results.md: "
                          "pass another --out")
 
@@ -109,7 +110,7 @@ def main(argv=None) -> int:
                     help="strength of the 'full' row (default: the checkpoint's sampler value, or, if that is 0, "
                          "the best of a small grid on validation body-part cases)")
     ap.add_argument("--tasks", nargs="*", default=list(TASKS), choices=TASKS)
-    ap.add_argument("--split", default="test", choices=SPLITS,
+    ap.add_argument("--split", default="test", choices=list(D.SPLIT_NAMES),
                     help="the split the cases, walks and part-head triplets come from: test (the reported results) "
                          "or val (for choosing a sampler setting or a threshold; never report it as the results)")
     ap.add_argument("--windows", type=int, default=WINDOWS, help="windows per test case (3 = 44 frames)")
@@ -140,7 +141,7 @@ def main(argv=None) -> int:
                     help="only time the speed comparison and add it to an existing results.json/results.md")
     ap.add_argument("--retrain-evaluator", action="store_true")
     ap.add_argument("--evaluator-only", action="store_true")
-    ap.add_argument("--out", type=Path, default=REPO / "docs" / "results.md")
+    ap.add_argument("--out", type=Path, default=RESULTS_MD)
     args = ap.parse_args(argv)
     if args.quick:
         args.runs, args.cases, args.part_cases = min(args.runs, 2), 32, min(args.part_cases, 256)
@@ -306,7 +307,7 @@ def _sides_only(args, argv, embed, nets: dict) -> int:
 
 def _split_of(data: dict) -> str:
     """The split a results file's cases were drawn on (``test`` for results written before ``--split``)."""
-    return (data.get("issue11") or {}).get("split") or "test"
+    return D.split_of(data.get("issue11") or {})
 
 
 def _command(argv) -> str:

@@ -15,8 +15,13 @@ from .metrics import mean_ci95
 
 TASK_TITLES = {"body_part": "body part", "style": "style", "adjust": "adjustment"}
 
-#: how a results page names the split its cases came from (``models.eval --split``)
+#: the splits ``models.eval --split`` evaluates on, and how a results page names them
 SPLIT_NAMES = {"test": "test", "val": "validation"}
+
+
+def split_of(results: dict) -> str:
+    """The split a run's cases came from (``issue11.split``; ``"test"`` for runs from before ``--split``)."""
+    return results.get("split") or "test"
 
 
 def _per_run(results: dict, task: str, method: str, metric: str) -> list[float] | None:
@@ -73,7 +78,7 @@ def done_when(results: dict) -> list[dict]:
     walks = results.get("walks") or {}
     wr = walks.get("runs")
     get = (lambda k: [r[k] for r in wr]) if wr else (lambda k: None)
-    split = SPLIT_NAMES[results.get("split") or "test"]
+    split = SPLIT_NAMES[split_of(results)]
     n_walk = f"{len(walks.get('clips', []))} {split}-split normal walks × {len(walks.get('instructions', []))} arm instructions"
     auto_walks = walks.get("auto_runs")
     auto_legs = (f"Affect = Auto (the default): {_value([r['Legs cm'] for r in auto_walks], '.1f')}"

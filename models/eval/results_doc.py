@@ -110,7 +110,7 @@ def write_results(path: Path, data: dict) -> None:
     version = full.get("model_version") or (f"checkpoint step {full['step']}" if full.get("step") else "?")
     windows = s.get("windows")
     frames = s.get("frames")
-    split = issue.get("split") or "test"
+    split = D.split_of(issue)
     split_name = D.SPLIT_NAMES[split]
     lines = [f"# Results: `python -m models.eval` on the Bandai Namco {split_name} split", ""]
     if split != "test":

@@ -90,18 +90,14 @@ def test_a_validation_run_says_so_and_a_test_run_stays_as_it_was(tmp_path):
 def test_reruns_into_a_results_file_draw_on_its_own_split(tmp_path):
     """``--add-rows`` and ``--sides-only`` draw their cases on the split the results were made on; a validation run
     needs its own ``--out``."""
-    from models.eval.__main__ import REPO, _split_of, check_split_out, main
+    from models.eval.__main__ import RESULTS_MD, _split_of, check_split_out, main
 
     assert _split_of({"issue11": {"split": "val"}}) == "val"
     assert _split_of({"issue11": {}}) == "test" and _split_of({}) == "test"
-    try:
+    with pytest.raises(SystemExit) as e:
         main(["--split", "train"])
-    except SystemExit as e:
-        assert e.code == 2          # argparse: only test and val are evaluation splits
-    else:
-        raise AssertionError("--split train was accepted")
-    results = REPO / "docs" / "results.md"
+    assert e.value.code == 2          # argparse: only test and val are evaluation splits
     with pytest.raises(ValueError, match="pass another --out"):
-        check_split_out("val", results)       # validation results never go into docs/results.md
-    check_split_out("test", results)
+        check_split_out("val", RESULTS_MD)       # validation results never go into docs/results.md
+    check_split_out("test", RESULTS_MD)
     check_split_out("val", tmp_path / "results.md")
