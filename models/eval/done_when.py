@@ -77,7 +77,7 @@ def done_when(results: dict) -> list[dict]:
                          lambda m: m <= 1.3, ".2f", _auto_note(results, task, "Moved ÷ real", ".2f"), threshold=1.3))
     walks = results.get("walks") or {}
     wr = walks.get("runs")
-    get = (lambda k: [r[k] for r in wr]) if wr else (lambda k: None)
+    get = (lambda k: [r[k] for r in wr] if all(k in r for r in wr) else None) if wr else (lambda k: None)
     split = SPLIT_NAMES[split_of(results)]
     n_walk = f"{len(walks.get('clips', []))} {split}-split normal walks × {len(walks.get('instructions', []))} arm instructions"
     auto_walks = walks.get("auto_runs")
@@ -91,6 +91,9 @@ def done_when(results: dict) -> list[dict]:
                      lambda m: abs(m - 1) <= 0.3, ".2f", _wave_note(walks, "frequency_hz", "Hz"), threshold=(0.7, 1.3)))
     rows.append(_row("wave amplitude within 30 % of captured waves (median ratio)", get("Wave cm ÷ captured"),
                      lambda m: abs(m - 1) <= 0.3, ".2f", _wave_note(walks, "amplitude_cm", "cm"), threshold=(0.7, 1.3)))
+    rows.append(_row("wave-band amplitude (the swing within 30 % of the captured waves' frequency) within 30 % of "
+                     "theirs (median ratio)", get("Wave-band cm ÷ captured"), lambda m: abs(m - 1) <= 0.3, ".2f",
+                     _wave_band_note(walks), threshold=(0.7, 1.3)))
     sides = results.get("sides") or {}
     rows.append(_row("left/right: the named side's arm changes, ≥ 90 % of one-sided body-part cases",
                      sides.get("edits"), lambda m: m >= 90, ".1f",
@@ -141,6 +144,14 @@ def _wave_note(walks: dict, key: str, unit: str) -> str:
     got = np.mean([r["Wave Hz" if unit == "Hz" else "Wave cm"] for r in wr])
     return (f"edits {got:.2f} {unit}; captured normal waves {ref['left'][key]:.2f} (left, {ref['left']['clips']} clips)"
             f" / {ref['right'][key]:.2f} {unit} (right, {ref['right']['clips']})")
+
+
+def _wave_band_note(walks: dict) -> str:
+    ref = walks.get("reference") or {}
+    if not all("wave_band_cm" in ref.get(side, {}) for side in ("left", "right")):
+        return ""
+    return "; ".join(f"captured {side} waves {ref[side]['wave_band_cm']:.1f} cm in {ref[side]['wave_band'][0]:.2f}–"
+                     f"{ref[side]['wave_band'][1]:.2f} Hz" for side in ("left", "right"))
 
 
 def markdown(rows: list[dict]) -> str:

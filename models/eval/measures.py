@@ -98,7 +98,8 @@ def _longest_run(mask: np.ndarray) -> tuple[int, int]:
 
 
 def wrist_swing(kp: np.ndarray, side: str, fps: float, *, band: tuple[float, float] = (0.5, 4.0),
-                raised_margin_m: float = 0.10, min_seconds: float = 1.5) -> dict:
+                wave_band: tuple[float, float] | None = None, raised_margin_m: float = 0.10,
+                min_seconds: float = 1.5) -> dict:
     """The side-to-side swing of the ``side`` wrist (a wave), from world keypoints ``(F, 28, 3)`` at ``fps``.
 
     Signal: the wrist's offset from its shoulder along the body's left-right axis (the heading of each frame,
@@ -106,8 +107,10 @@ def wrist_swing(kp: np.ndarray, side: str, fps: float, *, band: tuple[float, flo
     raised (above the shoulder minus ``raised_margin_m``) if it lasts ``min_seconds``, else the whole clip
     (``raised`` False). The linear trend is removed; **frequency** = the peak of the Hann-windowed power
     spectrum within ``band`` (Hz); **amplitude** = sqrt(2) x the RMS of the signal band-passed to ``band``
-    (cm): the half-swing of the equivalent sinusoid (a swing 8 cm to each side is 8 cm).
-    Returns ``{"frequency_hz", "amplitude_cm", "raised", "seconds"}``."""
+    (cm): the half-swing of the equivalent sinusoid (a swing 8 cm to each side is 8 cm). With ``wave_band``
+    (Hz), also **wave_band_cm**: the same amplitude of the signal band-passed to ``wave_band`` only, the swing
+    at a wave's own frequency (slow arm motion, which ``amplitude_cm`` also counts, left out).
+    Returns ``{"frequency_hz", "amplitude_cm", "raised", "seconds"}`` (+ ``"wave_band_cm"``)."""
     if side not in WRIST:
         raise ValueError(f"side must be 'left' or 'right', got {side!r}")
     kp = np.asarray(kp, np.float64)
@@ -128,12 +131,20 @@ def wrist_swing(kp: np.ndarray, side: str, fps: float, *, band: tuple[float, flo
     if not inband.any():
         raise ValueError(f"a {len(seg) / fps:.1f} s segment at {fps} fps cannot resolve the band {band} Hz")
     freq = float(freqs[inband][np.argmax(power[inband])])
+    out = {"frequency_hz": freq, "amplitude_cm": _band_amplitude_cm(seg, fps, band), "raised": bool(raised),
+           "seconds": len(seg) / fps}
+    if wave_band is not None:
+        out["wave_band_cm"] = _band_amplitude_cm(seg, fps, wave_band)
+    return out
+
+
+def _band_amplitude_cm(seg: np.ndarray, fps: float, band: tuple[float, float]) -> float:
+    """sqrt(2) x the RMS (cm) of ``seg`` (metres) band-passed to ``band`` (Hz): the equivalent sinusoid's amplitude."""
     spec = np.fft.rfft(seg)
     f_plain = np.fft.rfftfreq(len(seg), 1.0 / fps)
     spec[(f_plain < band[0]) | (f_plain > band[1])] = 0.0
     passed = np.fft.irfft(spec, n=len(seg))
-    amp = float(100.0 * np.sqrt(2.0) * np.sqrt(np.mean(passed ** 2)))
-    return {"frequency_hz": freq, "amplitude_cm": amp, "raised": bool(raised), "seconds": len(seg) / fps}
+    return float(100.0 * np.sqrt(2.0) * np.sqrt(np.mean(passed ** 2)))
 
 
 # -- left / right ------------------------------------------------------------------------------------

@@ -16,7 +16,7 @@ SEQUENCE_COLUMNS = ("FID", "Diversity", "FS", "E2T R@1", "E2T R@2", "E2T R@3", "
                     "Err cm", "Err root cm", "Err pose cm", "Moved cm", "Moved root cm", "Moved pose cm",
                     "Moved ÷ real")
 WALK_COLUMNS = ("Legs cm", "End ÷ source", "End within 15 %", "Wave Hz", "Wave cm", "Wave Hz ÷ captured",
-                "Wave cm ÷ captured", "Wave raised %")
+                "Wave cm ÷ captured", "Wave-band cm ÷ captured", "Wave raised %")
 
 
 def _cell(column: str, mean: float, ci: float) -> str:
@@ -212,7 +212,9 @@ def write_results(path: Path, data: dict) -> None:
                   "* **Wave** (the two wave instructions, the named wrist): side-to-side swing of the wrist about its"
                   " shoulder in the body's heading, over the longest stretch with the wrist raised (else the whole"
                   " clip; *raised %* says how often it was raised): **Hz** = spectral peak in 0.5-4 Hz, **cm** ="
-                  " √2 × RMS of the 0.5-4 Hz band (the half-swing of the equivalent sinusoid); ÷ captured = ratio to"
+                  " √2 × RMS of the 0.5-4 Hz band (the half-swing of the equivalent sinusoid), **wave-band cm** = the"
+                  " same of the band within 30 % of the captured waves' frequency only (the swing at a wave's own"
+                  " frequency; slow sway left out); ÷ captured = ratio to"
                   f" the corpus's own captured normal waves of that hand: left {ref['left']['frequency_hz']:.2f} Hz /"
                   f" {ref['left']['amplitude_cm']:.1f} cm ({ref['left']['clips']} clips), right"
                   f" {ref['right']['frequency_hz']:.2f} Hz / {ref['right']['amplitude_cm']:.1f} cm"

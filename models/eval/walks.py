@@ -14,7 +14,10 @@ Per run (seed ``1000 run + edit``), medians over the edits:
 * **end ÷ source**: the pelvis's end distance from its start, edit ÷ source (:func:`~.measures.end_distance_m`);
 * for the waves: the waving wrist's side-to-side **frequency** and **amplitude** (:func:`~.measures.wrist_swing`),
   and each as a ratio to the corpus's own captured waves of that hand (normal style, every split: the
-  reference is data, not a model output).
+  reference is data, not a model output); and the **wave-band amplitude**: the swing at the captured waves'
+  frequency (within 30 % of it, :data:`WAVE_BAND`) only, as a ratio to the captured waves' own. A slow sway of a
+  raised arm counts toward the amplitude but not toward the wave-band amplitude, so an edit that sways at the
+  wrong frequency cannot pass on amplitude by it.
 """
 from __future__ import annotations
 
@@ -37,6 +40,13 @@ ARM_INSTRUCTIONS = {
     "raise your right hand": None,
 }
 SOURCE_FPS = 30.0
+#: the wave band, as factors of the captured waves' frequency: the frequencies the frequency target accepts
+WAVE_BAND = (0.7, 1.3)
+
+
+def wave_band(frequency_hz: float) -> tuple[float, float]:
+    """The band (Hz) of :data:`WAVE_BAND` around a captured wave frequency."""
+    return (WAVE_BAND[0] * frequency_hz, WAVE_BAND[1] * frequency_hz)
 
 
 def _clip_from_npz(path, skeleton=None):
@@ -72,7 +82,8 @@ def walk_clips(split: str = "test", corpus_dir=None) -> list[tuple[str, object]]
 def captured_wave_reference(corpus_dir=None, style: str = WALK_STYLE) -> dict:
     """The wrist swing of the corpus's own captured waves, per hand: every prepared ``wave-<side>-hand`` clip
     of ``style`` (all splits), measured at 30 fps with :func:`~.measures.wrist_swing`. Returns
-    ``{side: {"frequency_hz": median, "amplitude_cm": median, "clips": n, "per_clip": {...}}}``."""
+    ``{side: {"frequency_hz": median, "amplitude_cm": median, "wave_band": (lo, hi) Hz around that median
+    (:func:`wave_band`), "wave_band_cm": median swing in it, "clips": n, "per_clip": {...}}}``."""
     from models.data.corpus import CORPUS_DIR, load_index
     from models.data.labels import ClipLabels
 
@@ -86,11 +97,15 @@ def captured_wave_reference(corpus_dir=None, style: str = WALK_STYLE) -> dict:
             if lab is None or lab.content != f"wave-{side}-hand" or lab.style != style:
                 continue
             with np.load(d / f"{cid}.npz") as z:
-                per[cid] = X.wrist_swing(z["keypoints_30"].astype(np.float64), side, SOURCE_FPS)
+                per[cid] = z["keypoints_30"].astype(np.float64)
         if not per:
             raise ValueError(f"no captured {style} wave-{side}-hand clips in the prepared corpus at {d}")
+        hz = float(np.median([X.wrist_swing(kp, side, SOURCE_FPS)["frequency_hz"] for kp in per.values()]))
+        band = wave_band(hz)
+        per = {cid: X.wrist_swing(kp, side, SOURCE_FPS, wave_band=band) for cid, kp in per.items()}
         out[side] = {"frequency_hz": float(np.median([v["frequency_hz"] for v in per.values()])),
                      "amplitude_cm": float(np.median([v["amplitude_cm"] for v in per.values()])),
+                     "wave_band": band, "wave_band_cm": float(np.median([v["wave_band_cm"] for v in per.values()])),
                      "clips": len(per), "per_clip": per}
     return out
 
@@ -183,7 +198,7 @@ def edit_walks(net, clips, embed, *, run: int, instructions=tuple(ARM_INSTRUCTIO
 
 def measure_walk_edits(edits: list[dict], reference: dict, fps: float = SOURCE_FPS) -> dict:
     """One run's walk measures (medians over the edits, see the module docstring) and the per-edit values."""
-    legs, ends, freq, amp, f_ratio, a_ratio, raised, per = [], [], [], [], [], [], [], []
+    legs, ends, freq, amp, f_ratio, a_ratio, b_ratio, raised, per = [], [], [], [], [], [], [], [], []
     for e in edits:
         row = {"clip": e["clip"], "instruction": e["instruction"],
                "legs_cm": X.legs_moved_cm(e["edited"], e["source"]),
@@ -192,19 +207,22 @@ def measure_walk_edits(edits: list[dict], reference: dict, fps: float = SOURCE_F
         ends.append(row["end_ratio"])
         side = ARM_INSTRUCTIONS.get(e["instruction"])
         if side is not None:
-            sw = X.wrist_swing(e["edited"], side, fps)
+            ref = reference[side]
+            sw = X.wrist_swing(e["edited"], side, fps, wave_band=tuple(ref["wave_band"]))
             row.update(sw)
             freq.append(sw["frequency_hz"])
             amp.append(sw["amplitude_cm"])
-            f_ratio.append(sw["frequency_hz"] / reference[side]["frequency_hz"])
-            a_ratio.append(sw["amplitude_cm"] / reference[side]["amplitude_cm"])
+            f_ratio.append(sw["frequency_hz"] / ref["frequency_hz"])
+            a_ratio.append(sw["amplitude_cm"] / ref["amplitude_cm"])
+            b_ratio.append(sw["wave_band_cm"] / ref["wave_band_cm"])
             raised.append(sw["raised"])
         per.append(row)
     med = lambda v: float(np.median(v)) if v else float("nan")   # noqa: E731
     return {"Legs cm": med(legs), "End ÷ source": med(ends),
             "End within 15 %": 100.0 * float(np.mean(np.abs(np.array(ends) - 1.0) <= 0.15)),
             "Wave Hz": med(freq), "Wave cm": med(amp), "Wave Hz ÷ captured": med(f_ratio),
-            "Wave cm ÷ captured": med(a_ratio), "Wave raised %": 100.0 * float(np.mean(raised)) if raised else float("nan"),
+            "Wave cm ÷ captured": med(a_ratio), "Wave-band cm ÷ captured": med(b_ratio),
+            "Wave raised %": 100.0 * float(np.mean(raised)) if raised else float("nan"),
             "edits": per}
 
 

@@ -75,9 +75,13 @@ def test_wrist_swing_reads_a_wave_on_a_turning_walk(rest):
     assert got["raised"] and got["seconds"] == pytest.approx(7.0)
     assert got["frequency_hz"] == pytest.approx(1.6, abs=0.05)
     assert got["amplitude_cm"] == pytest.approx(8.0, rel=0.1)
-    slow = X.wrist_swing(waving(rest, 0.85, 0.05), "right", FPS)
+    slow = X.wrist_swing(waving(rest, 0.85, 0.05), "right", FPS, wave_band=(1.12, 2.08))
     assert slow["frequency_hz"] == pytest.approx(0.85, abs=0.05)
     assert slow["amplitude_cm"] == pytest.approx(5.0, rel=0.1)
+    assert slow["wave_band_cm"] < 0.5            # a slow sway is no swing at a wave's frequency
+    assert X.wrist_swing(waving(rest, 1.6, 0.08), "right", FPS, wave_band=(1.12, 2.08))["wave_band_cm"] == \
+        pytest.approx(8.0, rel=0.1)
+    assert "wave_band_cm" not in got
     # a forward/back swing is not side to side; the other wrist does not wave; a lowered arm is not raised
     assert X.wrist_swing(waving(rest, 1.6, 0.08, axis=2), "right", FPS)["amplitude_cm"] < 1.0
     assert X.wrist_swing(waving(rest, 1.6, 0.08), "left", FPS)["amplitude_cm"] < 1.0

@@ -24,7 +24,8 @@ def test_a_model_that_copies_its_source_keeps_the_walk(small_clips, shipped_cons
     edits = W.edit_walks(copy_source_networks(shipped_constants), clips, _fake_embed, run=0,
                          instructions=("wave with the right hand", "raise your left hand"))
     assert len(edits) == 2 and edits[0]["edited"].shape == edits[0]["source"].shape
-    ref = {s: {"frequency_hz": 1.6, "amplitude_cm": 10.0} for s in ("left", "right")}
+    ref = {s: {"frequency_hz": 1.6, "amplitude_cm": 10.0, "wave_band": W.wave_band(1.6), "wave_band_cm": 10.0}
+           for s in ("left", "right")}
     m = W.measure_walk_edits(edits, ref)
     assert m["Legs cm"] < 2.0
     assert m["End ÷ source"] == pytest.approx(1.0, abs=0.03) and m["End within 15 %"] == 100.0
@@ -59,14 +60,23 @@ def test_walk_measures_on_a_constructed_wave():
     wave[:, 21] = src[:, 17] + np.stack([0.08 * np.sin(2 * np.pi * 1.6 * t), np.full(90, 0.4), np.zeros(90)], -1)
     fast = src.copy()
     fast[..., 2] *= 1.5
-    ref = {s: {"frequency_hz": 1.6, "amplitude_cm": 8.0} for s in ("left", "right")}
+    ref = {s: {"frequency_hz": 1.6, "amplitude_cm": 8.0, "wave_band": W.wave_band(1.6), "wave_band_cm": 8.0}
+           for s in ("left", "right")}
     m = W.measure_walk_edits([{"clip": "c", "instruction": "wave with the right hand", "source": src, "edited": wave},
                               {"clip": "c", "instruction": "raise your left hand", "source": src, "edited": fast}], ref)
     assert m["Wave Hz ÷ captured"] == pytest.approx(1.0, abs=0.05)
     assert m["Wave cm ÷ captured"] == pytest.approx(1.0, abs=0.1)
+    assert m["Wave-band cm ÷ captured"] == pytest.approx(1.0, abs=0.1)
     assert m["End within 15 %"] == 50.0
     assert m["Legs cm"] > 10.0        # the median of 0 and the faster walk's legs
     assert wrist_swing(wave, "right", 30.0)["raised"]
+    # a raised arm swaying as far but at half the frequency: as large a swing, none of it a wave's
+    sway = src.copy()
+    sway[:, 21] = src[:, 17] + np.stack([0.08 * np.sin(2 * np.pi * 0.8 * t), np.full(90, 0.4), np.zeros(90)], -1)
+    m = W.measure_walk_edits([{"clip": "c", "instruction": "wave with the right hand", "source": src, "edited": sway}],
+                             ref)
+    assert m["Wave cm ÷ captured"] == pytest.approx(1.0, abs=0.1)
+    assert m["Wave-band cm ÷ captured"] < 0.2
 
 
 # -- part head -----------------------------------------------------------------------------------------
@@ -165,6 +175,15 @@ def test_done_when_pass_fail_and_ci():
     assert rows["captured walks: end distance within 15 % of the source's (median ratio)"]["pass"] is False
     assert rows["wave amplitude within 30 % of captured waves (median ratio)"]["pass"] is False
     assert rows["wave frequency within 30 % of captured waves (median ratio)"]["pass"] is True
+    band = ("wave-band amplitude (the swing within 30 % of the captured waves' frequency) within 30 % of theirs "
+            "(median ratio)")
+    assert rows[band]["value"] == "not measured"          # results from before the wave-band measure
+    later = _results()
+    later["walks"]["runs"] = [dict(r, **{"Wave-band cm ÷ captured": 0.45}) for r in later["walks"]["runs"]]
+    for ref in later["walks"]["reference"].values():
+        ref.update(wave_band=(1.12, 2.08), wave_band_cm=9.0)
+    got = {r["target"]: r for r in done_when(later)}[band]
+    assert got["pass"] is False and got["mean"] == pytest.approx(0.45) and "9.0 cm in 1.12–2.08 Hz" in got["note"]
     assert rows["Err and Moved split into root and pose columns"]["pass"] is True
     lr = rows["left/right: the named side's arm changes, ≥ 90 % of one-sided body-part cases"]
     assert lr["pass"] is True and "CI crosses" in lr["note"]
