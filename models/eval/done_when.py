@@ -91,8 +91,8 @@ def done_when(results: dict) -> list[dict]:
                      lambda m: abs(m - 1) <= 0.3, ".2f", _wave_note(walks, "frequency_hz", "Hz"), threshold=(0.7, 1.3)))
     rows.append(_row("wave amplitude within 30 % of captured waves (median ratio)", get("Wave cm ÷ captured"),
                      lambda m: abs(m - 1) <= 0.3, ".2f", _wave_note(walks, "amplitude_cm", "cm"), threshold=(0.7, 1.3)))
-    rows.append(_row("wave-band amplitude (the swing within 30 % of the captured waves' frequency) within 30 % of "
-                     "theirs (median ratio)", get("Wave-band cm ÷ captured"), lambda m: abs(m - 1) <= 0.3, ".2f",
+    rows.append(_row("wave amplitude at the captured waves' frequency (± 30 %) within 30 % of theirs (median ratio)",
+                     get("Wave-band cm ÷ captured"), lambda m: abs(m - 1) <= 0.3, ".2f",
                      _wave_band_note(walks), threshold=(0.7, 1.3)))
     sides = results.get("sides") or {}
     rows.append(_row("left/right: the named side's arm changes, ≥ 90 % of one-sided body-part cases",

@@ -175,8 +175,7 @@ def test_done_when_pass_fail_and_ci():
     assert rows["captured walks: end distance within 15 % of the source's (median ratio)"]["pass"] is False
     assert rows["wave amplitude within 30 % of captured waves (median ratio)"]["pass"] is False
     assert rows["wave frequency within 30 % of captured waves (median ratio)"]["pass"] is True
-    band = ("wave-band amplitude (the swing within 30 % of the captured waves' frequency) within 30 % of theirs "
-            "(median ratio)")
+    band = "wave amplitude at the captured waves' frequency (± 30 %) within 30 % of theirs (median ratio)"
     assert rows[band]["value"] == "not measured"          # results from before the wave-band measure
     later = _results()
     later["walks"]["runs"] = [dict(r, **{"Wave-band cm ÷ captured": 0.45}) for r in later["walks"]["runs"]]
