@@ -79,6 +79,23 @@ def test_walk_measures_on_a_constructed_wave():
     assert m["Wave-band cm ÷ captured"] < 0.2
 
 
+def test_the_captured_wave_reference_reads_real_waves(bandai_dir, tmp_path):
+    """On real captured normal waves (prepared as `models.data prepare` does): a wave's frequency, its band
+    (the frequencies the frequency target accepts) and most of its swing inside that band."""
+    from models.data.corpus import prepare
+
+    stems = ("dataset-2_wave-left-hand_normal_001", "dataset-2_wave-right-hand_normal_001", "dataset-2_walk_normal_001")
+    prepare(bandai_dir, tmp_path, processes=1, progress=False,
+            files=[bandai_dir / "dataset-2" / "data" / f"{s}.bvh" for s in stems])
+    ref = W.captured_wave_reference(tmp_path)
+    for side in ("left", "right"):
+        r = ref[side]
+        assert r["clips"] == 1 and 1.2 < r["frequency_hz"] < 2.2
+        assert r["wave_band"] == pytest.approx(W.wave_band(r["frequency_hz"]))
+        assert r["wave_band"] == pytest.approx((0.7 * r["frequency_hz"], 1.3 * r["frequency_hz"]))
+        assert 0.9 * r["amplitude_cm"] < r["wave_band_cm"] <= r["amplitude_cm"] + 1e-9   # a wave swings at its frequency
+
+
 # -- part head -----------------------------------------------------------------------------------------
 def _export_head(folder, weight: np.ndarray):
     """A real ONNX part head: sigmoid(text @ weight), (B, 384) -> (B, 5), with its manifest entry."""
