@@ -131,20 +131,18 @@ def wrist_swing(kp: np.ndarray, side: str, fps: float, *, band: tuple[float, flo
     if not inband.any():
         raise ValueError(f"a {len(seg) / fps:.1f} s segment at {fps} fps cannot resolve the band {band} Hz")
     freq = float(freqs[inband][np.argmax(power[inband])])
-    out = {"frequency_hz": freq, "amplitude_cm": _band_amplitude_cm(seg, fps, band), "raised": bool(raised),
-           "seconds": len(seg) / fps}
-    if wave_band is not None:
-        out["wave_band_cm"] = _band_amplitude_cm(seg, fps, wave_band)
-    return out
-
-
-def _band_amplitude_cm(seg: np.ndarray, fps: float, band: tuple[float, float]) -> float:
-    """sqrt(2) x the RMS (cm) of ``seg`` (metres) band-passed to ``band`` (Hz): the equivalent sinusoid's amplitude."""
     spec = np.fft.rfft(seg)
     f_plain = np.fft.rfftfreq(len(seg), 1.0 / fps)
-    spec[(f_plain < band[0]) | (f_plain > band[1])] = 0.0
-    passed = np.fft.irfft(spec, n=len(seg))
-    return float(100.0 * np.sqrt(2.0) * np.sqrt(np.mean(passed ** 2)))
+
+    def amplitude_cm(lo_hi: tuple[float, float]) -> float:
+        """sqrt(2) x the RMS (cm) of ``seg`` band-passed to ``lo_hi`` (Hz): the equivalent sinusoid's amplitude."""
+        passed = np.fft.irfft(np.where((f_plain < lo_hi[0]) | (f_plain > lo_hi[1]), 0.0, spec), n=len(seg))
+        return float(100.0 * np.sqrt(2.0) * np.sqrt(np.mean(passed ** 2)))
+
+    out = {"frequency_hz": freq, "amplitude_cm": amplitude_cm(band), "raised": bool(raised), "seconds": len(seg) / fps}
+    if wave_band is not None:
+        out["wave_band_cm"] = amplitude_cm(wave_band)
+    return out
 
 
 # -- left / right ------------------------------------------------------------------------------------

@@ -103,7 +103,7 @@ def captured_wave_reference(corpus_dir=None, style: str = WALK_STYLE) -> dict:
         hz = float(np.median([X.wrist_swing(kp, side, SOURCE_FPS)["frequency_hz"] for kp in per.values()]))
         band = wave_band(hz)
         per = {cid: X.wrist_swing(kp, side, SOURCE_FPS, wave_band=band) for cid, kp in per.items()}
-        out[side] = {"frequency_hz": float(np.median([v["frequency_hz"] for v in per.values()])),
+        out[side] = {"frequency_hz": hz,
                      "amplitude_cm": float(np.median([v["amplitude_cm"] for v in per.values()])),
                      "wave_band": band, "wave_band_cm": float(np.median([v["wave_band_cm"] for v in per.values()])),
                      "clips": len(per), "per_clip": per}
