@@ -54,15 +54,17 @@ def _parity(den: Denoiser, path: Path, seed: int = 0) -> float:
 
 
 def infer_config(path: Path | str) -> list[DenoiserConfig]:
-    """Candidate configs of an exported denoiser from its parameter shapes (width, depth, MLP ratio); the
-    head count is not stored in any weight, so one candidate per divisor of the width."""
+    """Candidate configs of an exported denoiser from its parameter shapes (width, depth, MLP ratio) and
+    names (adaptive norm: the blocks' ``mod`` Linear, kept under its name); the head count is not stored in
+    any weight, so one candidate per divisor of the width."""
     init = _initializers(Path(path))
     if "pos" not in init:
         raise ValueError(f"{path}: no 'pos' initializer; not a MotionReFit denoiser")
     d = int(init["pos"].shape[1])
     layers = sum(1 for k in init if k.startswith("blocks.") and k.endswith(".ln1.weight"))
     ff = int(init["blocks.0.mlp.0.bias"].shape[0]) // d if layers else 4
-    return [DenoiserConfig(d_model=d, n_layers=layers, n_heads=h, ff_mult=ff)
+    adaptive = any(k.startswith("blocks.") and ".mod." in k for k in init)
+    return [DenoiserConfig(d_model=d, n_layers=layers, n_heads=h, ff_mult=ff, adaptive_norm=adaptive)
             for h in (4, 8, 2, 1, 16) if d % h == 0]
 
 

@@ -10,6 +10,11 @@ Denoiser
     frame token  = (Linear(x_t) + Linear(original)) / 2  (+ a learned flag on the 2 clean context frames)
     condition    = MLP(sinusoid(t)) + Linear(text 384 -> d) + MLP(sinusoid(100 * progress))
     output       = Linear(d -> 84) of the 16 frame tokens (an x0 or eps prediction, see the diffusion config)
+    adaptive norm (``adaptive_norm``, model v3): the condition also modulates every block, DiT-style (adaLN):
+                   Linear(SiLU(condition)) gives each block a shift and scale for both LayerNorms and a gain
+                   on both residual branches, so every frame token reads t, the instruction and the progress
+                   in every layer rather than only through attention to the condition token. The modulation
+                   is zero-initialised: a network grown from one without it computes exactly what it did.
     part head    = (``part_head``, model v2) MLP(Linear(text)) -> one logit per edit part
                    (``motionrefit_addon.core.skeleton.EDIT_PARTS``): which parts the instruction changes.
                    It reads the denoiser's own text projection, so its loss also teaches that projection to
@@ -59,6 +64,8 @@ class DenoiserConfig:
     dropout: float = 0.0
     #: model v2: an auxiliary head predicting the edited parts from the text (False: the first models' layout)
     part_head: bool = False
+    #: model v3: the condition modulates every block (adaLN, see the module docstring); False: v2's layout
+    adaptive_norm: bool = False
 
     to_dict = asdict
 
@@ -137,18 +144,32 @@ class SelfAttention(nn.Module):
 
 
 class Block(nn.Module):
-    """Pre-norm transformer block: x + Attn(LN(x)); x + MLP(LN(x))."""
+    """Pre-norm transformer block: x + Attn(LN(x)); x + MLP(LN(x)).
 
-    def __init__(self, d: int, n_heads: int, ff_mult: int, dropout: float):
+    ``adaptive``: a condition vector ``c (B, d)`` modulates it (adaLN): ``x + (1 + g1) * Attn(LN(x) * (1 + s1)
+    + b1)``, the same for the MLP with ``(b2, s2, g2)``, all six from ``mod = Linear(SiLU(c))``. ``mod`` starts
+    at zero (:meth:`zero_modulation`), where the block is the plain one."""
+
+    def __init__(self, d: int, n_heads: int, ff_mult: int, dropout: float, adaptive: bool = False):
         super().__init__()
         self.ln1 = nn.LayerNorm(d)
         self.attn = SelfAttention(d, n_heads, dropout)
         self.ln2 = nn.LayerNorm(d)
         self.mlp = nn.Sequential(nn.Linear(d, ff_mult * d), nn.GELU(), nn.Linear(ff_mult * d, d), nn.Dropout(dropout))
+        self.mod = nn.Sequential(nn.SiLU(), nn.Linear(d, 6 * d)) if adaptive else None
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.ln1(x))
-        return x + self.mlp(self.ln2(x))
+    def zero_modulation(self) -> None:
+        if self.mod is not None:
+            nn.init.zeros_(self.mod[1].weight)
+            nn.init.zeros_(self.mod[1].bias)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+        if self.mod is None:
+            x = x + self.attn(self.ln1(x))
+            return x + self.mlp(self.ln2(x))
+        b1, s1, g1, b2, s2, g2 = self.mod(cond)[:, None, :].chunk(6, dim=-1)
+        x = x + (1 + g1) * self.attn(self.ln1(x) * (1 + s1) + b1)
+        return x + (1 + g2) * self.mlp(self.ln2(x) * (1 + s2) + b2)
 
 
 def _init_weights(module: nn.Module) -> None:
@@ -174,12 +195,15 @@ class Denoiser(nn.Module):
         self.text_proj = nn.Linear(TEXT_DIM, d)
         self.pos = nn.Parameter(torch.zeros(WINDOW + 1, d))
         self.drop = nn.Dropout(cfg.dropout)
-        self.blocks = nn.ModuleList(Block(d, cfg.n_heads, cfg.ff_mult, cfg.dropout) for _ in range(cfg.n_layers))
+        self.blocks = nn.ModuleList(Block(d, cfg.n_heads, cfg.ff_mult, cfg.dropout, cfg.adaptive_norm)
+                                    for _ in range(cfg.n_layers))
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, FEATURES)
         self.part_head = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, NUM_PARTS)) if cfg.part_head else None
         _init_weights(self)
         nn.init.normal_(self.pos, std=0.02)
+        for block in self.blocks:
+            block.zero_modulation()
 
     def part_logits(self, text: torch.Tensor) -> torch.Tensor:
         """``text (B,384)`` -> ``(B, NUM_PARTS)`` logits of the parts the instruction edits (``part_head`` only)."""
@@ -196,7 +220,7 @@ class Denoiser(nn.Module):
         cond = self.t_embed(t) + self.text_proj(text) + self.progress_embed(progress)
         h = self.drop(torch.cat([cond[:, None, :], frames], dim=1) + self.pos)
         for block in self.blocks:
-            h = block(h)
+            h = block(h, cond)
         return self.head(self.ln_f(h[:, 1:]))
 
 

@@ -42,6 +42,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import sys
 import time
@@ -177,6 +178,26 @@ def architecture(cfg: dict) -> dict:
     data = {k: v for k, v in cfg["data"].items() if k != "triplets"}
     return {"model": cfg["model"], "coordinator": coordinator_config(cfg).to_dict(),
             "diffusion": cfg["diffusion"], "data": data}
+
+
+#: model options a run may switch on when it starts from weights without them (``--init-from``): each adds
+#: modules that start at zero, so the grown network computes what the old one did (:func:`grows`)
+GROWTH_OPTIONS = ("adaptive_norm",)
+#: state_dict keys of those modules (``blocks.<i>.mod.*``, :class:`models.networks.Block`)
+GROWN_KEY = re.compile(r"^blocks\.\d+\.mod\.")
+
+
+def grows(theirs: dict, ours: dict) -> bool:
+    """Whether architecture ``ours`` (:func:`architecture`) is ``theirs`` with some :data:`GROWTH_OPTIONS`
+    switched on and everything else equal."""
+    a, b = dict(theirs["model"]), dict(ours["model"])
+    if a == b:
+        return False
+    for key in GROWTH_OPTIONS:
+        if a.get(key, False) and not b.get(key, False):
+            return False
+        a.pop(key, None), b.pop(key, None)
+    return a == b and {k: v for k, v in theirs.items() if k != "model"} == {k: v for k, v in ours.items() if k != "model"}
 
 
 def coordinator_t_limit(cfg: dict) -> int:
@@ -666,20 +687,31 @@ class Trainer:
     def load_init(self, ck: dict, path: Path | str, coordinator: bool = True) -> None:
         """Start from another run's weights (``--init-from``): denoiser (optimised + EMA), its optimiser
         state and (``coordinator=True``) the coordinator; the coordinator's optimiser, the step count and
-        the history start afresh. The caller checks that the architectures match (:func:`architecture`)."""
-        self.denoiser.load_state_dict(ck["denoiser_train"])
-        if self.ema is not None:
-            self.ema.load_state_dict(ck["denoiser"])
-        self.opt.load_state_dict(ck["optimizer"])
+        the history start afresh. The caller checks that the architectures match (:func:`architecture`)
+        or that ours grows theirs (:func:`grows`): then the new modules start at their initial values
+        (zero modulation: the same function) and the optimiser starts afresh. A compact state (its EMA
+        weights for both copies, no optimiser) starts the optimiser afresh too."""
+        compact = ck.get("format") == COMPACT_FORMAT
+        grown = architecture(ck["config"])["model"] != self.cfg["model"]
+        if compact or grown:
+            self._load_denoiser_weights({k: v.float() for k, v in ck["denoiser"].items()})
+        else:
+            self.denoiser.load_state_dict(ck["denoiser_train"])
+            if self.ema is not None:
+                self.ema.load_state_dict(ck["denoiser"])
+            self.opt.load_state_dict(ck["optimizer"])
         if coordinator:
-            self.coordinator.load_state_dict(ck["coordinator"])
+            self.coordinator.load_state_dict({k: v.float() for k, v in ck["coordinator"].items()})
         self.init_from = {"path": str(path), "step": int(ck["step"]),
                           "elapsed_minutes": float(ck.get("elapsed_minutes", 0.0))}
+        if grown:
+            self.init_from["grown_from"] = architecture(ck["config"])["model"]
 
     def _load_denoiser_weights(self, weights: dict) -> None:
-        """Denoiser weights into the optimised and the EMA copy; only a part head may be missing (new)."""
+        """Denoiser weights into the optimised and the EMA copy; only new modules may be missing (a part
+        head, or the zero-initialised modulation of :attr:`DenoiserConfig.adaptive_norm`)."""
         missing, unexpected = self.denoiser.load_state_dict(weights, strict=False)
-        if unexpected or any(not k.startswith("part_head.") for k in missing):
+        if unexpected or any(not (k.startswith("part_head.") or GROWN_KEY.search(k)) for k in missing):
             raise SystemExit(f"the starting weights do not fit this denoiser (missing {missing}, unexpected "
                              f"{unexpected}); check model.* in the config")
         if self.ema is not None:
@@ -865,10 +897,11 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
         theirs, ours = architecture(init_ck["config"]), architecture(cfg)
         fresh_coordinator = theirs["coordinator"] != ours["coordinator"]
         theirs.pop("coordinator"), ours.pop("coordinator")
-        if theirs != ours or (fresh_coordinator and cfg["train"]["only"] != "coordinator"):
+        if (theirs != ours and not grows(theirs, ours)) or (fresh_coordinator and cfg["train"]["only"] != "coordinator"):
             raise SystemExit(f"--init-from {init_from} has a different model/coordinator/diffusion/data config "
                              "than this run (a different coordinator network is allowed only with "
-                             "--set train.only=coordinator); leave out --config to use the checkpoint's own config")
+                             "--set train.only=coordinator, a different model only by switching on "
+                             f"{', '.join(GROWTH_OPTIONS)}); leave out --config to use the checkpoint's own config")
         if data is not None:
             data = dataclasses.replace(data, normalizer=Normalizer.from_dict(init_ck["normalizer"]))
     rank, world_size = _distributed()

@@ -1,0 +1,103 @@
+"""Adaptive norm (``model.adaptive_norm``, adaLN): the condition modulates every block; the modulation starts
+at zero, so a network grown from one without it (``--init-from`` a v2 checkpoint or compact state) computes
+what the old one did; it trains, exports with parity and reads back from its ONNX graph."""
+import pytest
+
+torch = pytest.importorskip("torch")
+pytestmark = pytest.mark.torch
+
+from models import train as T  # noqa: E402
+from models.networks import Denoiser, DenoiserConfig  # noqa: E402
+from tests.models.synthetic import TINY_CONFIG as TINY, quiet, synthetic_embed  # noqa: E402
+
+
+def tiny(**train):
+    cfg = T.load_config(TINY)
+    cfg["train"].update(train)
+    return cfg
+
+
+def _inputs(seed=0, b=3):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(b, 16, 84, generator=g), torch.rand(b, 16, 84, generator=g) * 2 - 1,
+            torch.tensor([0.0, 40.0, 99.0])[:b], torch.randn(b, 384, generator=g) * 0.05,
+            torch.tensor([0.0, 0.5, 0.9])[:b])
+
+
+def test_zero_modulation_is_the_plain_network_and_trained_modulation_is_not():
+    plain = Denoiser(DenoiserConfig(d_model=32, n_layers=2, n_heads=2, part_head=True)).eval()
+    grown = Denoiser(DenoiserConfig(d_model=32, n_layers=2, n_heads=2, part_head=True, adaptive_norm=True)).eval()
+    missing, unexpected = grown.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and sorted(missing) == [f"blocks.{i}.mod.1.{p}" for i in (0, 1) for p in ("bias", "weight")]
+    x = _inputs()
+    with torch.no_grad():
+        assert torch.equal(grown(*x), plain(*x))
+        grown.blocks[1].mod[1].weight.normal_(std=0.1)
+        moved = grown(*x)
+        assert not torch.allclose(moved, plain(*x), atol=1e-4)
+        # the modulation reads the condition: another instruction changes its effect
+        other = list(x)
+        other[3] = torch.randn(3, 384) * 0.05
+        delta = (moved - plain(*x)) - (grown(*other) - plain(*other))
+        assert delta.abs().max() > 1e-5
+    assert DenoiserConfig().adaptive_norm is False
+    assert not any(".mod." in k for k in plain.state_dict())          # the v2 layout is unchanged
+
+
+def test_grows_only_by_switching_a_growth_option_on():
+    base = T.architecture(tiny())
+    on = tiny()
+    on["model"]["adaptive_norm"] = True
+    assert T.grows(base, T.architecture(on))
+    assert not T.grows(T.architecture(on), base)                      # never drops trained modules
+    assert not T.grows(base, base)
+    wider = tiny()
+    wider["model"].update(adaptive_norm=True, d_model=16)
+    assert not T.grows(base, T.architecture(wider))
+
+
+@pytest.fixture(scope="module")
+def v2_run(data, tmp_path_factory):
+    """A few steps of the tiny config without adaptive norm: checkpoint and compact state to grow from."""
+    out = tmp_path_factory.mktemp("v2")
+    cfg = tiny(max_steps=6, val_every=6, checkpoint_every=6)
+    T.train(cfg, out, data=data, embed=synthetic_embed, state_file=out / "state.pt", log=quiet)
+    return out
+
+
+@pytest.mark.parametrize("source", ["last.pt", "state.pt"])
+def test_a_run_grows_from_a_checkpoint_or_compact_state_and_starts_where_it_was(data, v2_run, tmp_path, source):
+    src = T.load_checkpoint(v2_run / source)
+    cfg = tiny(max_steps=4, val_every=4, checkpoint_every=4)
+    cfg["model"]["adaptive_norm"] = True
+    trainer = T.Trainer(cfg, data, synthetic_embed, torch.device("cpu"))
+    trainer.load_init(src, v2_run / source)
+    plain = Denoiser(DenoiserConfig.from_dict(src["config"]["model"])).eval()
+    plain.load_state_dict({k: v.float() for k, v in src["denoiser"].items()})
+    x = _inputs()
+    with torch.no_grad():
+        torch.testing.assert_close(trainer.ema.eval()(*x), plain(*x), atol=2e-6, rtol=0)
+    assert trainer.step_count == 0 and trainer.init_from["grown_from"]["adaptive_norm"] is False
+
+    state = T.train(cfg, tmp_path / "grown", data=data, embed=synthetic_embed, init_from=v2_run / source, log=quiet)
+    assert state["step"] == 4 and state["init_from"]["step"] == 6
+    mod = [v for k, v in state["denoiser_train"].items() if ".mod." in k and k.endswith("weight")]
+    assert mod and all(v.abs().max() > 0 for v in mod)                  # the new modulation trains
+    wider = tiny(max_steps=2)
+    wider["model"].update(adaptive_norm=True, n_layers=2)
+    with pytest.raises(SystemExit, match="adaptive_norm"):
+        T.train(wider, tmp_path / "wider", data=data, embed=synthetic_embed, init_from=v2_run / source, log=quiet)
+
+
+def test_an_adaptive_norm_denoiser_exports_with_parity_and_reads_back(data, v2_run, tmp_path):
+    from exporter.__main__ import main as export_main
+    from exporter.onnx_import import denoiser_state_from_onnx, infer_config
+
+    cfg = tiny(max_steps=3, val_every=3, checkpoint_every=3)
+    cfg["model"]["adaptive_norm"] = True
+    state = T.train(cfg, tmp_path / "run", data=data, embed=synthetic_embed, init_from=v2_run / "last.pt", log=quiet)
+    assert export_main(["denoiser", "--checkpoints", str(tmp_path / "run"), "--out", str(tmp_path / "w")]) == 0
+    assert all(c.adaptive_norm for c in infer_config(tmp_path / "w" / "denoiser.onnx"))
+    read = denoiser_state_from_onnx(tmp_path / "w" / "denoiser.onnx")
+    for name, tensor in state["denoiser"].items():
+        torch.testing.assert_close(read[name], tensor, atol=1e-6, rtol=1e-6)
