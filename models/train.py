@@ -735,11 +735,7 @@ class Trainer:
         """The small state training resumes from on another machine (:func:`save_compact_state`): the EMA
         denoiser and the coordinator in float16, step, minutes, history; no optimiser moments (a resume
         repeats the warm-up instead). About 2 bytes per parameter (7 MB for the 3.6 M-parameter denoiser)."""
-        half = {k: v.detach().to(torch.float16).cpu() for k, v in (self.ema or self.denoiser).state_dict().items()}
-        return {"format": COMPACT_FORMAT, "config": self.cfg, "denoiser": half,
-                "coordinator": {k: v.detach().to(torch.float16).cpu() for k, v in self.coordinator.state_dict().items()},
-                "normalizer": self.data.normalizer.to_dict(), "step": self.step_count,
-                "elapsed_minutes": self.minutes(), "history": self.history, "init_from": self.init_from}
+        return compact_state_of(self.state())
 
     def load_compact(self, ck: dict) -> None:
         if ck.get("format") != COMPACT_FORMAT:
@@ -775,6 +771,17 @@ def load_checkpoint(path: Path | str) -> dict:
 
 
 COMPACT_FORMAT = "motionrefit-compact-state-1"
+
+
+def compact_state_of(ck: dict) -> dict:
+    """The compact state (:meth:`Trainer.compact_state`) of a full checkpoint ``ck`` (:meth:`Trainer.state`,
+    a ``last.pt``): its exported (EMA) denoiser and its coordinator in float16, step, minutes, history."""
+    def half(sd):
+        return {k: v.detach().to(torch.float16).cpu() for k, v in sd.items()}
+
+    return {"format": COMPACT_FORMAT, "config": ck["config"], "denoiser": half(ck["denoiser"]),
+            "coordinator": half(ck["coordinator"]), "normalizer": ck["normalizer"], "step": ck["step"],
+            "elapsed_minutes": ck["elapsed_minutes"], "history": ck["history"], "init_from": ck["init_from"]}
 
 
 def save_compact_state(state: dict, path: Path | str) -> Path:
@@ -1094,6 +1101,9 @@ def main(argv: list[str] | None = None, *, data: TrainingData | None = None,
     ap.add_argument("--state", default=None, metavar="FILE",
                     help="compact training state (float16 weights, step, history; ~7 MB): continue from it when "
                          "OUT/last.pt is absent (another machine or session), rewrite it at every checkpoint")
+    ap.add_argument("--compact", default=None, metavar="CHECKPOINT",
+                    help="only write the compact state of this last.pt to --state and exit (e.g. the end of a "
+                         "branch run that was not given --state)")
     ap.add_argument("--init-weights", default=None, metavar="DIR",
                     help="start the denoiser from an exported weights folder (e.g. motionrefit_addon/weights) "
                          "when there is nothing to resume from")
@@ -1112,6 +1122,13 @@ def main(argv: list[str] | None = None, *, data: TrainingData | None = None,
                     help="override one config value, e.g. --set diffusion.prediction='\"eps\"' "
                          "--set coordinator.enabled=false (repeatable)")
     args = ap.parse_args(argv)
+    if args.compact is not None:
+        if args.state is None:
+            ap.error("--compact needs --state FILE (where to write the compact state)")
+        compact = compact_state_of(load_checkpoint(args.compact))
+        save_compact_state(compact, args.state)
+        print(f"wrote the compact state of {args.compact} (step {compact['step']}) to {args.state}")
+        return compact
     if args.config is None and args.init_from is None:
         ap.error("give --config (or --init-from CHECKPOINT to reuse that checkpoint's config)")
     if args.config is not None:

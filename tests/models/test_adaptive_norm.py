@@ -101,3 +101,18 @@ def test_an_adaptive_norm_denoiser_exports_with_parity_and_reads_back(data, v2_r
     read = denoiser_state_from_onnx(tmp_path / "w" / "denoiser.onnx")
     for name, tensor in state["denoiser"].items():
         torch.testing.assert_close(read[name], tensor, atol=1e-6, rtol=1e-6)
+
+
+def test_compact_writes_a_checkpoints_compact_state_that_a_run_continues_from(data, v2_run, tmp_path):
+    """``--compact CHECKPOINT --state FILE``: the state a run given ``--state`` would have written there."""
+    state_file = tmp_path / "state.pt"
+    compact = T.main(["--compact", str(v2_run / "last.pt"), "--state", str(state_file)])
+    written, by_the_run = T.load_checkpoint(state_file), T.load_checkpoint(v2_run / "state.pt")
+    assert compact["step"] == written["step"] == by_the_run["step"] == 6
+    for part in ("denoiser", "coordinator"):
+        assert set(written[part]) == set(by_the_run[part])
+        for name, tensor in by_the_run[part].items():
+            assert written[part][name].dtype == torch.float16 and torch.equal(written[part][name], tensor)
+    assert written["history"] == by_the_run["history"] and written["format"] == T.COMPACT_FORMAT
+    with pytest.raises(SystemExit):
+        T.main(["--compact", str(v2_run / "last.pt")])                   # where to? --state is required
