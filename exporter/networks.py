@@ -332,6 +332,16 @@ def _display_path(path: Path) -> str:
         return path.as_posix()
 
 
+def model_version_of(ck: dict) -> str:
+    """``step-N`` for a checkpoint at step N; ``step-S+N`` for a run grown (``models.train.grows``) from a
+    checkpoint at step S and trained N steps since, so the name keeps the steps the weights have seen."""
+    step = int(ck.get("step", 0))
+    init = ck.get("init_from") or {}
+    if "grown_from" in init and "step" in init:
+        return f"step-{int(init['step'])}+{step}"
+    return f"step-{step}"
+
+
 def manifest_fields(ck: dict, ck_path: Path) -> dict[str, Any]:
     """``model_version``, ``constants`` (normalizer, diffusion) and ``sampler_defaults`` from a checkpoint."""
     from motionrefit_addon.core.weights import sha256_of
@@ -343,7 +353,7 @@ def manifest_fields(ck: dict, ck_path: Path) -> dict[str, Any]:
     t_max = (cfg.get("coordinator") or {}).get("t_max")
     coordinator_t_max = {} if t_max is None else {"coordinator_t_max": int(t_max)}
     return {
-        "model_version": f"step-{int(ck.get('step', 0))}",
+        "model_version": model_version_of(ck),
         # through Normalizer, the one definition: keeps its kind (layout) along with the ranges
         "constants": {"normalizer": Normalizer.from_dict(ck["normalizer"]).to_dict(),
                       "diffusion": diffusion},

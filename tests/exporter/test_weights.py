@@ -20,7 +20,9 @@ def test_shipped_manifest_verifies_and_names_the_roles():
     assert (c["fps"], c["window"], c["context"], c["text_dim"]) == (10, 16, 2, 384)
     assert len(c["keypoints"]) == 28 and c["feature_layout"] == "joint-major xyz"
     total = sum(f.bytes for f in manifest.files.values())
-    assert total <= 60e6 - 15e6, f"weights folder {total / 1e6:.1f} MB leaves too little room for the denoiser"
+    # the shipped weights stay under about 60 MB; a folder without a denoiser must leave room for one
+    budget = 60e6 if "denoiser" in manifest.files else 60e6 - 15e6
+    assert total <= budget, f"weights folder {total / 1e6:.1f} MB is over its {budget / 1e6:.0f} MB budget"
 
 
 def test_tampered_file_is_refused_with_its_name(weights_copy):

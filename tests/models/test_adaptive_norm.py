@@ -97,6 +97,8 @@ def test_an_adaptive_norm_denoiser_exports_with_parity_and_reads_back(data, v2_r
     cfg["model"]["adaptive_norm"] = True
     state = T.train(cfg, tmp_path / "run", data=data, embed=synthetic_embed, init_from=v2_run / "last.pt", log=quiet)
     assert export_main(["denoiser", "--checkpoints", str(tmp_path / "run"), "--out", str(tmp_path / "w")]) == 0
+    from motionrefit_addon.core.weights import load_manifest
+    assert load_manifest(tmp_path / "w", required=("denoiser",)).model_version == "step-6+3"   # grown at 6, 3 since
     assert all(c.adaptive_norm for c in infer_config(tmp_path / "w" / "denoiser.onnx"))
     read = denoiser_state_from_onnx(tmp_path / "w" / "denoiser.onnx")
     for name, tensor in state["denoiser"].items():
