@@ -56,6 +56,7 @@ import torch.nn.functional as F
 
 from motionrefit_addon.core.diffusion import PREDICTIONS, NoiseSchedule, q_sample_from, x0_from_eps_with
 from motionrefit_addon.core.normalize import Normalizer
+from motionrefit_addon.core.skeleton import EDIT_PARTS, NUM_KEYPOINTS
 from motionrefit_addon.core.settings import (DEFAULT_COORDINATOR_STEPS, DEFAULT_COORDINATOR_STRENGTH, DEFAULT_GUIDANCE,
                                              DEFAULT_STEPS)
 
@@ -92,6 +93,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
                                          # context frame on; 0 = none): a plain MSE weighs a motion's parts
                                          # by their energy, so a fast, small swing counts little against a
                                          # slow drift; differences weigh frequency f by about f^2
+        "kept_part_loss_weight": 1.0,    # weight of the keypoint channels of the parts the edit kept (the
+                                         # triplet's "parts" = 0), against 1 for the parts it changed; mean
+                                         # weight kept at 1 (1 = the plain MSE). A part counts as kept only when
+                                         # the parts it hangs from are kept too (see kept_channel_weights)
         "coordinator_every": 1,          # train the coordinator on every k-th step only (it ships off: spend less)
         "ema_decay": 0.999,              # 0 disables the EMA copy of the denoiser
         "coordinator_clean_fraction": 0.5,
@@ -262,6 +267,27 @@ def real_training_data(cfg: dict, pack: Path | str | None = None) -> TrainingDat
 
 def _features(normalizer: Normalizer, kp: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(normalizer.encode(kp))
+
+
+#: the edit parts each part's keypoints hang from (pelvis-relative positions: a turned pelvis moves every
+#: keypoint, a bent spine the arms it carries)
+_PART_PARENTS = {"root": (), "legs": ("root",), "head_torso": ("root",),
+                 "left_arm": ("root", "head_torso"), "right_arm": ("root", "head_torso")}
+
+
+def kept_channel_weights(parts: torch.Tensor, kept_weight: float) -> torch.Tensor:
+    """``(n, 84)`` loss weights from the triplets' changed parts ``(n, len(EDIT_PARTS))`` (1 = changed):
+    ``kept_weight`` on the feature channels of each part the edit kept, 1 elsewhere (channels of no part,
+    changed parts, and parts below a changed one, whose pelvis-relative positions move with it)."""
+    names = list(EDIT_PARTS)
+    weight = torch.ones(parts.shape[0], NUM_KEYPOINTS * 3, dtype=torch.float32, device=parts.device)
+    for k, name in enumerate(names):
+        kept = parts[:, k] < 0.5
+        for parent in _PART_PARENTS[name]:
+            kept = kept & (parts[:, names.index(parent)] < 0.5)
+        channels = [3 * j + a for j in EDIT_PARTS[name] for a in range(3)]
+        weight[:, channels] = torch.where(kept, kept_weight, 1.0)[:, None]
+    return weight
 
 
 def _step_seed(seed: int, rank: int, step: int, stream: int) -> int:
@@ -525,8 +551,9 @@ class Trainer:
         return pred, target, x0_hat, bt["x0"]
 
     def denoiser_loss(self, net, batch: dict) -> torch.Tensor:
-        """MSE over the non-context frames; ``train.pelvis_loss_weight`` scales the pelvis channels (0-2),
-        normalised so that the mean weight is 1 (weight 1 is the plain MSE); plus ``train.velocity_loss_weight``
+        """MSE over the non-context frames; ``train.pelvis_loss_weight`` scales the pelvis channels (0-2) and
+        ``train.kept_part_loss_weight`` the channels of the parts each sample's edit kept
+        (:func:`kept_channel_weights`), normalised so that the mean weight is 1 (weight 1 is the plain MSE); plus ``train.velocity_loss_weight``
         times the same weighted MSE on the x0 estimate's frame-to-frame differences (the first difference is
         from the last clean context frame, so a window must also join its context smoothly); plus
         ``train.part_loss_weight`` times the part head's BCE (:meth:`part_loss`)."""
@@ -534,6 +561,11 @@ class Trainer:
         w = float(self.cfg["train"]["pelvis_loss_weight"])
         weight = torch.ones(pred.shape[-1], device=pred.device)
         weight[:3] = w
+        kw = float(self.cfg["train"]["kept_part_loss_weight"])
+        if kw != 1.0:
+            if "parts" not in batch:
+                raise ValueError("train.kept_part_loss_weight needs triplets that carry their changed parts")
+            weight = weight * kept_channel_weights(batch["parts"].to(pred.device), kw)[:, None, :]
         weight = weight / weight.mean()
 
         def weighted_mse(a, b):

@@ -194,6 +194,52 @@ def test_pelvis_loss_weight_reweights_only_the_pelvis_channels(data):
     assert expect != pytest.approx(plain, rel=1e-3)
 
 
+def test_kept_channel_weights_follow_the_parts_an_edit_kept_and_what_they_hang_from():
+    """Kept parts get the weight on their keypoints' channels; a part below a changed one does not (its
+    pelvis-relative positions move with it): a bent torso unweights the arms, a changed root everything."""
+    from motionrefit_addon.core.skeleton import EDIT_PARTS
+    names = list(EDIT_PARTS)
+
+    def row(*changed):
+        return [1.0 if n in changed else 0.0 for n in names]
+
+    parts = torch.tensor([row("right_arm"), row("head_torso"), row("root"), row()])
+    w = T.kept_channel_weights(parts, 3.0)
+    assert w.shape == (4, 84)
+
+    def part_w(i, name):
+        values = w[i, [3 * j + a for j in EDIT_PARTS[name] for a in range(3)]]
+        assert bool((values == values[0]).all())
+        return float(values[0])
+
+    assert [part_w(0, n) for n in names] == [3.0 if n != "right_arm" else 1.0 for n in names]
+    assert {n: part_w(1, n) for n in names} == {"left_arm": 1.0, "right_arm": 1.0, "legs": 3.0,
+                                                "head_torso": 1.0, "root": 3.0}
+    assert all(part_w(2, n) == 1.0 for n in names)
+    assert all(part_w(3, n) == 3.0 for n in names)
+    covered = sorted(3 * j + a for n in names for j in EDIT_PARTS[n] for a in range(3))
+    others = [c for c in range(84) if c not in covered]
+    assert bool((w[:, others] == 1.0).all())                   # keypoints of no part keep weight 1
+
+
+def test_kept_part_loss_weight_reweights_the_kept_channels(data):
+    """``train.kept_part_loss_weight`` weighs each sample's kept-part channels (mean weight over the batch
+    kept at 1): the loss equals the hand-computed weighted MSE, and weight 1 is the plain MSE."""
+    trainer = T.Trainer(tiny(kept_part_loss_weight=4.0), data, synthetic_embed, torch.device("cpu"))
+    batch = trainer.denoiser_batch(np.random.default_rng(0), torch.Generator().manual_seed(0), 8, dropout=0.0)
+    assert 0 < float(batch["parts"].mean()) < 1
+    pred, target, _, _ = trainer.denoiser_outputs(trainer.denoiser, batch)
+    w = T.kept_channel_weights(batch["parts"], 4.0)[:, None, :]
+    assert float(w.min()) == 1.0 and float(w.max()) == 4.0
+    err = (pred - target)[:, 2:] ** 2
+    expect = float((err * w).mean() / w.mean())
+    assert float(trainer.denoiser_loss(trainer.denoiser, batch)) == pytest.approx(expect, rel=1e-5)
+    assert expect != pytest.approx(float(err.mean()), rel=1e-3)
+    plain = T.Trainer(tiny(kept_part_loss_weight=1.0), data, synthetic_embed, torch.device("cpu"))
+    plain.denoiser.load_state_dict(trainer.denoiser.state_dict())
+    assert float(plain.denoiser_loss(plain.denoiser, batch)) == pytest.approx(float(err.mean()), rel=1e-5)
+
+
 def test_velocity_loss_adds_the_frame_difference_error_from_the_last_context_frame(data):
     """``train.velocity_loss_weight`` adds the MSE of the x0 estimate's frame-to-frame differences; the first
     difference starts at the clean context, and a prediction equal to the target scores 0 on both terms."""
