@@ -5,7 +5,7 @@
 * ``denoiser|coordinator|all --checkpoints DIR --out motionrefit_addon/weights``: the networks from
   ``DIR/last.pt`` (``all`` also exports the text encoder); ``denoiser --compare DIR`` measures the
   fp16 / int8 variants instead. The coordinator's gradient is of its logit (``--gradient logit``, the default;
-  ``probability``: the first guidance rule's convention). ``coordinator --checkpoints models/state/v2.pt
+  ``probability``: the first guidance rule's convention). ``coordinator --checkpoints models/state/v3.pt
   --values-from motionrefit_addon/weights --out DIR`` re-exports the shipped coordinator itself (its float32
   weights read back from the shipped graph) into ``DIR`` (a copy of the shipped folder).
 * ``check [--weights motionrefit_addon/weights]``: re-runs every parity check against the shipped
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         if name == "coordinator":
             p.add_argument("--values-from", type=Path, metavar="WEIGHTS",
                            help="read the coordinator's exact float32 weights back from WEIGHTS/coordinator.onnx "
-                                "(--checkpoints, e.g. the float16 training state models/state/v2.pt, then only "
+                                "(--checkpoints, e.g. the float16 training state models/state/v3.pt, then only "
                                 "names them): re-export a shipped coordinator in another convention")
     p_check = sub.add_parser("check", help="re-run every parity check against the shipped files")
     p_check.add_argument("--weights", type=Path, default=DEFAULT_OUT)

@@ -17,7 +17,7 @@ Graphs (all float32):
   sampler's batch; the add-on loops for more) and the traced GraphModule exported with dynamo
   (``onnx-export-notes.md`` §1). ``values_from``: the coordinator's float32 weights are read back from an
   exported ``coordinator.onnx`` (:func:`exporter.onnx_import.coordinator_state_from_onnx`; the checkpoint, e.g.
-  the float16 training state ``models/state/v2.pt``, then only supplies the architecture and names them), so a
+  the float16 training state ``models/state/v3.pt``, then only supplies the architecture and names them), so a
   shipped coordinator can be re-exported in the new convention exactly.
 
 * ``part_head.onnx`` (model v2, when the denoiser has a part head): ``text (B,384)`` -> ``parts (B,5)``, the

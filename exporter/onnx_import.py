@@ -124,7 +124,7 @@ def coordinator_state_from_onnx(path: Path | str, template: Coordinator, *,
 
     The traced graph keeps every parameter as an anonymous initializer (some transposed), so the parameters are
     named by ``template``: a coordinator of the same architecture whose weights equal the graph's to float16
-    precision (the compact training state, e.g. ``models/state/v2.pt``, stores them so). Each template tensor
+    precision (the compact training state, e.g. ``models/state/v3.pt``, stores them so). Each template tensor
     must match exactly one distinct initializer (as is, or transposed) after rounding to float16. The rebuilt
     network is then checked against onnxruntime: score and gradient (of ``gradient``, the graph's convention)
     within :data:`PARITY_TOLERANCE` relative. Raises ``ValueError`` naming the parameter or the mismatch."""

@@ -82,8 +82,8 @@ def small_pack(small_clips, tmp_path_factory):  # noqa: F811
 
 
 def test_gpu_config_path_three_steps_on_cpu_with_two_workers(small_pack, tmp_path, capsys):
-    """models/configs/v2_gpu.json's command on a pack, shrunk to a tiny network and batch: the shipped text
-    encoder in each worker, the compact state written at the end, interchangeable with v2.json's."""
+    """models/configs/v3_gpu.json's command on a pack, shrunk to a tiny network and batch: the shipped text
+    encoder in each worker, the compact state written at the end, interchangeable with v3_main.json's."""
     try:
         from motionrefit_addon.core.weights import load_manifest
         load_manifest()
@@ -93,8 +93,8 @@ def test_gpu_config_path_three_steps_on_cpu_with_two_workers(small_pack, tmp_pat
              "coordinator.n_layers=1", "train.batch_size=16", "train.coordinator_batch_size=8",
              "train.max_steps=3", "train.val_size=16", "train.val_every=3", "train.warmup_steps=1",
              "train.coordinator_every=2", "train.threads=1"]
-    out, state_file = tmp_path / "run", tmp_path / "state" / "v2.pt"
-    state = T.main(["--config", str(REPO / "models/configs/v2_gpu.json"), "--device", "cpu",
+    out, state_file = tmp_path / "run", tmp_path / "state" / "v3.pt"
+    state = T.main(["--config", str(REPO / "models/configs/v3_gpu.json"), "--device", "cpu",
                     "--pack", str(small_pack), "--out", str(out), "--state", str(state_file),
                     "--workers", "2", "--run-minutes", "5"] + [a for kv in small for a in ("--set", kv)])
     assert state["step"] == 3 and state_file.is_file()
@@ -103,22 +103,27 @@ def test_gpu_config_path_three_steps_on_cpu_with_two_workers(small_pack, tmp_pat
     history = state["history"]
     assert history[-1]["batch_size"] == 16 and np.isfinite(history[-1]["val_x0_mse"])
     compact = T.load_checkpoint(state_file)
-    v2 = T.load_config(REPO / "models/configs/v2.json")
-    for section in ("diffusion", "data"):   # the sections the shrunk model kept: v2.json's
-        assert T.architecture(compact["config"])[section] == T.architecture(v2)[section]
+    main = T.load_config(REPO / "models/configs/v3_main.json")
+    for section in ("diffusion", "data"):   # the sections the shrunk model kept: v3_main.json's
+        assert T.architecture(compact["config"])[section] == T.architecture(main)[section]
     # the CPU recipe continues from the GPU recipe's compact state (in-process batches, its own train section)
     small[small.index("train.max_steps=3")] = "train.max_steps=4"
-    state = T.main(["--config", str(REPO / "models/configs/v2.json"), "--device", "cpu", "--pack", str(small_pack),
+    state = T.main(["--config", str(REPO / "models/configs/v3_main.json"), "--device", "cpu", "--pack", str(small_pack),
                     "--out", str(tmp_path / "cpu"), "--state", str(state_file)]
                    + [a for kv in small for a in ("--set", kv)])
     assert state["step"] == 4 and state["history"][-1]["batch_size"] == 16
     assert "continued from the compact state" in capsys.readouterr().out
 
 
-def test_gpu_config_shares_v2_architecture():
-    gpu, v2 = T.load_config(REPO / "models/configs/v2_gpu.json"), T.load_config(REPO / "models/configs/v2.json")
-    assert T.architecture(gpu) == T.architecture(v2)
-    assert gpu["data"]["triplets"] == v2["data"]["triplets"]   # the same recipe (architecture() leaves it out)
+def test_gpu_config_is_the_v3_main_line_at_a_large_batch():
+    gpu = T.load_config(REPO / "models/configs/v3_gpu.json")
+    main = T.load_config(REPO / "models/configs/v3_main.json")
+    shipped = T.load_config(REPO / "models/configs/v3.json")
+    assert T.architecture(gpu) == T.architecture(main) == T.architecture(shipped)
+    assert gpu["data"]["triplets"] == main["data"]["triplets"]   # the same recipe (architecture() leaves it out)
     assert gpu["train"]["workers"] >= 8 and gpu["train"]["batch_size"] >= 256
-    assert gpu["train"]["max_steps"] == v2["train"]["max_steps"] and gpu["train"]["lr_clock"] == v2["train"]["lr_clock"]
-    assert gpu["sampler"] == v2["sampler"]              # an export from either ships the same sampler defaults
+    same = ("max_steps", "max_minutes", "lr_clock", "warmup_steps", "min_lr_fraction", "part_loss_weight",
+            "kept_part_loss_weight", "pelvis_loss_weight", "velocity_loss_weight", "cfg_dropout", "coordinator_every")
+    assert {k: gpu["train"][k] for k in same} == {k: main["train"][k] for k in same}   # the schedule continues
+    assert main["train"]["lr_clock"] == "steps" and main["train"]["max_minutes"] == 0
+    assert gpu["sampler"] == main["sampler"] == shipped["sampler"]   # every export ships the same sampler defaults
