@@ -332,18 +332,9 @@ def _display_path(path: Path) -> str:
         return path.as_posix()
 
 
-def model_version_of(ck: dict) -> str:
-    """``step-N`` for a checkpoint at step N; ``step-S+N`` for a run grown (``models.train.grows``) from a
-    checkpoint at step S and trained N steps since, so the name keeps the steps the weights have seen."""
-    step = int(ck.get("step", 0))
-    init = ck.get("init_from") or {}
-    if "grown_from" in init and "step" in init:
-        return f"step-{int(init['step'])}+{step}"
-    return f"step-{step}"
-
-
 def manifest_fields(ck: dict, ck_path: Path) -> dict[str, Any]:
     """``model_version``, ``constants`` (normalizer, diffusion) and ``sampler_defaults`` from a checkpoint."""
+    from models.train import model_version_of
     from motionrefit_addon.core.weights import sha256_of
 
     cfg = ck["config"]

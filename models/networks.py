@@ -15,6 +15,8 @@ Denoiser
                    on both residual branches, so every frame token reads t, the instruction and the progress
                    in every layer rather than only through attention to the condition token. The modulation
                    is zero-initialised: a network grown from one without it computes exactly what it did.
+    depth growth   a trained network can also grow deeper: new blocks are appended after the trained ones with
+                   their residual outputs at zero (``Block.zero_residual``), so they start as the identity.
     part head    = (``part_head``, model v2) MLP(Linear(text)) -> one logit per edit part
                    (``motionrefit_addon.core.skeleton.EDIT_PARTS``): which parts the instruction changes.
                    It reads the denoiser's own text projection, so its loss also teaches that projection to
@@ -162,6 +164,13 @@ class Block(nn.Module):
         if self.mod is not None:
             nn.init.zeros_(self.mod[1].weight)
             nn.init.zeros_(self.mod[1].bias)
+
+    def zero_residual(self) -> None:
+        """Zero both residual branches' output layers: the block passes its input through unchanged (a block
+        added to a trained network, which then computes what it did; the layers still get gradients)."""
+        for layer in (self.attn.proj, self.mlp[2]):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
         if self.mod is None:

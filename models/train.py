@@ -190,11 +190,12 @@ def architecture(cfg: dict) -> dict:
 GROWTH_OPTIONS = ("adaptive_norm",)
 #: state_dict keys of those modules (``blocks.<i>.mod.*``, :class:`models.networks.Block`)
 GROWN_KEY = re.compile(r"^blocks\.\d+\.mod\.")
+_BLOCK_KEY = re.compile(r"^blocks\.(\d+)\.")
 
 
 def grows(theirs: dict, ours: dict) -> bool:
-    """Whether architecture ``ours`` (:func:`architecture`) is ``theirs`` with some :data:`GROWTH_OPTIONS`
-    switched on and everything else equal."""
+    """Whether architecture ``ours`` (:func:`architecture`) is ``theirs`` grown: some :data:`GROWTH_OPTIONS`
+    switched on and/or more blocks (``model.n_layers``, appended as identities), everything else equal."""
     a, b = dict(theirs["model"]), dict(ours["model"])
     if a == b:
         return False
@@ -202,7 +203,20 @@ def grows(theirs: dict, ours: dict) -> bool:
         if a.get(key, False) and not b.get(key, False):
             return False
         a.pop(key, None), b.pop(key, None)
+    if int(b.pop("n_layers")) < int(a.pop("n_layers")):
+        return False
     return a == b and {k: v for k, v in theirs.items() if k != "model"} == {k: v for k, v in ours.items() if k != "model"}
+
+
+def model_version_of(ck: dict) -> str:
+    """``step-N`` for a checkpoint at step N; ``step-S+N`` for a run grown (:func:`grows`) from a checkpoint at
+    step S and trained N steps since (``V+N`` when that checkpoint was itself grown, named V), so the name
+    keeps the steps the weights have seen."""
+    step = int(ck.get("step", 0))
+    init = ck.get("init_from") or {}
+    if "grown_from" in init and "step" in init:
+        return f"{init.get('version') or 'step-%d' % int(init['step'])}+{step}"
+    return f"step-{step}"
 
 
 def coordinator_t_limit(cfg: dict) -> int:
@@ -724,9 +738,11 @@ class Trainer:
         (zero modulation: the same function) and the optimiser starts afresh. A compact state (its EMA
         weights for both copies, no optimiser) starts the optimiser afresh too."""
         compact = ck.get("format") == COMPACT_FORMAT
-        grown = architecture(ck["config"])["model"] != self.cfg["model"]
+        theirs = architecture(ck["config"])["model"]
+        grown = theirs != self.cfg["model"]
         if compact or grown:
-            self._load_denoiser_weights({k: v.float() for k, v in ck["denoiser"].items()})
+            self._load_denoiser_weights({k: v.float() for k, v in ck["denoiser"].items()},
+                                        new_blocks=range(int(theirs["n_layers"]), int(self.cfg["model"]["n_layers"])))
         else:
             self.denoiser.load_state_dict(ck["denoiser_train"])
             if self.ema is not None:
@@ -737,15 +753,25 @@ class Trainer:
         self.init_from = {"path": str(path), "step": int(ck["step"]),
                           "elapsed_minutes": float(ck.get("elapsed_minutes", 0.0))}
         if grown:
-            self.init_from["grown_from"] = architecture(ck["config"])["model"]
+            self.init_from["grown_from"] = theirs
+            self.init_from["version"] = model_version_of(ck)
 
-    def _load_denoiser_weights(self, weights: dict) -> None:
+    def _load_denoiser_weights(self, weights: dict, new_blocks: range = range(0)) -> None:
         """Denoiser weights into the optimised and the EMA copy; only new modules may be missing (a part
-        head, or the zero-initialised modulation of :attr:`DenoiserConfig.adaptive_norm`)."""
+        head, the zero-initialised modulation of :attr:`DenoiserConfig.adaptive_norm`, or the blocks
+        ``new_blocks`` of a deeper network, which start as identities: :meth:`Block.zero_residual`)."""
         missing, unexpected = self.denoiser.load_state_dict(weights, strict=False)
-        if unexpected or any(not (k.startswith("part_head.") or GROWN_KEY.search(k)) for k in missing):
+
+        def new(key: str) -> bool:
+            block = _BLOCK_KEY.match(key)
+            return (key.startswith("part_head.") or bool(GROWN_KEY.search(key))
+                    or (block is not None and int(block.group(1)) in new_blocks))
+
+        if unexpected or not all(new(k) for k in missing):
             raise SystemExit(f"the starting weights do not fit this denoiser (missing {missing}, unexpected "
                              f"{unexpected}); check model.* in the config")
+        for i in new_blocks:
+            self.denoiser.blocks[i].zero_residual()
         if self.ema is not None:
             self.ema.load_state_dict(self.denoiser.state_dict())
 
@@ -940,7 +966,8 @@ def train(cfg: dict, out_dir: Path | str, *, device: str = "cpu", resume: bool =
             raise SystemExit(f"--init-from {init_from} has a different model/coordinator/diffusion/data config "
                              "than this run (a different coordinator network is allowed only with "
                              "--set train.only=coordinator, a different model only by switching on "
-                             f"{', '.join(GROWTH_OPTIONS)}); leave out --config to use the checkpoint's own config")
+                             f"{', '.join(GROWTH_OPTIONS)} or adding blocks); leave out --config to use the "
+                             "checkpoint's own config")
         if data is not None:
             data = dataclasses.replace(data, normalizer=Normalizer.from_dict(init_ck["normalizer"]))
     rank, world_size = _distributed()

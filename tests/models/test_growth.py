@@ -1,5 +1,6 @@
-"""Adaptive norm (``model.adaptive_norm``, adaLN): the condition modulates every block; the modulation starts
-at zero, so a network grown from one without it (``--init-from`` a v2 checkpoint or compact state) computes
+"""Growing a trained network (``--init-from`` a checkpoint or compact state of a smaller one): adaptive norm
+(``model.adaptive_norm``, adaLN: the condition modulates every block, the modulation starting at zero) and more
+blocks (``model.n_layers``, appended with their residual outputs at zero). Either way the grown network computes
 what the old one did; it trains, exports with parity and reads back from its ONNX graph."""
 import pytest
 
@@ -54,6 +55,11 @@ def test_grows_only_by_switching_a_growth_option_on():
     wider = tiny()
     wider["model"].update(adaptive_norm=True, d_model=16)
     assert not T.grows(base, T.architecture(wider))
+    deeper = tiny()
+    deeper["model"]["n_layers"] += 2
+    assert T.grows(base, T.architecture(deeper)) and not T.grows(T.architecture(deeper), base)
+    deeper["model"]["adaptive_norm"] = True
+    assert T.grows(base, T.architecture(deeper)) and T.grows(T.architecture(on), T.architecture(deeper))
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +90,7 @@ def test_a_run_grows_from_a_checkpoint_or_compact_state_and_starts_where_it_was(
     mod = [v for k, v in state["denoiser_train"].items() if ".mod." in k and k.endswith("weight")]
     assert mod and all(v.abs().max() > 0 for v in mod)                  # the new modulation trains
     wider = tiny(max_steps=2)
-    wider["model"].update(adaptive_norm=True, n_layers=2)
+    wider["model"].update(adaptive_norm=True, d_model=48)
     with pytest.raises(SystemExit, match="adaptive_norm"):
         T.train(wider, tmp_path / "wider", data=data, embed=synthetic_embed, init_from=v2_run / source, log=quiet)
 
@@ -118,3 +124,54 @@ def test_compact_writes_a_checkpoints_compact_state_that_a_run_continues_from(da
     assert written["history"] == by_the_run["history"] and written["format"] == T.COMPACT_FORMAT
     with pytest.raises(SystemExit):
         T.main(["--compact", str(v2_run / "last.pt")])                   # where to? --state is required
+
+
+@pytest.mark.parametrize("adaptive", [False, True])
+def test_an_appended_zero_residual_block_is_the_identity(adaptive):
+    small = Denoiser(DenoiserConfig(d_model=32, n_layers=2, n_heads=2, adaptive_norm=adaptive)).eval()
+    deep = Denoiser(DenoiserConfig(d_model=32, n_layers=3, n_heads=2, adaptive_norm=adaptive)).eval()
+    with torch.no_grad():                               # a trained-looking network: modulation off zero
+        for p in small.parameters():
+            p.add_(torch.randn_like(p) * 0.02)
+    missing, unexpected = deep.load_state_dict(small.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith("blocks.2.") for k in missing)
+    x = _inputs()
+    with torch.no_grad():
+        assert not torch.allclose(deep(*x), small(*x), atol=1e-4)   # a fresh block changes the output
+        deep.blocks[2].zero_residual()
+        assert torch.equal(deep(*x), small(*x))
+
+
+def test_a_run_grows_deeper_from_a_grown_state_and_keeps_the_steps_in_its_name(data, v2_run, tmp_path):
+    """Adaptive norm first (6 steps, then 3), then one more block (2 steps): the deeper run starts as the
+    same function, its new block trains, and the exported weights are named step-6+3+2."""
+    from exporter.__main__ import main as export_main
+    from motionrefit_addon.core.weights import load_manifest
+
+    cfg = tiny(max_steps=3, val_every=3, checkpoint_every=3)
+    cfg["model"]["adaptive_norm"] = True
+    T.train(cfg, tmp_path / "ada", data=data, embed=synthetic_embed, init_from=v2_run / "last.pt",
+            state_file=tmp_path / "ada.pt", log=quiet)
+    src = T.load_checkpoint(tmp_path / "ada.pt")
+    assert T.model_version_of(src) == "step-6+3"
+    deep = tiny(max_steps=2, val_every=2, checkpoint_every=2)
+    deep["model"].update(adaptive_norm=True, n_layers=2)
+    trainer = T.Trainer(deep, data, synthetic_embed, torch.device("cpu"))
+    trainer.load_init(src, tmp_path / "ada.pt")
+    before = Denoiser(DenoiserConfig.from_dict(src["config"]["model"])).eval()
+    before.load_state_dict({k: v.float() for k, v in src["denoiser"].items()})
+    x = _inputs()
+    with torch.no_grad():
+        torch.testing.assert_close(trainer.ema.eval()(*x), before(*x), atol=2e-6, rtol=0)
+    assert trainer.init_from["grown_from"]["n_layers"] == 1 and trainer.init_from["version"] == "step-6+3"
+
+    state = T.train(deep, tmp_path / "deep", data=data, embed=synthetic_embed, init_from=tmp_path / "ada.pt", log=quiet)
+    out = [v for k, v in state["denoiser_train"].items() if k.startswith("blocks.1.") and "proj" in k]
+    assert out and all(v.abs().max() > 0 for v in out)                  # the new block's outputs train
+    assert export_main(["denoiser", "--checkpoints", str(tmp_path / "deep"), "--out", str(tmp_path / "w")]) == 0
+    assert load_manifest(tmp_path / "w", required=("denoiser",)).model_version == "step-6+3+2"
+    shallower = tiny(max_steps=2)
+    shallower["model"].update(adaptive_norm=True, n_layers=1)
+    with pytest.raises(SystemExit, match="adding blocks"):
+        T.train(shallower, tmp_path / "shallow", data=data, embed=synthetic_embed,
+                init_from=tmp_path / "deep" / "last.pt", log=quiet)
