@@ -178,11 +178,13 @@ def architecture(cfg: dict) -> dict:
     """The sections a checkpoint's weights depend on (model, coordinator network, diffusion, data),
     without the settings that may change on resume or when fine-tuning from a checkpoint: the coordinator's
     training settings (``enabled``, ``t_max``) and the triplet augmentations (``data.triplets``: which
-    training samples are drawn, not what the weights mean; the checkpoint records the latest)."""
+    training samples are drawn, not what the weights mean; the checkpoint records the latest) and the
+    networks' dropout rates (a training setting: no parameter depends on them)."""
     cfg = merge_config(cfg)
     data = {k: v for k, v in cfg["data"].items() if k != "triplets"}
-    return {"model": cfg["model"], "coordinator": coordinator_config(cfg).to_dict(),
-            "diffusion": cfg["diffusion"], "data": data}
+    model = {k: v for k, v in cfg["model"].items() if k != "dropout"}
+    coordinator = {k: v for k, v in coordinator_config(cfg).to_dict().items() if k != "dropout"}
+    return {"model": model, "coordinator": coordinator, "diffusion": cfg["diffusion"], "data": data}
 
 
 #: model options a run may switch on when it starts from weights without them (``--init-from``): each adds
@@ -739,7 +741,7 @@ class Trainer:
         weights for both copies, no optimiser) starts the optimiser afresh too."""
         compact = ck.get("format") == COMPACT_FORMAT
         theirs = architecture(ck["config"])["model"]
-        grown = theirs != self.cfg["model"]
+        grown = theirs != architecture(self.cfg)["model"]
         if compact or grown:
             self._load_denoiser_weights({k: v.float() for k, v in ck["denoiser"].items()},
                                         new_blocks=range(int(theirs["n_layers"]), int(self.cfg["model"]["n_layers"])))

@@ -175,3 +175,21 @@ def test_a_run_grows_deeper_from_a_grown_state_and_keeps_the_steps_in_its_name(d
     with pytest.raises(SystemExit, match="adding blocks"):
         T.train(shallower, tmp_path / "shallow", data=data, embed=synthetic_embed,
                 init_from=tmp_path / "deep" / "last.pt", log=quiet)
+
+
+def test_dropout_is_a_training_setting_a_run_may_change_on_resume(data, v2_run, tmp_path):
+    """No parameter depends on the dropout rate: a run continues from a state trained without dropout with
+    ``model.dropout`` set (and its network really drops), while a changed width is still refused."""
+    assert T.architecture(tiny()) == T.architecture({**tiny(), "model": {**tiny()["model"], "dropout": 0.1}})
+    cfg = tiny(max_steps=8, val_every=8, checkpoint_every=8)
+    cfg["model"]["dropout"] = 0.1
+    state_file = tmp_path / "state.pt"
+    state_file.write_bytes((v2_run / "state.pt").read_bytes())
+    state = T.train(cfg, tmp_path / "dropout", data=data, embed=synthetic_embed, state_file=state_file, log=quiet)
+    assert state["step"] == 8 and state["config"]["model"]["dropout"] == 0.1
+    trainer = T.Trainer(cfg, data, synthetic_embed, torch.device("cpu"))
+    assert {m.p for m in trainer.denoiser.modules() if isinstance(m, torch.nn.Dropout)} == {0.1}
+    wider = tiny(max_steps=9)
+    wider["model"]["d_model"] = 48
+    with pytest.raises(SystemExit, match="different model"):
+        T.train(wider, tmp_path / "wider", data=data, embed=synthetic_embed, state_file=state_file, log=quiet)
