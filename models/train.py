@@ -56,7 +56,7 @@ import torch.nn.functional as F
 
 from motionrefit_addon.core.diffusion import PREDICTIONS, NoiseSchedule, q_sample_from, x0_from_eps_with
 from motionrefit_addon.core.normalize import Normalizer
-from motionrefit_addon.core.skeleton import EDIT_PARTS, NUM_KEYPOINTS
+from motionrefit_addon.core.skeleton import EDIT_PARTS, KEYPOINT_PARENTS, NUM_KEYPOINTS
 from motionrefit_addon.core.settings import (DEFAULT_COORDINATOR_STEPS, DEFAULT_COORDINATOR_STRENGTH, DEFAULT_GUIDANCE,
                                              DEFAULT_STEPS)
 
@@ -285,23 +285,35 @@ def _features(normalizer: Normalizer, kp: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(normalizer.encode(kp))
 
 
-#: the edit parts each part's keypoints hang from (pelvis-relative positions: a turned pelvis moves every
-#: keypoint, a bent spine the arms it carries)
-_PART_PARENTS = {"root": (), "legs": ("root",), "head_torso": ("root",),
-                 "left_arm": ("root", "head_torso"), "right_arm": ("root", "head_torso")}
+def _parts_above() -> tuple[tuple[int, ...], ...]:
+    """For each of :data:`EDIT_PARTS` (in order), the indices of the other parts its keypoints hang from in
+    :data:`KEYPOINT_PARENTS` (pelvis-relative positions: a turned pelvis moves every keypoint, a bent spine
+    the arms it carries)."""
+    names = list(EDIT_PARTS)
+    part_of = {j: k for k, name in enumerate(names) for j in EDIT_PARTS[name]}
+    out = []
+    for k, name in enumerate(names):
+        above = set()
+        for j in EDIT_PARTS[name]:
+            p = KEYPOINT_PARENTS[j]
+            while p >= 0:
+                above.add(part_of.get(p, k))
+                p = KEYPOINT_PARENTS[p]
+        out.append(tuple(sorted(above - {k})))
+    return tuple(out)
+
+
+_PARTS_ABOVE = _parts_above()
+_PART_CHANNELS = tuple([3 * j + a for j in EDIT_PARTS[name] for a in range(3)] for name in EDIT_PARTS)
 
 
 def kept_channel_weights(parts: torch.Tensor, kept_weight: float) -> torch.Tensor:
     """``(n, 84)`` loss weights from the triplets' changed parts ``(n, len(EDIT_PARTS))`` (1 = changed):
     ``kept_weight`` on the feature channels of each part the edit kept, 1 elsewhere (channels of no part,
     changed parts, and parts below a changed one, whose pelvis-relative positions move with it)."""
-    names = list(EDIT_PARTS)
     weight = torch.ones(parts.shape[0], NUM_KEYPOINTS * 3, dtype=torch.float32, device=parts.device)
-    for k, name in enumerate(names):
-        kept = parts[:, k] < 0.5
-        for parent in _PART_PARENTS[name]:
-            kept = kept & (parts[:, names.index(parent)] < 0.5)
-        channels = [3 * j + a for j in EDIT_PARTS[name] for a in range(3)]
+    for k, channels in enumerate(_PART_CHANNELS):
+        kept = (parts[:, (k,) + _PARTS_ABOVE[k]] < 0.5).all(dim=1)
         weight[:, channels] = torch.where(kept, kept_weight, 1.0)[:, None]
     return weight
 

@@ -8,7 +8,7 @@
 # copy brings the code, the text encoder (motionrefit_addon/weights) and the compact state
 # models/state/v3.pt; the corpus pack (python -m models.data pack) comes through carry.
 # It trains models/configs/v3_gpu.json for MINUTES (default 8) of wall clock from the compact state
-# (or from the shipped weights when there is none) and leaves under $OUT: v2.pt (the new compact state:
+# (or from the shipped weights when there is none) and leaves under $OUT: v3.pt (the new compact state:
 # copy it over models/state/v3.pt), train.log, log.jsonl, loss.png, env.txt.
 # What travels (the checkout, untracked files not ignored, carried paths) must total at most 64 MiB: measure
 # with `git ls-files -z | xargs -0 du -cb | tail -1` plus the pack before calling (the state is in git).
